@@ -1,0 +1,417 @@
+"""The sensor-log format `bevbuild-log/1`: one directory per sequence, columnar (parquet).
+
+- `meta.json`: format tag, sequence id, source, taxonomy, sensor, seed, generator config.
+- `frames.parquet`: frame int32, timestamp float64, pose 16 float64 (row-major sensor->world,
+  null when unknown), n_points int32; one row per sweep.
+- `points.parquet`: frame int32, x y z float32 (sensor frame), t float32 (time within the
+  sweep), label uint16 (taxonomy id) or embedding fixed_size_list<float16>[D], instance uint32;
+  sorted by frame, one row group per frame (empty frames have none).
+
+Writing and reading stream frame by frame; a sequence is never held in memory whole.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from . import __version__
+from .atomic import _tmp_sibling, remove
+from .errors import BevbuildError
+
+LOG_FORMAT = "bevbuild-log/1"
+SOURCES = ("procedural", "semantickitti", "carla")
+
+FRAMES_SCHEMA = pa.schema(
+    [
+        ("frame", pa.int32()),
+        ("timestamp", pa.float64()),
+        ("pose", pa.list_(pa.float64(), 16)),
+        ("n_points", pa.int32()),
+    ]
+)
+
+
+def points_schema(embedding_dim: int | None = None) -> pa.Schema:
+    fields = [
+        ("frame", pa.int32()),
+        ("x", pa.float32()),
+        ("y", pa.float32()),
+        ("z", pa.float32()),
+        ("t", pa.float32()),
+    ]
+    if embedding_dim is None:
+        fields.append(("label", pa.uint16()))
+    else:
+        fields.append(("embedding", pa.list_(pa.float16(), embedding_dim)))
+    fields.append(("instance", pa.uint32()))
+    return pa.schema(fields)
+
+
+@dataclass
+class Frame:
+    """One sweep. `xyz` is in the sensor frame; `pose` maps sensor to world (None if unknown)."""
+
+    frame: int
+    timestamp: float
+    pose: np.ndarray | None
+    xyz: np.ndarray  # (N, 3) float32
+    t: np.ndarray  # (N,) float32, seconds within the sweep
+    instance: np.ndarray  # (N,) uint32
+    label: np.ndarray | None = None  # (N,) uint16 taxonomy ids, closed-set logs
+    embedding: np.ndarray | None = None  # (N, D) float16, open-vocabulary logs
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+class LogWriter:
+    """Write a sequence frame by frame into a temporary folder; rename it into place on close.
+
+    Use as a context manager: an exception inside the block removes the partial folder.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        sequence: str,
+        source: str,
+        taxonomy: str,
+        sensor: dict[str, Any],
+        seed: int | None = None,
+        generator: dict[str, Any] | None = None,
+        embedding_dim: int | None = None,
+        embedding_model: str | None = None,
+        extra: dict[str, Any] | None = None,
+    ):
+        if source not in SOURCES:
+            raise ValueError(f"source must be one of {SOURCES}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = _tmp_sibling(self.path)
+        self._tmp.mkdir()
+        self.embedding_dim = embedding_dim
+        self.meta = {
+            "format": LOG_FORMAT,
+            "sequence": sequence,
+            "source": source,
+            "taxonomy": taxonomy,
+            "sensor": sensor,
+            "seed": seed,
+            "generator": generator,
+            "embedding_dim": embedding_dim,
+            "embedding_model": embedding_model,
+            "software": f"bevbuild {__version__}",
+            **(extra or {}),
+        }
+        self._schema = points_schema(embedding_dim)
+        self._points = pq.ParquetWriter(
+            self._tmp / "points.parquet", self._schema, compression="zstd"
+        )
+        self._frames: dict[str, list] = {"frame": [], "timestamp": [], "pose": [], "n_points": []}
+        self._closed = False
+
+    def write_frame(
+        self,
+        frame: int,
+        timestamp: float,
+        pose: np.ndarray | None,
+        xyz: np.ndarray,
+        t: np.ndarray,
+        instance: np.ndarray,
+        label: np.ndarray | None = None,
+        embedding: np.ndarray | None = None,
+    ) -> None:
+        if self._frames["frame"] and frame <= self._frames["frame"][-1]:
+            raise ValueError(f"frames must increase: {frame} after {self._frames['frame'][-1]}")
+        xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+        n = len(xyz)
+        cols: dict[str, pa.Array] = {
+            "frame": pa.array(np.full(n, frame, dtype=np.int32)),
+            "x": pa.array(xyz[:, 0]),
+            "y": pa.array(xyz[:, 1]),
+            "z": pa.array(xyz[:, 2]),
+            "t": pa.array(np.asarray(t, dtype=np.float32).reshape(n)),
+        }
+        if self.embedding_dim is None:
+            if label is None:
+                raise ValueError("a closed-set log needs labels")
+            cols["label"] = pa.array(np.asarray(label, dtype=np.uint16).reshape(n))
+        else:
+            if embedding is None:
+                raise ValueError("an open-vocabulary log needs embeddings")
+            emb = np.asarray(embedding, dtype=np.float16).reshape(n, self.embedding_dim)
+            cols["embedding"] = pa.FixedSizeListArray.from_arrays(
+                pa.array(emb.reshape(-1)), self.embedding_dim
+            )
+        cols["instance"] = pa.array(np.asarray(instance, dtype=np.uint32).reshape(n))
+        if n:
+            self._points.write_table(pa.table(cols, schema=self._schema), row_group_size=n)
+        self._frames["frame"].append(int(frame))
+        self._frames["timestamp"].append(float(timestamp))
+        self._frames["pose"].append(
+            None if pose is None else np.asarray(pose, dtype=np.float64).reshape(16).tolist()
+        )
+        self._frames["n_points"].append(n)
+
+    def close(self) -> Path:
+        if self._closed:
+            return self.path
+        self._points.close()
+        pq.write_table(
+            pa.table(self._frames, schema=FRAMES_SCHEMA),
+            self._tmp / "frames.parquet",
+            compression="zstd",
+        )
+        self.meta["n_frames"] = len(self._frames["frame"])
+        self.meta["n_points"] = int(sum(self._frames["n_points"]))
+        (self._tmp / "meta.json").write_text(json.dumps(self.meta, indent=2) + "\n")
+        if self.path.exists():
+            remove(self.path)
+        self._tmp.rename(self.path)
+        self._closed = True
+        return self.path
+
+    def abort(self) -> None:
+        if not self._closed:
+            self._points.close()
+            remove(self._tmp)
+            self._closed = True
+
+    def __enter__(self) -> LogWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+def _read_meta(path: Path) -> dict:
+    meta_path = path / "meta.json"
+    if not meta_path.is_file():
+        raise BevbuildError("missing meta.json: not a bevbuild-log/1 sequence", path)
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BevbuildError(f"invalid JSON: {exc}", meta_path) from None
+    if not isinstance(meta, dict) or meta.get("format") != LOG_FORMAT:
+        raise BevbuildError(f"format tag is not {LOG_FORMAT!r}", meta_path)
+    return meta
+
+
+class LogReader:
+    """Random access to the frames of one sequence; reads one row group per frame."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.meta = _read_meta(self.path)
+        try:
+            frames = pq.read_table(self.path / "frames.parquet")
+            self._pf = pq.ParquetFile(self.path / "points.parquet")
+        except (OSError, pa.ArrowException) as exc:
+            raise BevbuildError(f"cannot read parquet: {exc}", self.path) from None
+        self.frame_ids = frames.column("frame").to_numpy().astype(np.int64)
+        self.timestamps = frames.column("timestamp").to_numpy()
+        self.n_points = frames.column("n_points").to_numpy().astype(np.int64)
+        poses = frames.column("pose").to_pylist()
+        self.has_poses = all(p is not None for p in poses)
+        self.poses = (
+            np.stack(
+                [
+                    np.full((4, 4), np.nan) if p is None else np.asarray(p).reshape(4, 4)
+                    for p in poses
+                ]
+            )
+            if poses
+            else np.zeros((0, 4, 4))
+        )
+        self._row_group_of = _row_groups_by_frame(self._pf)
+        self.embedding_dim = self.meta.get("embedding_dim")
+
+    @property
+    def sequence(self) -> str:
+        return str(self.meta.get("sequence", self.path.name))
+
+    @property
+    def taxonomy(self) -> str:
+        return str(self.meta.get("taxonomy", "carla"))
+
+    def __len__(self) -> int:
+        return len(self.frame_ids)
+
+    def __getitem__(self, i: int) -> Frame:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        i = i % len(self)
+        frame = int(self.frame_ids[i])
+        pose = None if np.isnan(self.poses[i]).any() else self.poses[i]
+        rg = self._row_group_of.get(frame)
+        if rg is None:
+            table = points_schema(self.embedding_dim).empty_table()
+        else:
+            table = self._pf.read_row_group(rg)
+        xyz = np.stack([table.column(c).to_numpy() for c in "xyz"], axis=1).astype(np.float32)
+        out = Frame(
+            frame=frame,
+            timestamp=float(self.timestamps[i]),
+            pose=pose,
+            xyz=xyz.reshape(-1, 3),
+            t=table.column("t").to_numpy().astype(np.float32),
+            instance=table.column("instance").to_numpy().astype(np.uint32),
+        )
+        if "label" in table.column_names:
+            out.label = table.column("label").to_numpy().astype(np.uint16)
+        else:
+            flat = table.column("embedding").combine_chunks().flatten().to_numpy()
+            out.embedding = flat.astype(np.float16).reshape(len(xyz), -1)
+        return out
+
+    def __iter__(self) -> Iterator[Frame]:
+        for i in range(len(self)):
+            yield self[i]
+
+
+def _row_groups_by_frame(pf: pq.ParquetFile) -> dict[int, int]:
+    """frame -> row group, from the row-group statistics (written by LogWriter)."""
+    out: dict[int, int] = {}
+    col = pf.schema_arrow.get_field_index("frame")
+    for rg in range(pf.metadata.num_row_groups):
+        stats = pf.metadata.row_group(rg).column(col).statistics
+        if stats is None or not stats.has_min_max or stats.min != stats.max:
+            raise BevbuildError(
+                f"row group {rg} does not hold exactly one frame", getattr(pf, "path", "")
+            )
+        out[int(stats.min)] = rg
+    return out
+
+
+# ---- validation ----------------------------------------------------------------------------
+
+
+def validate_log(path: str | Path, taxonomy=None, max_problems: int = 50) -> list[str]:
+    """Every problem of a log directory, one line each; empty when valid. Streams by frame."""
+    from .taxonomy import Taxonomy
+
+    path = Path(path)
+    problems: list[str] = []
+
+    def bad(where: Path | str, what: str) -> None:
+        problems.append(f"{where}: {what}")
+
+    try:
+        meta = _read_meta(path)
+    except BevbuildError as exc:
+        return [str(exc)]
+    for name in ("frames.parquet", "points.parquet"):
+        if not (path / name).is_file():
+            bad(path / name, "missing file")
+    if problems:
+        return problems
+    for key in ("sequence", "source", "taxonomy", "sensor"):
+        if key not in meta:
+            bad(path / "meta.json", f"missing key {key!r}")
+    emb_dim = meta.get("embedding_dim")
+    fp, pp = path / "frames.parquet", path / "points.parquet"
+    try:
+        frames = pq.read_table(fp)
+    except (OSError, pa.ArrowException) as exc:
+        bad(fp, f"unreadable parquet ({exc})")
+        return problems
+    try:
+        pf = pq.ParquetFile(pp)
+    except (OSError, pa.ArrowException) as exc:
+        bad(pp, f"unreadable parquet ({exc})")
+        return problems
+    if not frames.schema.equals(FRAMES_SCHEMA):
+        bad(
+            fp,
+            f"schema is {frames.schema.to_string(show_schema_metadata=False)!r}, "
+            f"expected {FRAMES_SCHEMA.to_string()!r}".replace("\n", "; "),
+        )
+        return problems
+    expected = points_schema(emb_dim)
+    if not pf.schema_arrow.equals(expected):
+        got = pf.schema_arrow.to_string(show_schema_metadata=False).replace("\n", "; ")
+        bad(pp, f"schema is {got!r}, expected {expected.to_string()!r}".replace("\n", "; "))
+        return problems
+
+    frame_ids = frames.column("frame").to_numpy().astype(np.int64)
+    n_points = frames.column("n_points").to_numpy().astype(np.int64)
+    if len(frame_ids) and np.any(np.diff(frame_ids) <= 0):
+        k = int(np.argmax(np.diff(frame_ids) <= 0))
+        bad(fp, f"frames not sorted and unique: frame {frame_ids[k + 1]} after {frame_ids[k]}")
+    ts = frames.column("timestamp").to_numpy()
+    if not np.all(np.isfinite(ts)):
+        bad(fp, "non-finite timestamp")
+
+    for i, pose in enumerate(frames.column("pose").to_pylist()):
+        if pose is None:
+            continue
+        m = np.asarray(pose).reshape(4, 4)
+        r = m[:3, :3]
+        if not np.all(np.isfinite(m)):
+            bad(fp, f"frame {frame_ids[i]}: pose not finite")
+        elif not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
+            bad(fp, f"frame {frame_ids[i]}: pose last row is not [0, 0, 0, 1]")
+        elif not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(r) - 1) > 1e-4:
+            bad(fp, f"frame {frame_ids[i]}: pose rotation is not orthonormal with determinant 1")
+        if len(problems) >= max_problems:
+            return problems
+
+    known = None
+    if emb_dim is None:
+        try:
+            known = Taxonomy.load(meta.get("taxonomy", "carla")).known
+        except BevbuildError as exc:
+            bad(path / "meta.json", f"taxonomy: {exc}")
+
+    counts: dict[int, int] = {}
+    last = None
+    for rg in range(pf.metadata.num_row_groups):
+        try:
+            table = pf.read_row_group(rg)
+        except (OSError, pa.ArrowException) as exc:
+            bad(pp, f"row group {rg} unreadable ({exc})")
+            break
+        f = table.column("frame").to_numpy()
+        if len(f) == 0:
+            continue
+        if f.min() != f.max():
+            bad(pp, f"row group {rg} holds more than one frame")
+        fid = int(f[0])
+        if last is not None and fid <= last:
+            bad(pp, f"points not sorted by frame: frame {fid} after {last}")
+        last = fid
+        counts[fid] = counts.get(fid, 0) + len(f)
+        for c in ("x", "y", "z", "t"):
+            v = table.column(c).to_numpy()
+            if not np.all(np.isfinite(v)):
+                bad(pp, f"frame {fid}: non-finite {c} coordinate")
+                break
+        if known is not None:
+            labels = table.column("label").to_numpy()
+            unknown = ~known(labels)
+            if unknown.any():
+                bad(pp, f"frame {fid}: label {int(labels[unknown][0])} not in the taxonomy")
+        if len(problems) >= max_problems:
+            return problems
+
+    listed = dict(zip(frame_ids.tolist(), n_points.tolist(), strict=True))
+    extra = sorted(set(counts) - set(listed))
+    if extra:
+        bad(pp, f"points of frame {extra[0]} which frames.parquet does not list")
+    for fid, n in listed.items():
+        if counts.get(fid, 0) != n:
+            bad(fp, f"frame {fid}: n_points is {n} but points.parquet holds {counts.get(fid, 0)}")
+            break
+    return problems

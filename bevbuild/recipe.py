@@ -1,0 +1,210 @@
+"""Pipeline recipes: a TOML file per recipe, one section per stage, parsed into pydantic models.
+
+Field comments are the documentation of each option (docs/recipes.md points here). A section
+that a stage reads is hashed into that stage's output, so `bevbuild run` knows what changed.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from .errors import BevbuildError
+from .resources import pipelines_dir
+
+PAPER_QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_default=True)
+
+
+class SensorConfig(Section):
+    channels: int = Field(64, gt=0)  # vertical beams
+    vertical_fov_deg: tuple[float, float] = (-24.9, 2.0)  # lowest and highest beam elevation
+    azimuth_steps: int = Field(1024, gt=0)  # horizontal samples per sweep
+    max_range_m: float = Field(80.0, gt=0)  # returns beyond this are dropped
+    mount_height_m: float = Field(1.8, gt=0)  # sensor height above the ground
+    range_noise_m: float = Field(0.01, ge=0)  # std of Gaussian range noise
+    dropout: float = Field(0.0, ge=0, lt=1)  # fraction of returns dropped at random
+    rate_hz: float = Field(10.0, gt=0)  # sweeps per second
+
+
+class SequenceSpec(Section):
+    name: str  # sequence id, the folder under WORKSPACE/logs/
+    scenario: str = "town"  # town | highway | merge | intersection | roundabout | racetrack | exit
+    seed: int = 0  # world seed: same seed, same bytes
+    frames: int = Field(300, gt=0)  # sweeps at the sensor rate
+
+
+class WorldConfig(Section):
+    sensor: SensorConfig = SensorConfig()
+    sequences: list[SequenceSpec] = []  # what generate-world builds; empty = one default
+    workers: int = Field(1, ge=1)  # processes, one sequence each
+
+
+class ImportConfig(Section):
+    unknown_labels: Literal["error", "unlabeled"] = "error"  # or map them to unlabeled (warns)
+
+
+class AugmentConfig(Section):
+    copies: int = Field(4, ge=0)  # K augmented copies per training sample (0 = none)
+    rotation: bool = True  # uniform random heading
+    max_translation_m: float = Field(10.0, ge=0)  # translation within this radius
+    zoom_std: float = Field(0.1, ge=0)  # zoom = 1 + N(0, std), clipped
+    warp: bool = True  # the prior work's quadratic plane warp
+
+
+class AccumulateConfig(Section):
+    poses: Literal["kiss-icp", "open3d", "gt"] = "kiss-icp"  # odometry source
+    grid_size: int = Field(128, gt=0)  # H = W cells
+    resolution_m: float = Field(0.625, gt=0)  # metres per cell (paper: 0.3125 at 256)
+    past_horizon_m: float = Field(20.0, ge=0)  # travelled distance before the present
+    future_horizon_m: float = Field(40.0, ge=0)  # travelled distance after the present
+    spacing_m: float = Field(5.0, gt=0)  # minimum travel between two samples
+    max_height_m: float = Field(2.0, gt=0)  # points higher above the ground are dropped
+    filter_dynamic: bool = True  # drop points sufficiently similar to `dynamic`
+    max_rel_translation_pct: float = Field(2.0, gt=0)  # odometry error bound
+    on_bad_odometry: Literal["exclude", "gt"] = "gt"  # past the bound: leave out, or use gt
+    augment: AugmentConfig = AugmentConfig()
+    workers: int = Field(1, ge=1)  # processes, one sequence each
+
+
+class ThresholdsConfig(Section):
+    split: str = "train"  # dataset split the thresholds are fit on
+    queries: list[str] = PAPER_QUERIES + ["dynamic"]
+    member_fraction: float = Field(0.5, gt=0, le=1)  # a cell is a member at this point share
+    max_per_class: int = Field(100_000, gt=0)  # positives and negatives sampled, each
+
+
+class ModelSection(Section):
+    name: str = "hvae"  # folder under WORKSPACE/models/
+    config: str = "small"  # paper | small | tiny
+
+
+class TrainConfig(Section):
+    steps: int | None = Field(None, gt=0)  # stop after this many steps
+    minutes: float | None = Field(None, gt=0)  # or after this much wall time
+    batch_size: int = Field(8, gt=0)
+    workers: int = Field(0, ge=0)  # DataLoader workers
+    downsample: int = Field(1, ge=1)  # train on maps pooled by this factor
+    log_every: int = Field(10, gt=0)
+    checkpoint_every: int = Field(200, gt=0)
+
+
+class BenchmarkConfig(Section):
+    samples: int = Field(32, gt=0)  # N, best-of-N
+    queries: list[str] = PAPER_QUERIES
+    splits: list[str] | None = None  # evaluation splits to score; default every non-train split
+    figures: int = Field(4, ge=0)  # qualitative examples per split
+
+
+class Recipe(Section):
+    name: str = "unnamed"
+    description: str = ""
+    seed: int = 0
+    taxonomy: str = "carla"  # a table in taxonomy/ or a path to one
+    embeddings: str | None = None  # an embeddings .npz from `taxonomy embed`; default shipped
+    splits: dict[str, list[str]] = {}  # split name -> sequence ids; `train` is augmented
+    world: WorldConfig = WorldConfig()
+    import_: ImportConfig = Field(ImportConfig(), alias="import")
+    accumulate: AccumulateConfig = AccumulateConfig()
+    thresholds: ThresholdsConfig = ThresholdsConfig()
+    model: ModelSection = ModelSection()
+    train: TrainConfig = TrainConfig()
+    benchmark: BenchmarkConfig = BenchmarkConfig()
+
+    model_config = ConfigDict(extra="forbid", validate_default=True, populate_by_name=True)
+
+    # Where the recipe came from, for messages (not part of the recipe itself).
+    _source: str = "<defaults>"
+
+    @model_validator(mode="after")
+    def _splits_are_disjoint(self) -> Recipe:
+        seen: dict[str, str] = {}
+        for split, names in self.splits.items():
+            for name in names:
+                if name in seen and seen[name] != split:
+                    raise ValueError(f"sequence {name!r} is in both {seen[name]!r} and {split!r}")
+                seen[name] = split
+        return self
+
+    @property
+    def source(self) -> str:
+        return self._source
+
+    def eval_splits(self) -> list[str]:
+        return [s for s in self.splits if s != "train"]
+
+    def dump(self) -> dict:
+        return self.model_dump(mode="json", by_alias=True, exclude_none=True)
+
+    def section_hash(self, *sections: str) -> str:
+        """A short hash of the named sections (all of the recipe when none are named)."""
+        data = self.dump()
+        picked = {k: data.get(k) for k in sections} if sections else data
+        blob = json.dumps(picked, sort_keys=True, separators=(",", ":")).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def write_resolved(self, directory: str | Path, name: str = "recipe.toml") -> Path:
+        """Write the recipe with every default filled in, so the run can be repeated exactly."""
+        import tomli_w
+
+        from .atomic import write_text
+
+        path = Path(directory) / name
+        header = f"# resolved from {self.source}; hash {self.section_hash()}\n"
+        write_text(path, header + tomli_w.dumps(self.dump()))
+        return path
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in pipelines_dir().glob("*.toml"))
+
+
+def _describe(err: dict) -> str:
+    key = ".".join(str(p) for p in err["loc"]) or "<top>"
+    if err["type"] == "extra_forbidden":
+        return f"unknown key '{key}'"
+    if err["type"] == "missing":
+        return f"key '{key}' is required"
+    got = err.get("input")
+    got_s = f" (got {got!r})" if not isinstance(got, dict | list) else ""
+    return f"key '{key}': {err['msg'].lower()}{got_s}"
+
+
+def parse_recipe(data: dict, source: str) -> Recipe:
+    try:
+        recipe = Recipe.model_validate(data)
+    except ValidationError as exc:
+        errors = exc.errors()
+        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+        raise BevbuildError(_describe(errors[0]) + more, source) from None
+    recipe._source = source
+    return recipe
+
+
+def load_recipe(name_or_path: str | Path | None = None) -> Recipe:
+    """A recipe from a TOML file, or by name from the shipped `pipelines/`."""
+    name_or_path = "quickstart" if name_or_path is None else str(name_or_path)
+    path = Path(name_or_path)
+    if not path.is_file():
+        shipped = pipelines_dir() / f"{name_or_path}.toml"
+        if not shipped.is_file():
+            raise BevbuildError(
+                f"no such recipe file or shipped recipe (shipped: {', '.join(available())})",
+                name_or_path,
+            )
+        path = shipped
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise BevbuildError(f"invalid TOML: {exc}", path) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BevbuildError(f"cannot read recipe: {exc}", path) from None
+    return parse_recipe(data, str(path))

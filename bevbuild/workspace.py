@@ -1,0 +1,52 @@
+"""The conventional paths of a workspace, so stages chain with no other arguments."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Workspace:
+    root: Path
+
+    def __post_init__(self):
+        object.__setattr__(self, "root", Path(self.root))
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    def log(self, sequence: str) -> Path:
+        return self.logs / sequence
+
+    @property
+    def bev(self) -> Path:
+        return self.root / "bev"
+
+    def dataset(self, split: str) -> Path:
+        return self.bev / f"{split}.zarr"
+
+    @property
+    def odometry(self) -> Path:
+        return self.bev / "odometry.json"
+
+    @property
+    def thresholds(self) -> Path:
+        return self.root / "thresholds.json"
+
+    def model(self, name: str) -> Path:
+        return self.root / "models" / name
+
+    def report(self, name: str) -> Path:
+        return self.root / "reports" / name
+
+    @property
+    def figures(self) -> Path:
+        return self.root / "figures"
+
+    def sequences(self) -> list[str]:
+        """Sequences present under logs/ (complete ones: they have meta.json)."""
+        if not self.logs.is_dir():
+            return []
+        return sorted(p.name for p in self.logs.iterdir() if (p / "meta.json").is_file())
