@@ -92,7 +92,7 @@ _register_commands()
 def main(argv: list[str] | None = None) -> int:
     """Entry point: BevbuildError becomes `error: ...` on stderr and exit code 2."""
     try:
-        app(args=argv, prog_name="bevbuild", standalone_mode=False)
+        rv = app(args=argv, prog_name="bevbuild", standalone_mode=False)
     except BevbuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -113,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
             print("aborted", file=sys.stderr)
             return 1
         raise
-    return 0
+    # Without standalone mode click returns the code of a typer.Exit instead of raising it.
+    return rv if isinstance(rv, int) else 0
 
 
 if __name__ == "__main__":
