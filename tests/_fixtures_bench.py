@@ -1,0 +1,161 @@
+"""Fixtures of the thresholds/benchmark tests: tiny `bevbuild-bev/1` datasets of synthetic
+street scenes, written to the documented zarr layout, and workspaces holding them.
+
+A scene is a straight road through the grid at a random heading and offset: road with a
+centre-line marking, sidewalks on both sides, vegetation on one side beyond them and
+buildings on the other. x* (future) observes every cell within a large radius of the ego,
+x (present) a smaller disc of it with fewer points per cell, so the unobserved ring has
+structure a predictor (or the `nearest` baseline) can get right or wrong.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+# CARLA rows of the classes a scene uses.
+ROAD, SIDEWALK, BUILDING, VEGETATION, CAR, ROAD_MARKING = 1, 2, 3, 9, 14, 24
+
+
+def bench_scene_counts(
+    n: int,
+    grid: int,
+    num_classes: int = 29,
+    *,
+    seed: int = 0,
+    present_radius: float = 0.3,
+    future_radius: float = 0.48,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(present, future) per-cell class counts, (n, grid, grid, C) uint16 each."""
+    rng = np.random.default_rng(seed)
+    ii, jj = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
+    x = (grid / 2 - ii - 0.5) / grid
+    y = (grid / 2 - jj - 0.5) / grid
+    r = np.hypot(x, y)
+    present = np.zeros((n, grid, grid, num_classes), np.uint16)
+    future = np.zeros_like(present)
+    for k in range(n):
+        theta = rng.uniform(0, np.pi)
+        s = x * np.cos(theta) + y * np.sin(theta) - rng.uniform(-0.08, 0.08)
+        road_half = rng.uniform(0.07, 0.12)
+        walk = rng.uniform(0.03, 0.06)
+        label = np.where(s > 0, VEGETATION, BUILDING)
+        label = np.where(np.abs(s) < road_half + walk, SIDEWALK, label)
+        label = np.where(np.abs(s) < road_half, ROAD, label)
+        points = rng.integers(2, 9, size=(grid, grid))
+        observed = (r < future_radius) & (rng.random((grid, grid)) > 0.05)
+        cells = np.flatnonzero(observed)
+        f = future[k].reshape(-1, num_classes)
+        f[cells, label.reshape(-1)[cells]] = points.reshape(-1)[cells]
+        # The centre line: a marking share in road cells, and a few parked cars.
+        line = observed & (np.abs(s) < 0.6 / grid)
+        f[np.flatnonzero(line), ROAD_MARKING] = 4
+        cars = observed & (label == ROAD) & (rng.random((grid, grid)) < 0.03)
+        f[np.flatnonzero(cars), CAR] = 3
+        seen = (r < present_radius) & observed
+        p = present[k].reshape(-1, num_classes)
+        p[np.flatnonzero(seen)] = np.maximum(
+            f[np.flatnonzero(seen)] // 2, f[np.flatnonzero(seen)] > 0
+        )
+    return present, future
+
+
+def bench_write_dataset(
+    path: Path,
+    present: np.ndarray,
+    future: np.ndarray | None = None,
+    *,
+    split: str = "train",
+    taxonomy=None,
+    resolution_m: float = 0.5,
+    mode: str = "counts",
+    recipe_hash: str = "fixture",
+) -> Path:
+    """Write a `bevbuild-bev/1` store in the documented layout (counts, or dense embeddings)."""
+    import zarr
+    from zarr.codecs import ZstdCodec
+
+    from bevbuild.taxonomy import Taxonomy
+
+    tax = taxonomy or Taxonomy.load("carla")
+    future = present if future is None else future
+    n, h, w, c = present.shape
+    table = tax.embedding_table
+    g = zarr.open_group(str(path), mode="w")
+    if mode == "counts":
+        for name, data in (("present", present), ("future", future)):
+            a = g.create_array(
+                name, shape=data.shape, chunks=(1, h, w, c), dtype="uint16", compressors=ZstdCodec()
+            )
+            a[:] = data
+    else:
+        for name, data in (("present_emb", present), ("future_emb", future)):
+            dense = data.astype(np.float32) @ table
+            norm = np.linalg.norm(dense, axis=-1, keepdims=True)
+            dense = np.divide(dense, norm, out=np.zeros_like(dense), where=norm > 0)
+            d = dense.shape[-1]
+            a = g.create_array(
+                name,
+                shape=dense.shape,
+                chunks=(1, h, w, d),
+                dtype="float16",
+                compressors=ZstdCodec(),
+            )
+            a[:] = dense.astype(np.float16)
+    g.create_array("embedding_table", shape=table.shape, dtype="float32")[:] = table
+    g.create_array("sequence_index", shape=(n,), dtype="int32")[:] = np.zeros(n, np.int32)
+    g.create_array("frame", shape=(n,), dtype="int32")[:] = np.arange(n, dtype=np.int32)
+    g.create_array("pose", shape=(n, 4, 4), dtype="float64")[:] = np.tile(np.eye(4), (n, 1, 1))
+    aug = np.tile(np.array([0, 0, 0, 1, 0, 0], np.float32), (n, 1))
+    g.create_array("augmentation", shape=(n, 6), dtype="float32")[:] = aug
+    g.create_array("copy", shape=(n,), dtype="int16")[:] = np.zeros(n, np.int16)
+    g.attrs.update(
+        {
+            "format": "bevbuild-bev/1",
+            "mode": mode,
+            "grid_size": h,
+            "resolution_m": resolution_m,
+            "taxonomy": tax.name,
+            "class_names": tax.names,
+            "embedding_model": tax.embedding_model,
+            "dim": int(table.shape[1]),
+            "split": split,
+            "sequences": [f"{split}-seq"],
+            "recipe": {},
+            "recipe_hash": recipe_hash,
+            "version": "fixture",
+        }
+    )
+    return Path(path)
+
+
+def bench_make_workspace(
+    root: Path, *, train: int = 24, evaluation: int = 6, grid: int = 32, seed: int = 0
+):
+    """A workspace with bev/train.zarr and bev/urban.zarr of synthetic scenes."""
+    from bevbuild.workspace import Workspace
+
+    ws = Workspace(root)
+    ws.bev.mkdir(parents=True, exist_ok=True)
+    p, f = bench_scene_counts(train, grid, seed=seed)
+    bench_write_dataset(ws.dataset("train"), p, f, split="train")
+    p, f = bench_scene_counts(evaluation, grid, seed=seed + 1000)
+    bench_write_dataset(ws.dataset("urban"), p, f, split="urban")
+    return ws
+
+
+def bench_recipe(**sections):
+    """A recipe with a `train` and an `urban` split (the sequences only name the splits)."""
+    from bevbuild.recipe import parse_recipe
+
+    data = {"name": "bench-test", "splits": {"train": ["train-seq"], "urban": ["urban-seq"]}}
+    data.update(sections)
+    return parse_recipe(data, "<bench-test>")
+
+
+@pytest.fixture(scope="session")
+def bench_workspace(tmp_path_factory):
+    """A shared read-only workspace with train/urban datasets (tests must not write to it)."""
+    return bench_make_workspace(tmp_path_factory.mktemp("bench-ws"))
