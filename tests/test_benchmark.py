@@ -1,0 +1,189 @@
+"""benchmark: best-of-N scoring of methods against x*, the report, and the stage's errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+import zarr
+from _fixtures_bench import bench_make_workspace, bench_recipe
+from torchmetrics.classification import BinaryJaccardIndex
+
+from bevbuild import benchmark as bm
+from bevbuild.baselines import nearest
+from bevbuild.cli import main
+from bevbuild.taxonomy import Taxonomy
+from bevbuild.thresholds import fit_thresholds
+
+QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
+
+
+@pytest.fixture(scope="module")
+def scored_ws(tmp_path_factory):
+    """A workspace with datasets and fitted thresholds, and the scoring inputs."""
+    ws = bench_make_workspace(tmp_path_factory.mktemp("bm"))
+    recipe = bench_recipe()
+    fit_thresholds(ws, recipe, progress=False)
+    return ws, recipe, bm._inputs(ws, recipe, QUERIES)
+
+
+class _Recorder:
+    """The evaluation pairs, remembering the last x* read so a test method can use it."""
+
+    def __init__(self, pairs):
+        self.pairs, self.future = pairs, None
+        self.mode, self.embedding_table = pairs.mode, pairs.embedding_table
+
+    def __len__(self):
+        return len(self.pairs)
+
+    def __getitem__(self, i):
+        present, future = self.pairs[i]
+        self.future = torch.einsum("chw,cd->dhw", future, self.embedding_table)
+        return present, future
+
+
+def _independent(ws, thresholds, fill=None):
+    """Per query and mask: the mean IoU (%) of x (or fill(x)) against x* over the samples
+    whose union is non-empty, each IoU by torchmetrics, and the mean cosine; from raw zarr."""
+    g = zarr.open_group(str(ws.dataset("urban")), mode="r")
+    table = np.asarray(g["embedding_table"][:], np.float64)
+    tax = Taxonomy.load("carla")
+
+    def dense(counts):
+        d = counts.astype(np.float64) @ table
+        n = np.linalg.norm(d, axis=-1, keepdims=True)
+        return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
+
+    iou = {q: {"all": [], "unobs": []} for q in QUERIES}
+    cos = {"all": [], "unobs": []}
+    for i in range(g["future"].shape[0]):
+        x, xs = dense(g["present"][i]), dense(g["future"][i])
+        if fill is not None:
+            x = fill(x.transpose(2, 0, 1)).transpose(1, 2, 0)
+        seen = np.any(xs != 0, -1)
+        masks = {"all": seen, "unobs": seen & ~np.any(dense(g["present"][i]) != 0, -1)}
+        for mask, m in masks.items():
+            cos[mask].append(np.einsum("hwd,hwd->hw", x, xs)[m].mean())
+            for q in QUERIES:
+                e, tau = tax.query_embedding(q), thresholds["queries"][q]["tau"]
+                t, p = torch.from_numpy(xs @ e > tau)[m], torch.from_numpy(x @ e > tau)[m]
+                if (t | p).any():
+                    iou[q][mask].append(BinaryJaccardIndex()(p.int(), t.int()).item())
+    iou = {q: {k: 100 * np.mean(v) if v else None for k, v in d.items()} for q, d in iou.items()}
+    return iou, {k: float(np.mean(v)) for k, v in cos.items()}
+
+
+def _score(scored_ws, methods, samples=4, pairs=None, keep=0):
+    ws, _, inputs = scored_ws
+    pairs = pairs or bm._open_pairs(ws.dataset("urban"), 1)
+    return bm.score_split(pairs, methods, inputs, samples, table=bm._table(pairs), keep=keep)
+
+
+@pytest.mark.parametrize("baseline", ["present", "nearest"])
+def test_baselines_score_as_an_independent_torchmetrics_computation(scored_ws, baseline):
+    ws, _, inputs = scored_ws
+    summary, _ = _score(scored_ws, {baseline: (bm.baseline_methods()[baseline], True)})
+    got = summary[baseline]
+    iou, cos = _independent(ws, inputs.thresholds, nearest if baseline == "nearest" else None)
+    for q in QUERIES:
+        for mask in ("all", "unobs"):
+            ref = iou[q][mask]
+            values = got["iou"][q][mask]
+            assert len(values) == 3 and len(set(values)) == 1  # deterministic: same for all n
+            if ref is None:
+                assert values[0] is None
+            else:
+                assert values[0] == pytest.approx(ref, abs=1e-3)
+    for mask in ("all", "unobs"):
+        assert got["cosine"][mask] == pytest.approx(cos[mask], abs=1e-5)
+        valid = [got["iou"][q][mask][0] for q in QUERIES if got["iou"][q][mask][0] is not None]
+        assert got["miou"][mask][0] == pytest.approx(np.mean(valid), abs=1e-3)
+    if baseline == "present":  # unobserved cells are zero vectors: never members
+        assert all(got["iou"][q]["unobs"][0] in (0.0, None) for q in QUERIES)
+        assert got["cosine"]["unobs"] == 0.0
+
+
+def test_an_oracle_scores_100_and_best_of_n_takes_the_best_draw(scored_ws, monkeypatch):
+    ws, _, _ = scored_ws
+    pairs = _Recorder(bm._open_pairs(ws.dataset("urban"), 1))
+    present = bm.baseline_methods()["present"]
+
+    def oracle(_inp, _x, n):
+        return pairs.future[None, None].expand(-1, n, -1, -1, -1)
+
+    drawn = {"k": 0}
+
+    def alternating(_inp, x, n):
+        # Draw j (counted over the whole sample, across chunks) is x for j < 3, else x*.
+        out = []
+        for _ in range(n):
+            out.append(x[0] if drawn["k"] % 8 < 3 else pairs.future)
+            drawn["k"] += 1
+        return torch.stack(out)[None]
+
+    methods = {
+        "oracle": (oracle, False),
+        "present": (present, True),
+        "alternating": (alternating, False),
+    }
+    summary, _ = _score(scored_ws, methods, samples=8, pairs=pairs)
+    for q in QUERIES:
+        assert summary["oracle"]["iou"][q]["all"] == [100.0] * 4
+        alt, base = summary["alternating"]["iou"][q]["all"], summary["present"]["iou"][q]["all"]
+        # n = 1, 2: only x drawn so far; n = 4, 8: x* among the draws.
+        assert alt[:2] == pytest.approx(base[:2]) and alt[2:] == [100.0, 100.0]
+    assert summary["oracle"]["cosine"]["all"] == pytest.approx(1.0, abs=1e-6)
+    assert summary["oracle"]["seconds_per_sample"] >= 0
+    # Drawing in chunks of 3 maps gives the same result.
+    monkeypatch.setattr(bm, "MAP_BUDGET_BYTES", 3 * 4 * 384 * 32 * 32)
+    drawn["k"] = 0
+    chunked, _ = _score(scored_ws, methods, samples=8, pairs=pairs)
+    assert chunked["alternating"]["iou"] == summary["alternating"]["iou"]
+
+
+def test_the_report_has_the_table_layout_and_figures(scored_ws, tmp_path):
+    ws, recipe, inputs = scored_ws
+    methods = {k: (m, True) for k, m in bm.baseline_methods().items()}
+    summary, examples = _score(scored_ws, methods, samples=32, keep=2)
+    results = {
+        "samples": 32,
+        "n_values": [1, 2, 4, 8, 16, 32],
+        "model": "baselines",
+        "queries": QUERIES,
+        "splits": {"urban": {"samples": 6, "methods": summary}},
+    }
+    table = bm._table(bm._open_pairs(ws.dataset("urban"), 1))
+    bm.write_report(tmp_path / "r", recipe, results, inputs, {"urban": examples}, table)
+    md = (tmp_path / "r" / "table.md").read_text().splitlines()
+    head = next(line for line in md if line.startswith("| query"))
+    assert head.split("|")[3:-1] == [
+        " n = 1 ", " n = 2 ", " n = 4 ", " n = 8 ", " n = 16 ", " n = 32 ", " present ", " nearest "
+    ]  # fmt: skip
+    rows = [line for line in md if line.startswith("| ") and "---" not in line][1:]
+    assert len(rows) == 2 * (len(QUERIES) + 1)  # a row per query and mask, plus mIoU
+    road_unobs = rows[1].split("|")
+    assert road_unobs[2].strip() == "Unobs."
+    assert road_unobs[-2].strip() == f"{summary['nearest']['iou']['road']['unobs'][0]:.2f}"
+    for name in ("results.json", "curves-urban.png", "samples-urban.png", "recipe.toml"):
+        assert (tmp_path / "r" / name).stat().st_size > 0
+    assert json.loads((tmp_path / "r" / "results.json").read_text()) == results
+
+
+def test_missing_inputs_name_the_stage_to_run(tmp_path, capsys):
+    ws = bench_make_workspace(tmp_path, train=4, evaluation=2, grid=16)
+    recipe_args = ["-w", str(ws.root)]
+    assert main([*recipe_args, "benchmark"]) == 2
+    assert "run `bevbuild fit-thresholds`" in capsys.readouterr().err
+    fit_thresholds(ws, bench_recipe(), progress=False)
+    assert main([*recipe_args, "benchmark"]) == 2  # the quickstart's splits: no datasets
+    assert "run `bevbuild accumulate`" in capsys.readouterr().err
+    recipe = bench_recipe()
+    with pytest.raises(Exception, match="run `bevbuild train`"):
+        bm.benchmark(ws, recipe, progress=False)
+    short = bench_recipe(thresholds={"queries": ["road"]})
+    fit_thresholds(ws, short, progress=False)
+    with pytest.raises(Exception, match="no threshold for 'road marking'"):
+        bm.benchmark(ws, recipe, progress=False)
