@@ -1,0 +1,62 @@
+"""`bevbuild run`: the whole pipeline, resuming where it stopped."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from . import PipelineOpt, WorkspaceOpt, console, resolve
+
+ORDER = 60
+
+
+def register(app: typer.Typer) -> None:
+    @app.command("run", rich_help_panel="Pipeline")
+    def run_cmd(
+        ctx: typer.Context,
+        force: Annotated[
+            bool, typer.Option("--force", help="Rerun every stage, even those up to date.")
+        ] = False,
+        until: Annotated[
+            str | None,
+            typer.Option(
+                "--until",
+                help="Stop after this stage (world, accumulate, thresholds, train, benchmark).",
+            ),
+        ] = None,
+        workspace: WorkspaceOpt = None,
+        pipeline: PipelineOpt = None,
+    ) -> None:
+        """Run every stage in order: generate-world, accumulate, fit-thresholds, train,
+        benchmark; then print the benchmark table.
+
+        A stage whose recipe sections and inputs are unchanged since its last complete run
+        is skipped (stamps in WORKSPACE/.stamps/), so a rerun after an interruption resumes,
+        and an interrupted training continues from its last checkpoint.
+
+        [bold]Examples[/bold]
+
+          bevbuild run
+          bevbuild --workspace /data/ws --pipeline paper run
+          bevbuild run --until thresholds
+          bevbuild run --force
+        """
+        import json
+
+        from ..pipeline import run
+
+        ws, recipe = resolve(ctx, workspace, pipeline)
+        out = console()
+        out.print(f"pipeline {recipe.name!r} ({recipe.source}) in {ws.root}")
+        results = run(ws, recipe, force=force, until=until, log=out.print)
+        total = sum(r.seconds for r in results)
+        ran = [r.stage for r in results if r.status == "ran"]
+        out.print(f"stages run: {', '.join(ran) or 'none'} ({total:.0f} s)")
+        report = ws.report(recipe.model.name) / "results.json"
+        if report.is_file() and (until is None or until == "benchmark"):
+            from ..benchmark import rich_tables
+
+            for table in rich_tables(json.loads(report.read_text())):
+                out.print(table)
+            out.print(f"report: {report.parent}/")

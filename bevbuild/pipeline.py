@@ -1,0 +1,281 @@
+"""`bevbuild run`: every stage in order, skipping those with nothing new to do.
+
+A stage is skipped when its last complete run left a stamp (`WORKSPACE/.stamps/<stage>.json`,
+written only after the stage finished) that still matches: the same hash of the recipe
+sections the stage reads, the same fingerprints of its inputs, and its outputs as it left
+them. A fingerprint is a hash of the relative path, size and modification time of every file
+under a path (cheap at paper scale: no data is read). So a rerun after an interruption
+resumes at the stage that did not finish; changing a recipe section reruns its stage and,
+since that rewrites their inputs, every stage after it. An interrupted `train` continues from
+its last checkpoint when the recipe and the training data are unchanged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from .errors import BevbuildError
+
+STAMP_FORMAT = "bevbuild-stamp/1"
+
+
+def fingerprint(path: Path) -> str:
+    """A short hash of what is at `path`: relative paths, sizes and mtimes of its files."""
+    path = Path(path)
+    if not path.exists():
+        return "missing"
+    h = hashlib.sha256()
+    if path.is_file():
+        st = path.stat()
+        h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
+        return h.hexdigest()[:16]
+    for root, dirs, files in os.walk(path):
+        dirs.sort()
+        for name in sorted(files):
+            p = Path(root, name)
+            st = p.stat()
+            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    command: str  # the CLI command that runs it alone
+    sections: tuple[str, ...]  # the recipe sections it reads
+    inputs: Callable  # (ws, recipe) -> list[Path]
+    outputs: Callable  # (ws, recipe) -> list[Path]
+    run: Callable  # (ws, recipe, resume: bool, progress: bool) -> object
+    enabled: Callable = lambda ws, recipe: True  # noqa: E731
+
+    def state(self, ws, recipe) -> dict:
+        def fps(paths):
+            return {_rel(ws, p): fingerprint(p) for p in paths}
+
+        return {
+            "sections": recipe.section_hash(*self.sections),
+            "inputs": fps(self.inputs(ws, recipe)),
+            "outputs": fps(self.outputs(ws, recipe)),
+        }
+
+
+def _rel(ws, path: Path) -> str:
+    try:
+        return str(Path(path).relative_to(ws.root))
+    except ValueError:
+        return str(path)
+
+
+# ---- the stages -------------------------------------------------------------------------------
+
+
+def _world(ws, recipe, resume, progress):
+    from .world import generate_world
+
+    return generate_world(ws, recipe, progress=progress)
+
+
+def _accumulate(ws, recipe, resume, progress):
+    from .accumulate import accumulate
+
+    return accumulate(ws, recipe, progress=progress)
+
+
+def _thresholds(ws, recipe, resume, progress):
+    from .thresholds import fit_thresholds
+
+    return fit_thresholds(ws, recipe, progress=progress)
+
+
+def _train(ws, recipe, resume, progress):
+    from .model.train import train
+
+    return train(ws, recipe, resume=resume, progress=progress)
+
+
+def _benchmark(ws, recipe, resume, progress):
+    from .benchmark import benchmark
+
+    return benchmark(ws, recipe, progress=progress)
+
+
+def _split_logs(ws, recipe) -> list[Path]:
+    return [ws.log(s) for names in recipe.splits.values() for s in names]
+
+
+def _world_outputs(ws, recipe) -> list[Path]:
+    return [ws.log(s.name) for s in recipe.world.sequences] or [ws.logs]
+
+
+def _world_enabled(ws, recipe) -> bool:
+    # A recipe without generated sequences reads logs that `import-logs` wrote, when any.
+    return bool(recipe.world.sequences) or not ws.sequences()
+
+
+def _eval_datasets(ws, recipe) -> list[Path]:
+    return [ws.dataset(s) for s in (recipe.benchmark.splits or recipe.eval_splits())]
+
+
+SHARED = ("seed", "taxonomy", "embeddings")
+
+STAGES: list[Stage] = [
+    Stage(
+        "world",
+        "generate-world",
+        ("world", *SHARED),
+        lambda ws, r: [],
+        _world_outputs,
+        _world,
+        _world_enabled,
+    ),
+    Stage(
+        "accumulate",
+        "accumulate",
+        ("accumulate", "splits", *SHARED),
+        _split_logs,
+        lambda ws, r: [*(ws.dataset(s) for s in r.splits), ws.odometry],
+        _accumulate,
+    ),
+    Stage(
+        "thresholds",
+        "fit-thresholds",
+        ("thresholds", *SHARED),
+        lambda ws, r: [ws.dataset(r.thresholds.split)],
+        lambda ws, r: [ws.thresholds],
+        _thresholds,
+    ),
+    Stage(
+        "train",
+        "train",
+        ("model", "train", *SHARED),
+        lambda ws, r: [ws.dataset("train")],
+        lambda ws, r: [ws.model(r.model.name)],
+        _train,
+    ),
+    Stage(
+        "benchmark",
+        "benchmark",
+        ("benchmark", "model", *SHARED),
+        lambda ws, r: [ws.thresholds, ws.model(r.model.name), *_eval_datasets(ws, r)],
+        lambda ws, r: [ws.report(r.model.name)],
+        _benchmark,
+    ),
+]
+
+STAGE_NAMES = [s.name for s in STAGES]
+
+
+# ---- stamps -----------------------------------------------------------------------------------
+
+
+def stamps_dir(ws) -> Path:
+    return ws.root / ".stamps"
+
+
+def _read(path: Path) -> dict | None:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("format") == STAMP_FORMAT else None
+
+
+def is_current(stage: Stage, ws, recipe) -> bool:
+    """Whether the stage's last complete run still matches recipe, inputs and outputs."""
+    stamp = _read(stamps_dir(ws) / f"{stage.name}.json")
+    if stamp is None:
+        return False
+    state = stage.state(ws, recipe)
+    if any(fp == "missing" for fp in state["outputs"].values()):
+        return False
+    return all(stamp.get(k) == state[k] for k in ("sections", "inputs", "outputs"))
+
+
+def _write_stamp(path: Path, data: dict) -> None:
+    from .atomic import write_json
+
+    write_json(path, {"format": STAMP_FORMAT, **data})
+
+
+# ---- run --------------------------------------------------------------------------------------
+
+
+@dataclass
+class StageResult:
+    stage: str
+    status: str  # "ran" | "skipped" | "disabled"
+    seconds: float = 0.0
+    resumed: bool = False
+
+
+def run(
+    ws,
+    recipe,
+    *,
+    force: bool = False,
+    until: str | None = None,
+    only: list[str] | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> list[StageResult]:
+    """Run the stages in order (or `only` those named, or up to `until`), skipping current
+    ones unless `force`. Returns what happened to each stage."""
+    log = log or (lambda _msg: None)
+    for name in [*(only or []), *([until] if until else [])]:
+        if name not in STAGE_NAMES:
+            raise BevbuildError(f"no stage {name!r} (stages: {', '.join(STAGE_NAMES)})")
+    stages = STAGES
+    if until:
+        stages = stages[: STAGE_NAMES.index(until) + 1]
+    if only:
+        stages = [s for s in stages if s.name in only]
+    results = []
+    for stage in stages:
+        if not stage.enabled(ws, recipe):
+            log(f"[dim]{stage.name}: not needed (logs were imported)[/]")
+            results.append(StageResult(stage.name, "disabled"))
+            continue
+        if not force and is_current(stage, ws, recipe):
+            log(f"[dim]{stage.name}: up to date, skipped[/]")
+            results.append(StageResult(stage.name, "skipped"))
+            continue
+        before = stage.state(ws, recipe)
+        started = stamps_dir(ws) / f"{stage.name}.started.json"
+        resume = False
+        if stage.name == "train":
+            # Continue an interrupted training run of the same recipe on the same data.
+            prev = _read(started)
+            checkpoint = ws.model(recipe.model.name) / "checkpoint.pt"
+            resume = (
+                not force
+                and prev is not None
+                and checkpoint.is_file()
+                and all(prev.get(k) == before[k] for k in ("sections", "inputs"))
+            )
+        _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})
+        (stamps_dir(ws) / f"{stage.name}.json").unlink(missing_ok=True)
+        verb = "resuming" if resume else "running"
+        log(f"[bold]{stage.name}[/]: {verb} `bevbuild {stage.command}`")
+        t0 = time.perf_counter()
+        stage.run(ws, recipe, resume, progress)
+        seconds = time.perf_counter() - t0
+        after = stage.state(ws, recipe)
+        _write_stamp(
+            stamps_dir(ws) / f"{stage.name}.json",
+            {
+                **after,
+                "sections_of": list(stage.sections),
+                "seconds": round(seconds, 3),
+                "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            },
+        )
+        started.unlink(missing_ok=True)
+        log(f"{stage.name}: done in {seconds:.1f} s")
+        results.append(StageResult(stage.name, "ran", seconds, resume))
+    return results
