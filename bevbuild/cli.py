@@ -90,31 +90,23 @@ _register_commands()
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: BevbuildError becomes `error: ...` on stderr and exit code 2."""
+    """Entry point: BevbuildError becomes `error: ...` on stderr and exit code 2.
+
+    Usage errors (missing argument, bad choice) are click's own: a usage message and exit 2.
+    """
     try:
-        rv = app(args=argv, prog_name="bevbuild", standalone_mode=False)
+        app(args=argv, prog_name="bevbuild")
+    except SystemExit as exc:  # standalone mode always ends here, success included
+        if exc.code is None:
+            return 0
+        return exc.code if isinstance(exc.code, int) else 1
     except BevbuildError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except typer.Exit as exc:
-        return exc.exit_code
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 1
-    except Exception as exc:  # click's usage errors
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        if isinstance(exc, click.exceptions.Abort):
-            print("aborted", file=sys.stderr)
-            return 1
-        raise
-    # Without standalone mode click returns the code of a typer.Exit instead of raising it.
-    return rv if isinstance(rv, int) else 0
+    return 0
 
 
 if __name__ == "__main__":

@@ -147,3 +147,10 @@ def test_wheel_carries_recipes_and_taxonomy(tmp_path):
     )
     root, n = out.stdout.split()
     assert Path(root) == target / "bevbuild" / "_data" and n == "29"
+
+
+def test_usage_error_is_a_message_not_a_traceback(capsys):
+    assert main(["validate"]) == 2
+    err = capsys.readouterr().err
+    assert "Missing argument" in err or "Missing parameter" in err
+    assert "Traceback" not in err
