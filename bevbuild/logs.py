@@ -113,8 +113,13 @@ class LogWriter:
             **(extra or {}),
         }
         self._schema = points_schema(embedding_dim)
+        # Dictionary pages only where values repeat: on float coordinates pyarrow tries a
+        # dictionary, gives up, and the attempt costs 5x the time of the write itself.
         self._points = pq.ParquetWriter(
-            self._tmp / "points.parquet", self._schema, compression="zstd"
+            self._tmp / "points.parquet",
+            self._schema,
+            compression="zstd",
+            use_dictionary=["frame", "label", "instance"],
         )
         self._frames: dict[str, list] = {"frame": [], "timestamp": [], "pose": [], "n_points": []}
         self._closed = False
