@@ -37,40 +37,11 @@ MAP_BUDGET_BYTES = 256 * 2**20  # drawn maps held at once (float32)
 def _open_pairs(path: Path, downsample: int):
     """The evaluation dataset as a torch Dataset of (present, future) in its stored mode
     (`counts` when the store has class counts, else `dense`)."""
-    try:
-        from .dataset import BevDataset, open_dataset
-    except ImportError:  # TEMPORARY until bevbuild.dataset lands
-        return _FallbackPairs(path, downsample)
+    from .dataset import BevDataset, open_dataset
 
     store = open_dataset(path)
     mode = "counts" if store.attrs.get("mode") == "counts" else "dense"
     return BevDataset(path, downsample=downsample, mode=mode)
-
-
-class _FallbackPairs:  # TEMPORARY: the documented BevDataset (counts mode), read directly
-    def __init__(self, path, downsample=1):
-        import zarr
-
-        self.group = zarr.open_group(str(path), mode="r")
-        self.attrs = dict(self.group.attrs)
-        self.mode = self.attrs["mode"]
-        self.f = downsample
-        self.embedding_table = torch.from_numpy(np.asarray(self.group["embedding_table"][:]))
-        self.dim = self.embedding_table.shape[1]
-        self.grid_size = self.attrs["grid_size"] // downsample
-
-    def __len__(self):
-        return int(self.group["future" if self.mode == "counts" else "future_emb"].shape[0])
-
-    def __getitem__(self, i):
-        out = []
-        for name in ("present", "future"):
-            c = torch.from_numpy(np.asarray(self.group[name][i]).astype(np.float32))
-            h = c.shape[0] // self.f
-            c = c.reshape(h, self.f, h, self.f, -1).sum(dim=(1, 3)).permute(2, 0, 1)
-            norm = torch.einsum("chw,cd->dhw", c, self.embedding_table).norm(dim=0)
-            out.append(torch.where(norm > 0, c / norm.clamp(min=1e-12), 0.0))
-        return tuple(out)
 
 
 def _dense(x: torch.Tensor, table: torch.Tensor | None, mode: str) -> torch.Tensor:
@@ -78,6 +49,12 @@ def _dense(x: torch.Tensor, table: torch.Tensor | None, mode: str) -> torch.Tens
     if mode == "counts":
         return torch.einsum("bchw,cd->bdhw", x, table)
     return x
+
+
+def _query_similarity(maps: torch.Tensor, q_emb: torch.Tensor) -> torch.Tensor:
+    """(B, n, D, H, W) maps, (Q, D) queries -> (B, n, Q, H, W) cosines (maps are unit)."""
+    b, n, d, h, w = maps.shape
+    return torch.matmul(q_emb, maps.reshape(b, n, d, h * w)).reshape(b, n, -1, h, w)
 
 
 def file_hash(path: Path) -> str:
@@ -246,10 +223,8 @@ def score_split(
                         torch.cuda.synchronize()
                     score.seconds += time.perf_counter() - t0
                     score.maps += k
-                sims = (
-                    torch.einsum("bndhw,qd->bnqhw", draws, q_emb) > tau[None, None, :, None, None]
-                )
-                cos = torch.einsum("bndhw,bdhw->bnhw", draws, xs)
+                sims = _query_similarity(draws, q_emb) > tau[None, None, :, None, None]
+                cos = (draws * xs[:, None]).sum(dim=2)  # (1, k, H, W); einsum is 100x slower
                 for mask, m in masks.items():
                     inter, union = intersection_union(sims, target, m)
                     inters.append((mask, inter))
@@ -556,20 +531,24 @@ def query_colors(queries: list[str]) -> np.ndarray:
     return np.stack(out)
 
 
+def paint_order(inputs: Inputs) -> list[int]:
+    """Query indices from the broadest to the most specific: by how many training cells
+    were members (thresholds.json `observed_cells`); between equals the earlier query last."""
+    observed = inputs.thresholds.get("observed_cells", {})
+    counts = [observed.get(q, {}).get("members", 0) for q in inputs.queries]
+    return sorted(range(len(counts)), key=lambda k: (-counts[k], -k))
+
+
 def inference_map(dense: torch.Tensor, inputs: Inputs) -> np.ndarray:
     """(H, W) index of the query each cell is shown as (-1: none), by sufficient similarity.
 
-    A cell can be a member of several queries; the most specific one (the one members are
-    rarest for, i.e. the one painted last) is shown.
+    A cell can be a member of several queries; the most specific one is shown (the queries
+    are painted in `paint_order`, the last one painted wins).
     """
-    member = (
-        torch.einsum("dhw,qd->qhw", dense.float(), inputs.query_embeddings)
-        > inputs.tau[:, None, None]
-    )
+    q_emb = inputs.query_embeddings
+    member = torch.einsum("dhw,qd->qhw", dense.float(), q_emb) > inputs.tau[:, None, None]
     label = torch.full(dense.shape[1:], -1, dtype=torch.int64)
-    counts = member.flatten(1).sum(dim=1).tolist()
-    # Broadest first, so specific ones paint over; between equals the earlier query wins.
-    for k in sorted(range(len(counts)), key=lambda k: (-counts[k], -k)):
+    for k in paint_order(inputs):
         label[member[k]] = k
     return label.numpy()
 

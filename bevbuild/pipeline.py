@@ -219,20 +219,21 @@ def run(
     recipe,
     *,
     force: bool = False,
+    start: str | None = None,
     until: str | None = None,
     only: list[str] | None = None,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
 ) -> list[StageResult]:
-    """Run the stages in order (or `only` those named, or up to `until`), skipping current
-    ones unless `force`. Returns what happened to each stage."""
+    """Run the stages in order, from `start` to `until` (or `only` those named), skipping
+    current ones unless `force`. Returns what happened to each stage."""
     log = log or (lambda _msg: None)
-    for name in [*(only or []), *([until] if until else [])]:
+    for name in [*(only or []), *(s for s in (start, until) if s)]:
         if name not in STAGE_NAMES:
             raise BevbuildError(f"no stage {name!r} (stages: {', '.join(STAGE_NAMES)})")
-    stages = STAGES
-    if until:
-        stages = stages[: STAGE_NAMES.index(until) + 1]
+    stages = STAGES[
+        STAGE_NAMES.index(start) if start else 0 : STAGE_NAMES.index(until) + 1 if until else None
+    ]
     if only:
         stages = [s for s in stages if s.name in only]
     results = []

@@ -126,27 +126,9 @@ class _Reservoir:
 
 
 def _open_store(path):
-    try:
-        from .dataset import open_dataset
-    except ImportError:  # TEMPORARY until bevbuild.dataset lands
-        return _FallbackStore(path)
+    from .dataset import open_dataset
+
     return open_dataset(path)
-
-
-class _FallbackStore:  # TEMPORARY: the documented layout, read directly
-    def __init__(self, path):
-        import zarr
-
-        self.group = zarr.open_group(str(path), mode="r")
-        self.attrs = dict(self.group.attrs)
-        self.embedding_table = np.asarray(self.group["embedding_table"][:])
-
-    def __len__(self):
-        name = "present" if "present" in self.group else "present_emb"
-        return int(self.group[name].shape[0])
-
-    def counts(self, i):
-        return np.asarray(self.group["present"][i]), np.asarray(self.group["future"][i])
 
 
 def cell_statistics(

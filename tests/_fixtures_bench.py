@@ -159,3 +159,39 @@ def bench_recipe(**sections):
 def bench_workspace(tmp_path_factory):
     """A shared read-only workspace with train/urban datasets (tests must not write to it)."""
     return bench_make_workspace(tmp_path_factory.mktemp("bench-ws"))
+
+
+def bench_model_recipe(**sections):
+    """bench_recipe with the `tiny` model trained a few steps and a short benchmark."""
+    data = {
+        "model": {"name": "tiny", "config": "tiny"},
+        "train": {"steps": 6},
+        "benchmark": {"samples": 4, "figures": 2},
+    }
+    data.update(sections)
+    return bench_recipe(**data)
+
+
+@pytest.fixture(scope="session")
+def bench_trained(tmp_path_factory):
+    """A workspace after `bevbuild run` of thresholds, train (`tiny`, 6 steps) and benchmark
+    on 16x16 synthetic scenes: (ws, recipe, stage results). Tests must not write to it; copy
+    it with `bench_copy_workspace`."""
+    from bevbuild import pipeline
+
+    ws = bench_make_workspace(
+        tmp_path_factory.mktemp("bench-trained"), train=16, evaluation=3, grid=16
+    )
+    recipe = bench_model_recipe()
+    results = pipeline.run(ws, recipe, only=["thresholds", "train", "benchmark"], progress=False)
+    return ws, recipe, results
+
+
+def bench_copy_workspace(ws, dest: Path):
+    """A copy of a workspace with the files' modification times (so stamps still match)."""
+    import shutil
+
+    from bevbuild.workspace import Workspace
+
+    shutil.copytree(ws.root, dest, copy_function=shutil.copy2)
+    return Workspace(dest)

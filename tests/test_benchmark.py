@@ -8,7 +8,12 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from _fixtures_bench import bench_make_workspace, bench_recipe
+from _fixtures_bench import (
+    bench_copy_workspace,
+    bench_make_workspace,
+    bench_model_recipe,
+    bench_recipe,
+)
 from torchmetrics.classification import BinaryJaccardIndex
 
 from bevbuild import benchmark as bm
@@ -186,4 +191,121 @@ def test_missing_inputs_name_the_stage_to_run(tmp_path, capsys):
     short = bench_recipe(thresholds={"queries": ["road"]})
     fit_thresholds(ws, short, progress=False)
     with pytest.raises(Exception, match="no threshold for 'road marking'"):
+        bm.benchmark(ws, recipe, progress=False)
+
+
+# ---- with a trained model ---------------------------------------------------------------------
+
+
+def _best_of_n_reference(draws, future, present, q_emb, tau, n_values):
+    """Per sample: {mask: (Q, len(n)) best-of-n IoU or NaN}, torchmetrics for each draw."""
+    seen = (future != 0).any(0)
+    masks = {"all": seen, "unobs": seen & ~(present != 0).any(0)}
+    target = torch.einsum("dhw,qd->qhw", future, q_emb) > tau[:, None, None]
+    pred = torch.einsum("ndhw,qd->nqhw", draws, q_emb) > tau[None, :, None, None]
+    out = {}
+    for mask, m in masks.items():
+        table = torch.full((len(q_emb), len(n_values)), float("nan"), dtype=torch.float64)
+        for k in range(len(q_emb)):
+            t = target[k][m]
+            for j, n in enumerate(n_values):
+                if any(not (pred[d, k][m] | t).any() for d in range(n)):
+                    continue
+                table[k, j] = max(
+                    BinaryJaccardIndex()(pred[d, k][m].int(), t.int()).item() for d in range(n)
+                )
+        out[mask] = table
+    return out
+
+
+def test_the_model_scores_as_an_independent_computation_of_its_draws(bench_trained):
+    from bevbuild.dataset import BevDataset
+    from bevbuild.model import load_predictor
+
+    ws, recipe, _ = bench_trained
+    results = json.loads((ws.report("tiny") / "results.json").read_text())
+    predictor = load_predictor(ws.model("tiny"), device="cpu")
+    inputs = bm._inputs(ws, recipe, QUERIES)
+    counts = BevDataset(ws.dataset("urban"), mode="counts")
+    table = counts.embedding_table
+    model_in = BevDataset(ws.dataset("urban"), mode=predictor.input_mode)
+    n_values = [1, 2, 4]
+    torch.manual_seed(recipe.seed)  # the benchmark draws with the recipe's seed, in order
+    per_sample, cosines = [], {"all": [], "unobs": []}
+    for i in range(len(counts)):
+        p, f = (torch.einsum("chw,cd->dhw", t, table) for t in counts[i])
+        draws = predictor.sample(model_in[i][0][None], 4)[0]
+        per_sample.append(
+            _best_of_n_reference(draws, f, p, inputs.query_embeddings, inputs.tau, n_values)
+        )
+        seen = (f != 0).any(0)
+        for mask, m in {"all": seen, "unobs": seen & ~(p != 0).any(0)}.items():
+            cos = (draws * f).sum(1)
+            cosines[mask] += [cos[d][m].mean().item() for d in range(4)]
+    got = results["splits"]["urban"]["methods"]["hvae"]
+    for mask in ("all", "unobs"):
+        stacked = torch.stack([s[mask] for s in per_sample])  # (samples, Q, n)
+        expected = 100 * torch.nanmean(stacked, dim=0)
+        for k, q in enumerate(QUERIES):
+            for j in range(len(n_values)):
+                value = got["iou"][q][mask][j]
+                if torch.isnan(expected[k, j]):
+                    assert value is None
+                else:
+                    assert value == pytest.approx(expected[k, j].item(), abs=1e-3)
+            assert got["scored"][q][mask] == (~torch.isnan(stacked[:, k])).sum(0).tolist()
+        assert got["cosine"][mask] == pytest.approx(np.mean(cosines[mask]), abs=1e-5)
+        # Best of more draws is never worse.
+        miou = got["miou"][mask]
+        assert all(b >= a - 1e-9 for a, b in zip(miou, miou[1:], strict=False))
+
+
+def test_results_json_table_and_figures_of_a_benchmark(bench_trained):
+    from bevbuild.model import load_predictor
+
+    ws, recipe, stages = bench_trained
+    assert [r.status for r in stages] == ["ran", "ran", "ran"]
+    report = ws.report("tiny")
+    results = json.loads((report / "results.json").read_text())
+    assert results["samples"] == 4 and results["n_values"] == [1, 2, 4]
+    assert results["hashes"]["model"] == load_predictor(ws.model("tiny"), "cpu").model_hash
+    assert results["hashes"]["thresholds"] == bm.file_hash(ws.thresholds)
+    assert results["hashes"]["datasets"]["urban"] == {"recipe_hash": "fixture", "samples": 3}
+    split = results["splits"]["urban"]
+    assert split["samples"] == 3 and set(split["methods"]) == {"hvae", "present", "nearest"}
+    for method in split["methods"].values():
+        assert set(method["iou"]) == set(QUERIES)
+        for v in method["miou"]["all"] + method["miou"]["unobs"]:
+            assert v is None or 0.0 <= v <= 100.0
+    assert split["methods"]["hvae"]["seconds_per_sample"] > 0
+    md = (report / "table.md").read_text()
+    assert "## urban (3 samples)" in md and "| **mIoU** | All |" in md
+    for name in ("curves-urban.png", "samples-urban.png", "unconditional.png"):
+        assert (report / name).read_bytes()[:4] == b"\x89PNG"
+    assert (report / "recipe.toml").is_file()
+
+
+def test_benchmark_command_prints_the_table(bench_trained, tmp_path, capsys):
+    ws, _, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    recipe = tmp_path / "recipe.toml"
+    bench_model_recipe(benchmark={"samples": 2, "figures": 0}).write_resolved(tmp_path)
+    rc = main(["-w", str(ws.root), "-p", str(recipe), "benchmark", "--samples", "2"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "urban: IoU (%) best of n" in out and "nearest" in out and "mIoU" in out
+    results = json.loads((ws.report("tiny") / "results.json").read_text())
+    assert results["samples"] == 2 and results["n_values"] == [1, 2]
+    assert f"{results['splits']['urban']['methods']['nearest']['miou']['all'][0]:.2f}" in out
+    assert not (ws.report("tiny") / "unconditional.png").exists()  # figures = 0
+
+
+def test_a_dataset_the_model_cannot_read_is_an_error(bench_trained, tmp_path):
+    from _fixtures_bench import bench_scene_counts, bench_write_dataset
+
+    ws, recipe, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    present, future = bench_scene_counts(2, 32)
+    bench_write_dataset(ws.dataset("urban"), present, future, split="urban")
+    with pytest.raises(Exception, match="dataset grid is 32 after downsampling, the model's 16"):
         bm.benchmark(ws, recipe, progress=False)

@@ -8,7 +8,9 @@ import os
 
 import pytest
 from _fixtures_bench import (
+    bench_copy_workspace,
     bench_make_workspace,
+    bench_model_recipe,
     bench_recipe,
     bench_scene_counts,
     bench_write_dataset,
@@ -100,3 +102,70 @@ def test_stages_are_the_pipeline_in_order_and_bad_names_are_errors(ws, capsys):
         pipeline.run(ws, bench_recipe(), until="nosuch")
     assert main(["-w", str(ws.root), "run", "--until", "nosuch"]) == 2
     assert "no stage 'nosuch'" in capsys.readouterr().err
+
+
+# ---- thresholds, train and benchmark together -------------------------------------------------
+
+LATER = ["thresholds", "train", "benchmark"]
+
+
+def test_a_rerun_skips_every_stage_that_is_up_to_date(bench_trained, tmp_path):
+    ws, recipe, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")  # stamps hold relative paths
+    assert _statuses(pipeline.run(ws, recipe, only=LATER, progress=False)) == dict.fromkeys(
+        LATER, "skipped"
+    )
+    # A benchmark option reruns the benchmark only.
+    more = bench_model_recipe(benchmark={"samples": 2, "figures": 0})
+    assert _statuses(pipeline.run(ws, more, only=LATER, progress=False)) == {
+        "thresholds": "skipped",
+        "train": "skipped",
+        "benchmark": "ran",
+    }
+    assert json.loads((ws.report("tiny") / "results.json").read_text())["samples"] == 2
+
+
+def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
+    bench_trained, tmp_path, monkeypatch
+):
+    import bevbuild.model.train as train_module
+
+    ws, _, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    longer = bench_model_recipe(train={"steps": 8})
+    real_update, calls = train_module.ema_update, {"n": 0}
+
+    def interrupt_in_step_3(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_update(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "ema_update", interrupt_in_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.run(ws, longer, only=LATER, progress=False)
+    monkeypatch.undo()
+    # Ctrl-C in step 3: the checkpoint holds the 2 completed steps, and no stamp was written.
+    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 2
+    assert not (pipeline.stamps_dir(ws) / "train.json").exists()
+    results = pipeline.run(ws, longer, only=LATER, progress=False)
+    assert _statuses(results) == {"thresholds": "skipped", "train": "ran", "benchmark": "ran"}
+    assert [r.resumed for r in results if r.stage == "train"] == [True]
+    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 8
+    steps = [json.loads(line)["step"] for line in (ws.model("tiny") / "log.jsonl").open()]
+    assert steps == list(range(1, 9))
+    assert _statuses(pipeline.run(ws, longer, only=LATER, progress=False)) == dict.fromkeys(
+        LATER, "skipped"
+    )
+
+
+def test_run_command_prints_the_benchmark_table(bench_trained, tmp_path, capsys):
+    ws, recipe, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    recipe.write_resolved(tmp_path)
+    args = ["-w", str(ws.root), "-p", str(tmp_path / "recipe.toml"), "run"]
+    rc = main([*args, "--from", "thresholds"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "up to date, skipped" in out and "stages run: none" in out
+    assert "urban: IoU (%) best of n" in out and "mIoU" in out

@@ -18,6 +18,13 @@ def register(app: typer.Typer) -> None:
         force: Annotated[
             bool, typer.Option("--force", help="Rerun every stage, even those up to date.")
         ] = False,
+        start: Annotated[
+            str | None,
+            typer.Option(
+                "--from",
+                help="Start at this stage; the earlier ones' outputs must be in the workspace.",
+            ),
+        ] = None,
         until: Annotated[
             str | None,
             typer.Option(
@@ -40,6 +47,7 @@ def register(app: typer.Typer) -> None:
           bevbuild run
           bevbuild --workspace /data/ws --pipeline paper run
           bevbuild run --until thresholds
+          bevbuild run --from train
           bevbuild run --force
         """
         import json
@@ -49,7 +57,7 @@ def register(app: typer.Typer) -> None:
         ws, recipe = resolve(ctx, workspace, pipeline)
         out = console()
         out.print(f"pipeline {recipe.name!r} ({recipe.source}) in {ws.root}")
-        results = run(ws, recipe, force=force, until=until, log=out.print)
+        results = run(ws, recipe, force=force, start=start, until=until, log=out.print)
         total = sum(r.seconds for r in results)
         ran = [r.stage for r in results if r.status == "ran"]
         out.print(f"stages run: {', '.join(ran) or 'none'} ({total:.0f} s)")
