@@ -1,0 +1,235 @@
+"""The fine world map of weighted points and its vectorised binning into BEV grids.
+
+Points are accumulated once per frame into a sparse map of the world plane, finer than a BEV
+cell: one entry per (fine cell, class) with the number of points and the sum of their offsets
+in the cell (so each entry sits at the centroid of its points). Offsets are fixed-point
+integers (cell / 2^20), so adding and removing frames is exact and an entry's centroid does
+not depend on the order frames came and went. A sample bins the entries of its window, so
+its cost is the area of the window, not the number of frames in it.
+Open-vocabulary maps key entries by fine cell alone and carry the sum of the points'
+embeddings instead of a class.
+
+Grid convention (bevbuild-bev/1): ego at cell (H//2, W//2), heading up: row 0 is the far
+front (+x), columns increase to the right (-y); cell (i, j) spans
+x in ((H/2 - i - 1) res, (H/2 - i) res], y likewise with W and j.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_LABEL_BITS = 10
+_XY_BITS = 26
+_OFFSET = 1 << (_XY_BITS - 1)
+_LABEL_MASK = (1 << _LABEL_BITS) - 1
+MAX_CLASSES = 1 << _LABEL_BITS
+COUNT_MAX = np.iinfo(np.uint16).max
+_Q = float(1 << 20)  # fixed-point steps per fine cell; sums stay exact in float64 below 2^53
+
+
+def encode(ix: np.ndarray, iy: np.ndarray, label: np.ndarray | None) -> np.ndarray:
+    """int64 keys ordering entries by fine cell, then class."""
+    key = ((ix.astype(np.int64) + _OFFSET) << (_XY_BITS + _LABEL_BITS)) | (
+        (iy.astype(np.int64) + _OFFSET) << _LABEL_BITS
+    )
+    if label is not None:
+        key |= label.astype(np.int64)
+    return key
+
+
+def key_labels(keys: np.ndarray) -> np.ndarray:
+    return keys & _LABEL_MASK
+
+
+def key_cells(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    ix = (keys >> (_XY_BITS + _LABEL_BITS)) - _OFFSET
+    iy = ((keys >> _LABEL_BITS) & ((1 << _XY_BITS) - 1)) - _OFFSET
+    return ix, iy
+
+
+@dataclass
+class FineMap:
+    """Sparse, sorted (fine cell, class) entries: count, sum of offsets, [sum of h].
+
+    A fine cell (ix, iy) spans x in (-(ix + 1) cell, -ix cell], half-open like the BEV cells,
+    so fine cells nest in BEV cells whenever the grids align; a point's offset is
+    (-ix cell - x) / cell in [0, 1), stored as an integer of 2^-20 steps.
+    """
+
+    keys: np.ndarray  # (n,) int64, sorted, unique
+    count: np.ndarray  # (n,) int64
+    sx: np.ndarray  # (n,) int64 sum of x offsets
+    sy: np.ndarray  # (n,) int64 sum of y offsets
+    cell: float = 1.0
+    emb: np.ndarray | None = None  # (n, D) float32 sum of embeddings (open-vocabulary)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    @classmethod
+    def empty(cls, cell: float, dim: int | None = None) -> FineMap:
+        emb = None if dim is None else np.zeros((0, dim), np.float32)
+        z = np.zeros(0, np.int64)
+        return cls(z, z, z, z, cell, emb)
+
+    @classmethod
+    def from_points(
+        cls,
+        xy: np.ndarray,
+        cell: float,
+        label: np.ndarray | None = None,
+        emb: np.ndarray | None = None,
+    ) -> FineMap:
+        """Aggregate (N, 2) world points with class rows `label` or embeddings `emb`."""
+        scaled = -xy / cell
+        ij = np.floor(scaled)
+        q = np.clip(np.floor((scaled - ij) * _Q), 0, _Q - 1)  # offsets in [0, 1) cells
+        ij = ij.astype(np.int64)
+        keys = encode(ij[:, 0], ij[:, 1], label)
+        uniq, inv = np.unique(keys, return_inverse=True)
+        n = len(uniq)
+        out = cls(
+            uniq,
+            np.bincount(inv, minlength=n).astype(np.int64),
+            np.rint(np.bincount(inv, weights=q[:, 0], minlength=n)).astype(np.int64),
+            np.rint(np.bincount(inv, weights=q[:, 1], minlength=n)).astype(np.int64),
+            cell,
+        )
+        if emb is not None:
+            out.emb = _segment_sum(inv, emb.astype(np.float32), n)
+        return out
+
+    def combined(self, add: list[FineMap], remove: list[FineMap]) -> FineMap:
+        """This map plus the entries of `add` minus those of `remove` (which must be in it).
+
+        Linear in the size of the map: the delta is aggregated, then merged by binary search.
+        """
+        parts = [(m, 1) for m in add if len(m)] + [(m, -1) for m in remove if len(m)]
+        if not parts:
+            return self
+        if len(parts) == 1 and parts[0][1] == 1 and len(self) == 0:
+            return parts[0][0]
+        dkeys = np.concatenate([m.keys for m, _ in parts])
+        uniq, inv = np.unique(dkeys, return_inverse=True)
+        n = len(uniq)
+        sign = np.concatenate([np.full(len(m), s, np.int64) for m, s in parts])
+        dcount = np.bincount(
+            inv, weights=np.concatenate([m.count for m, _ in parts]) * sign, minlength=n
+        )
+        dsx = np.bincount(inv, weights=np.concatenate([m.sx for m, _ in parts]) * sign, minlength=n)
+        dsy = np.bincount(inv, weights=np.concatenate([m.sy for m, _ in parts]) * sign, minlength=n)
+        demb = None
+        if self.emb is not None:
+            stacked = np.concatenate([m.emb * s for m, s in parts])
+            demb = _segment_sum(inv, stacked, n)
+        dcount, dsx, dsy = (np.rint(v).astype(np.int64) for v in (dcount, dsx, dsy))
+
+        pos = np.searchsorted(self.keys, uniq)
+        found = pos < len(self.keys)
+        found[found] = self.keys[pos[found]] == uniq[found]
+        count, sx, sy = self.count.copy(), self.sx.copy(), self.sy.copy()
+        hit = pos[found]
+        count[hit] += dcount[found]
+        sx[hit] += dsx[found]
+        sy[hit] += dsy[found]
+        emb = None
+        if self.emb is not None:
+            emb = self.emb.copy()
+            emb[hit] += demb[found]
+        new = ~found
+        if new.any():
+            at = pos[new]
+            keys = np.insert(self.keys, at, uniq[new])
+            count = np.insert(count, at, dcount[new])
+            sx = np.insert(sx, at, dsx[new])
+            sy = np.insert(sy, at, dsy[new])
+            if emb is not None:
+                emb = np.insert(emb, at, demb[new], axis=0)
+        else:
+            keys = self.keys
+        keep = count > 0
+        if not keep.all():
+            keys, count, sx, sy = keys[keep], count[keep], sx[keep], sy[keep]
+            if emb is not None:
+                emb = emb[keep]
+        return FineMap(keys, count, sx, sy, self.cell, emb)
+
+    def centroids(self) -> np.ndarray:
+        """(n, 2) world x, y of each entry's points' centroid."""
+        ix, iy = key_cells(self.keys)
+        n = self.count * _Q
+        return np.stack([-(ix + self.sx / n) * self.cell, -(iy + self.sy / n) * self.cell], axis=1)
+
+
+def _segment_sum(inv: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Row sums of `values` grouped by `inv` (0 <= inv < n)."""
+    order = np.argsort(inv, kind="stable")
+    sorted_inv = inv[order]
+    starts = np.flatnonzero(np.r_[True, sorted_inv[1:] != sorted_inv[:-1]]) if len(inv) else []
+    out = np.zeros((n, values.shape[1]), np.float32)
+    if len(inv):
+        out[sorted_inv[starts]] = np.add.reduceat(values[order], starts, axis=0)
+    return out
+
+
+def world_to_ego(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """World x, y -> the present frame's heading-up plane: translate to the sensor, undo yaw.
+
+    Only the yaw of the pose is used (a BEV is a projection along the world vertical).
+    """
+    yaw = np.arctan2(pose[1, 0], pose[0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    dx, dy = xy[:, 0] - pose[0, 3], xy[:, 1] - pose[1, 3]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+
+
+def cell_index(xy: np.ndarray, grid: int, resolution: float) -> np.ndarray:
+    """(N,) flat cell index i * W + j of ego-frame points, -1 outside the grid.
+
+    i = H/2 - ceil(x / res): rounding the point before adding H/2 keeps a point just inside a
+    cell's far edge in that cell (floor(H/2 - x / res) can round it over the edge).
+    """
+    half = grid / 2
+    if grid % 2 == 0:
+        i = half - np.ceil(xy[:, 0] / resolution)
+        j = half - np.ceil(xy[:, 1] / resolution)
+    else:
+        i = np.floor(half - xy[:, 0] / resolution)
+        j = np.floor(half - xy[:, 1] / resolution)
+    ok = (i >= 0) & (i < grid) & (j >= 0) & (j < grid)
+    return np.where(ok, i * grid + j, -1).astype(np.int64)
+
+
+def bin_counts(
+    cells: np.ndarray, labels: np.ndarray, weights: np.ndarray, grid: int, num_classes: int
+) -> np.ndarray:
+    """(H, W, C) float64 per-cell class counts of entries at flat `cells` (-1 = outside)."""
+    ok = cells >= 0
+    flat = cells[ok] * num_classes + labels[ok]
+    out = np.bincount(flat, weights=weights[ok], minlength=grid * grid * num_classes)
+    return out.reshape(grid, grid, num_classes)
+
+
+def bin_sums(cells: np.ndarray, values: np.ndarray, weights: np.ndarray, grid: int):
+    """((H, W, D) float32 sums of `values`, (H, W) float64 sums of `weights`) per cell."""
+    ok = cells >= 0
+    sums = _segment_sum(cells[ok], values[ok], grid * grid).reshape(grid, grid, -1)
+    n = np.bincount(cells[ok], weights=weights[ok], minlength=grid * grid).reshape(grid, grid)
+    return sums, n
+
+
+def to_uint16(counts: np.ndarray) -> tuple[np.ndarray, int]:
+    """Counts as uint16, saturating; and how many entries saturated."""
+    if counts.size == 0 or counts.max() <= COUNT_MAX:
+        return counts.astype(np.uint16), 0
+    over = int(np.count_nonzero(counts > COUNT_MAX))
+    return np.minimum(counts, COUNT_MAX).astype(np.uint16), over
+
+
+def counts_to_embedding(counts: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """(..., C) counts -> (..., D) normalise(counts @ E); zero where nothing was observed."""
+    emb = counts.astype(np.float32) @ table.astype(np.float32)
+    norm = np.linalg.norm(emb, axis=-1, keepdims=True)
+    return np.divide(emb, norm, out=np.zeros_like(emb), where=norm > 0)

@@ -1,0 +1,250 @@
+"""Odometry (KISS-ICP, Open3D ICP, or the log's ground truth) and trajectory errors.
+
+Estimated poses are sensor->world 4x4 matrices in the frame of the first sweep; where the log
+has ground truth they are anchored at its first pose, so both live in the same world frame.
+
+Errors against ground truth:
+- ATE: root mean square of the translation differences after the rigid (rotation and
+  translation, no scale) least-squares alignment of the estimate onto the ground truth.
+- KITTI relative errors (the KITTI odometry devkit): for every 10th first frame and each
+  segment length of 100, 200, ..., 800 m of ground-truth travel (10, 20, ..., 80 m for a
+  sequence shorter than 100 m), the error of the estimated relative pose over the segment;
+  translation in percent of the length, rotation in degrees per 100 m, averaged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+
+import numpy as np
+
+GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-ground"
+
+
+def non_ground(xyz: np.ndarray, mount_height: float) -> np.ndarray:
+    """(N,) bool: points more than GROUND_CLEARANCE_M above the sensor's ground plane, the
+    plane z = -mount_height of the sensor frame.
+
+    Planar ground defeats scan matching (the ring pattern moves with the sensor), so only
+    these points are registered. (A per-cell lowest-point ground follows slopes but drops the
+    base of every wall and car, and tracked worse on flat test scenes.)
+    """
+    return xyz[:, 2] > GROUND_CLEARANCE_M - mount_height
+
+
+def deskew_points(xyz: np.ndarray, t: np.ndarray, delta: np.ndarray, period: float) -> np.ndarray:
+    """Raw sweep -> the sensor frame of the sweep's start (its pose), for a sensor that moves
+    by `delta` (this sweep's pose to the next one's) over `period` seconds: a point fired at t
+    is moved by the interpolated motion (translation linear, rotation slerp), as the world
+    generator and a spinning LiDAR fire them."""
+    from scipy.spatial.transform import Rotation
+
+    alpha = np.clip(np.asarray(t, np.float64) / period, 0.0, 1.0)
+    rotvec = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
+    rot = Rotation.from_rotvec(alpha[:, None] * rotvec[None]).as_matrix()
+    out = np.einsum("nij,nj->ni", rot, xyz.astype(np.float64)) + alpha[:, None] * delta[:3, 3]
+    return out.astype(np.float32)
+
+
+def kiss_icp_config(max_range: float, threads: int = 0, deskew: bool = False):
+    from kiss_icp.config import load_config
+
+    config = load_config(None)
+    config.data.max_range = float(max_range)
+    config.data.min_range = 0.0
+    config.data.deskew = bool(deskew)
+    config.mapping.voxel_size = float(max_range) / 100.0
+    config.registration.max_num_threads = int(threads)
+    return config
+
+
+def _half(delta: np.ndarray) -> np.ndarray:
+    """The motion halfway along `delta` (translation halved, rotation slerped)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.eye(4)
+    rotvec = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
+    out[:3, :3] = Rotation.from_rotvec(0.5 * rotvec).as_matrix()
+    out[:3, 3] = 0.5 * delta[:3, 3]
+    return out
+
+
+class KissOdometry:
+    """KISS-ICP on the non-ground points of each sweep.
+
+    With `deskew` (raw sweeps), KISS-ICP's own motion compensation by point time: it registers
+    each sweep in the sensor frame of mid-sweep, so the pose returned is moved back by half the
+    sweep's motion to the sweep's start, the log's pose convention.
+    """
+
+    def __init__(
+        self, max_range: float, mount_height: float, threads: int = 0, deskew: bool = False
+    ):
+        from kiss_icp.kiss_icp import KissICP
+
+        self.icp = KissICP(kiss_icp_config(max_range, threads, deskew))
+        self.mount_height = mount_height
+        self.deskew = deskew
+
+    def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
+        keep = non_ground(xyz, self.mount_height)
+        points = np.ascontiguousarray(xyz[keep], dtype=np.float64)
+        times = np.ascontiguousarray(t[keep], dtype=np.float64)
+        if len(points) < 10:  # nothing to match: constant-velocity prediction
+            self.icp.last_pose = self.icp.last_pose @ self.icp.last_delta
+        else:
+            self.icp.register_frame(points, times)
+        pose = self.icp.last_pose.copy()
+        if self.deskew:
+            pose = pose @ np.linalg.inv(_half(self.icp.last_delta))
+        return pose
+
+
+class Open3dOdometry:
+    """Frame-to-frame point-to-plane ICP (Open3D), the paper's method (eq. 4-6)."""
+
+    def __init__(self, max_range: float, mount_height: float, voxel: float | None = None):
+        from ..open3d_loader import open3d
+
+        self.o3d = open3d()
+        self.mount_height = mount_height
+        self.voxel = voxel or max(0.2, max_range / 320.0)
+        self.prev = None
+        self.pose = np.eye(4)
+        self.delta = np.eye(4)
+
+    def _cloud(self, xyz: np.ndarray):
+        o3d = self.o3d
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+        pc = pc.voxel_down_sample(self.voxel)
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * self.voxel, max_nn=20))
+        return pc
+
+    def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
+        reg = self.o3d.pipelines.registration
+        cloud = self._cloud(xyz[non_ground(xyz, self.mount_height)])
+        if self.prev is not None and len(cloud.points) >= 10 and len(self.prev.points) >= 10:
+            result = reg.registration_icp(
+                cloud,
+                self.prev,
+                4 * self.voxel,
+                self.delta,
+                reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=30),
+            )
+            self.delta = np.asarray(result.transformation)
+            self.pose = self.pose @ self.delta
+        elif self.prev is not None:
+            self.pose = self.pose @ self.delta
+        self.prev = cloud
+        return self.pose.copy()
+
+
+def make_odometry(
+    method: str,
+    max_range: float,
+    mount_height: float,
+    threads: int = 0,
+    deskew_period: float | None = None,
+):
+    if method == "kiss-icp":
+        return KissOdometry(max_range, mount_height, threads, deskew=bool(deskew_period))
+    if method == "open3d":  # frame-to-frame as the paper: raw sweeps are registered as they are
+        return Open3dOdometry(max_range, mount_height)
+    raise ValueError(f"no odometry {method!r}")
+
+
+def estimate_poses(
+    frames: Iterable,
+    method: str,
+    max_range: float,
+    mount_height: float,
+    *,
+    threads: int = 0,
+    deskew_period: float | None = None,
+    on_frame: Callable[[object], None] | None = None,
+) -> np.ndarray:
+    """(N, 4, 4) sensor->world poses relative to the first sweep, streaming over `frames`
+    (objects with `.xyz` and `.t`). With `deskew_period` (s, the sweep period) raw sweeps are
+    motion-compensated by their point times (KISS-ICP; Open3D ICP registers sweeps as they
+    are, frame to frame, as the paper did). `on_frame(frame)` is called for each, after
+    registration."""
+    odo = make_odometry(method, max_range, mount_height, threads, deskew_period)
+    poses: list[np.ndarray] = []
+    for frame in frames:
+        poses.append(odo.register(frame.xyz, frame.t))
+        if on_frame is not None:
+            on_frame(frame)
+    return np.stack(poses) if poses else np.zeros((0, 4, 4))
+
+
+# ---- trajectory errors ---------------------------------------------------------------------
+
+
+def relative_to_first(poses: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(poses[0]) @ poses
+
+
+def align_rigid(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(R, t) minimising sum |R source_i + t - target_i|^2 (Kabsch/Umeyama without scale)."""
+    mu_s, mu_t = source.mean(0), target.mean(0)
+    cov = (target - mu_t).T @ (source - mu_s) / len(source)
+    u, _, vt = np.linalg.svd(cov)
+    d = np.eye(3)
+    d[2, 2] = np.sign(np.linalg.det(u @ vt)) or 1.0
+    rot = u @ d @ vt
+    return rot, mu_t - rot @ mu_s
+
+
+def absolute_trajectory_error(gt: np.ndarray, est: np.ndarray) -> float:
+    """RMSE (m) of the estimated positions after rigid alignment onto the ground truth."""
+    p_gt, p_est = gt[:, :3, 3], est[:, :3, 3]
+    rot, t = align_rigid(p_est, p_gt)
+    diff = p_est @ rot.T + t - p_gt
+    return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+
+
+def _rotation_angle(r: np.ndarray) -> np.ndarray:
+    cos = (np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def kitti_relative_errors(
+    gt: np.ndarray, est: np.ndarray, step: int = 10, lengths: Iterable[float] | None = None
+) -> tuple[float, float]:
+    """(translation %, rotation deg per 100 m): the KITTI odometry devkit's segment errors.
+
+    NaN when the sequence is too short for any segment.
+    """
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
+    if lengths is None:
+        base = 100.0 if dist[-1] >= 100.0 else 10.0
+        lengths = base * np.arange(1, 9)
+    t_err, r_err = [], []
+    firsts = np.arange(0, len(gt), step)
+    for length in lengths:
+        # the first frame whose travel from `first` exceeds `length` (devkit semantics)
+        last = np.searchsorted(dist, dist[firsts] + length, side="right")
+        ok = last < len(gt)
+        if not ok.any():
+            continue
+        f, la = firsts[ok], last[ok]
+        d_gt = np.linalg.inv(gt[f]) @ gt[la]
+        d_est = np.linalg.inv(est[f]) @ est[la]
+        err = np.linalg.inv(d_est) @ d_gt
+        t_err.append(np.linalg.norm(err[:, :3, 3], axis=1) / length)
+        r_err.append(_rotation_angle(err[:, :3, :3]) / length)
+    if not t_err:
+        return float("nan"), float("nan")
+    t_all, r_all = np.concatenate(t_err), np.concatenate(r_err)
+    return float(t_all.mean() * 100.0), float(np.degrees(r_all.mean()) * 100.0)
+
+
+def trajectory_errors(gt: np.ndarray, est: np.ndarray) -> dict:
+    """ATE and KITTI relative errors of `est` against `gt` (both (N, 4, 4))."""
+    t_pct, r_deg = kitti_relative_errors(gt, est)
+    return {
+        "ate_rmse_m": absolute_trajectory_error(gt, est),
+        "rel_translation_pct": t_pct,
+        "rel_rotation_deg_per_100m": r_deg,
+    }

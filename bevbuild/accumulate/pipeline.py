@@ -1,0 +1,433 @@
+"""Per-sequence work, streaming over frames: odometry (phase 1) and accumulation (phase 2).
+
+Phase 1 reads every sweep once, estimates poses and counts the labels the dynamic filter is
+fit on. Phase 2 reads every sweep once more and adds it to the fine world map; two rolling
+maps hold the past window up to the present (A, x) and the future window after it (B), so
+x = bin(A) and x* = bin(A) + bin(B) (every cell observed in x is observed in x*). Between two
+samples the frames that entered or left each window are added or subtracted, so memory is
+bounded by the window and the cost of a sample by the window's area.
+
+Tasks are plain functions of picklable dicts, run in-process or in a spawn process pool.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from . import augment as aug
+from .bev import (
+    FineMap,
+    bin_counts,
+    bin_sums,
+    cell_index,
+    key_labels,
+    to_uint16,
+    world_to_ego,
+)
+from .odometry import deskew_points, estimate_poses, relative_to_first, trajectory_errors
+
+Report = Callable[[int], None]
+_QUEUE = None  # progress queue of a worker process
+
+
+# ---- sensor facts a log may or may not state ------------------------------------------------
+
+
+def mount_height(meta: dict, first_xyz: np.ndarray | None) -> float:
+    """Sensor height above the ground: meta.json's sensor.mount_height_m, else estimated from
+    the first sweep as minus the 5th percentile of z within 3-20 m horizontal range."""
+    value = (meta.get("sensor") or {}).get("mount_height_m")
+    if value is not None:
+        return float(value)
+    if first_xyz is None or len(first_xyz) == 0:
+        return 1.73
+    r = np.hypot(first_xyz[:, 0], first_xyz[:, 1])
+    z = first_xyz[(r > 3) & (r < 20), 2]
+    return float(-np.percentile(z, 5)) if len(z) else 1.73
+
+
+def sweep_period(meta: dict, timestamps: np.ndarray) -> float:
+    """Seconds per sweep: the median timestamp step, else 1 / sensor.rate_hz, else 0.1."""
+    steps = np.diff(timestamps)
+    steps = steps[steps > 0]
+    if len(steps):
+        return float(np.median(steps))
+    return 1.0 / float((meta.get("sensor") or {}).get("rate_hz") or 10.0)
+
+
+def needs_deskew(meta: dict, setting: bool | None) -> bool:
+    """The recipe's `deskew`, or (unset) whether the log says its sweeps are raw."""
+    if setting is not None:
+        return bool(setting)
+    return (meta.get("sensor") or {}).get("motion_compensated") is False
+
+
+def max_range(meta: dict, first_xyz: np.ndarray | None) -> float:
+    value = (meta.get("sensor") or {}).get("max_range_m")
+    if value is not None:
+        return float(value)
+    if first_xyz is None or len(first_xyz) == 0:
+        return 80.0
+    return float(np.linalg.norm(first_xyz, axis=1).max())
+
+
+# ---- phase 1: odometry ---------------------------------------------------------------------
+
+
+def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str, Any]:
+    """Poses (estimated or ground truth), their errors, and the label histogram of one log.
+
+    job: name, log, method ("kiss-icp" | "open3d" | "gt"), threads, deskew (bool | None),
+    num_classes,
+    taxonomy (name, for index_of), embeddings (path or None).
+    """
+    from ..logs import LogReader
+    from ..taxonomy import Taxonomy
+
+    reader = LogReader(job["log"])
+    t0 = time.perf_counter()
+    first = reader[0].xyz if len(reader) else None
+    mount = mount_height(reader.meta, first)
+    rng_max = max_range(reader.meta, first)
+    tax = Taxonomy.load(job["taxonomy"], job.get("embeddings"))
+    lookup = tax.index_of(np.arange(int(tax.ids.max()) + 2))
+    if reader.embedding_dim is not None:
+        lookup = None
+    hist = np.zeros(job["num_classes"], np.int64) if lookup is not None else None
+
+    def count(frame) -> None:
+        if hist is not None:
+            rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+            hist[:] += np.bincount(rows[rows >= 0], minlength=len(hist))
+        if report is not None:
+            report(1)
+
+    out: dict[str, Any] = {
+        "name": job["name"],
+        "frames": len(reader),
+        "frame_ids": reader.frame_ids,
+        "has_gt": bool(reader.has_poses),
+        "gt": reader.poses if reader.has_poses else None,
+        "mount_height_m": mount,
+        "max_range_m": rng_max,
+        "deskew": needs_deskew(reader.meta, job.get("deskew")),
+        "period_s": sweep_period(reader.meta, reader.timestamps),
+        "estimate": None,
+        "errors": None,
+    }
+    if job["method"] == "gt":
+        if hist is not None:
+            _label_histogram(reader, lookup, hist)
+        if report is not None:
+            report(len(reader))
+    else:
+        est = estimate_poses(
+            reader,
+            job["method"],
+            rng_max,
+            mount,
+            threads=job.get("threads", 0),
+            deskew_period=out["period_s"] if out["deskew"] else None,
+            on_frame=count,
+        )
+        if reader.has_poses and len(reader):
+            est = reader.poses[0] @ est  # the estimate in the ground truth's world frame
+            out["errors"] = trajectory_errors(
+                relative_to_first(reader.poses), relative_to_first(est)
+            )
+        out["estimate"] = est
+    out["seconds"] = time.perf_counter() - t0
+    out["histogram"] = hist
+    out["dynamic"] = None
+    if hist is not None:
+        out["dynamic"] = fit_dynamic(
+            tax,
+            hist,
+            enabled=job["filter_dynamic"],
+            max_per_class=job["max_per_class"],
+            seed=job["seed"],
+        )
+    return out
+
+
+def _label_histogram(reader, lookup: np.ndarray, hist: np.ndarray) -> None:
+    """Label counts from the label column alone, one row group at a time."""
+    pf = reader._pf
+    for rg in range(pf.metadata.num_row_groups):
+        labels = pf.read_row_group(rg, columns=["label"]).column("label").to_numpy()
+        rows = lookup[np.minimum(labels, len(lookup) - 1)]
+        hist += np.bincount(rows[rows >= 0], minlength=len(hist))
+
+
+def fit_dynamic(
+    tax, histogram: np.ndarray | None, *, enabled: bool, max_per_class: int, seed: int
+) -> dict:
+    """τ of the `dynamic` filter: the fit-thresholds logistic regression of cos(h, e_dynamic)
+    against membership of `dynamic`, on the log's points (their classes' h*); on the taxonomy's
+    classes, one sample each, where the log lacks members or non-members (or has no labels).
+    """
+    from ..thresholds import fit_logistic_threshold
+
+    num = len(tax)
+    member = tax.membership("dynamic")
+    out = {"enabled": bool(enabled), "tau": None, "keep": np.ones(num, bool)}
+    if not enabled or not member.any() or member.all():
+        out["enabled"] = False
+        return out
+    sims = tax.embedding_table @ tax.query_embedding("dynamic")
+    limit = max_per_class
+    if histogram is not None and histogram[member].sum() and histogram[~member].sum():
+        rng = np.random.default_rng(seed)
+        counts = np.zeros(num, np.int64)
+        for side in (member, ~member):
+            h = np.where(side, histogram, 0)
+            if h.sum() > limit:  # the same draw as sampling points without replacement
+                h = rng.multivariate_hypergeometric(h, limit)
+            counts += h
+        fit = fit_logistic_threshold(
+            np.repeat(sims, counts), np.repeat(member, counts), max_per_class=limit, seed=seed
+        )
+        out["fit_on"] = "points"
+    else:
+        fit = fit_logistic_threshold(sims, member, max_per_class=limit, seed=seed)
+        out["fit_on"] = "classes"
+    out.update({k: float(getattr(fit, k)) for k in ("tau", "w", "b", "balanced_accuracy")})
+    out["keep"] = ~(sims > fit.tau)
+    out["dropped_classes"] = [
+        c.name for c, k in zip(tax.classes, out["keep"], strict=True) if not k
+    ]
+    return out
+
+
+# ---- phase 2: accumulation -----------------------------------------------------------------
+
+
+@dataclass
+class Grid:
+    size: int
+    resolution: float
+    fine: float  # fine map cell (m)
+
+    @property
+    def span(self) -> float:
+        return self.size * self.resolution
+
+
+def accumulate_task(job: dict[str, Any], report: Report | None = None) -> dict[str, Any]:
+    """Accumulate one sequence's samples and write them into its split's store.
+
+    job: log, store, offset, poses (N, 4, 4), present/start/end (S,), augmentation
+    (S, copies, 6), grid, resolution, fine, mount_height, max_height, mode ("counts" |
+    "dense"), keep (C,) bool per class (counts) or dynamic (D,) query + tau (dense), lookup.
+    """
+    from ..dataset import MapWriter
+    from ..logs import LogReader
+
+    t0 = time.perf_counter()
+    reader = LogReader(job["log"])
+    writer = MapWriter(job["store"])
+    grid = Grid(job["grid"], job["resolution"], job["fine"])
+    poses = np.asarray(job["poses"])
+    present, start, end = (np.asarray(job[k], np.int64) for k in ("present", "start", "end"))
+    params = np.asarray(job["augmentation"], np.float32)
+    dense = job["mode"] == "dense"
+    dim = len(job["dynamic"]) if dense else None
+    cache: dict[int, FineMap] = {}
+    loaded = -1
+    a_map, b_map = FineMap.empty(grid.fine, dim), FineMap.empty(grid.fine, dim)
+    s0, p0, e0 = 0, -1, -1
+    row = int(job["offset"])
+    saturated = 0
+    peak_entries = peak_cached = 0
+
+    def load(upto: int) -> None:
+        nonlocal loaded
+        for k in range(loaded + 1, upto + 1):
+            delta = None
+            if job.get("deskew"):  # motion over this sweep: to the next pose (or the last)
+                a, b = (k, k + 1) if k + 1 < len(poses) else (k - 1, k)
+                delta = np.linalg.inv(poses[a]) @ poses[b] if a >= 0 else np.eye(4)
+            cache[k] = _frame_map(reader[k], poses[k], job, grid, delta)
+            if report is not None:
+                report(1)
+        loaded = max(loaded, upto)
+
+    for j in range(len(present)):
+        s, p, e = int(start[j]), int(present[j]), int(end[j])
+        # A (past to present) first, so the frames leaving the past window can be dropped
+        # before the future window loads: the cache never holds more than one window.
+        load(p)
+        a_add = range(max(p0, s - 1) + 1, p + 1)
+        a_rem = range(s0, min(s - 1, p0) + 1)
+        a_map = a_map.combined([cache[k] for k in a_add], [cache[k] for k in a_rem])
+        for k in [k for k in cache if k < s]:
+            del cache[k]
+        load(e)
+        peak_cached = max(peak_cached, len(cache))
+        b_add = range(max(e0, p) + 1, e + 1)
+        b_rem = range(p0 + 1, min(p, e0) + 1)
+        b_map = b_map.combined([cache[k] for k in b_add], [cache[k] for k in b_rem])
+        s0, p0, e0 = s, p, e
+        peak_entries = max(peak_entries, len(a_map) + len(b_map))
+        maps_p, maps_f, sat = _bin_sample(a_map, b_map, poses[p], params[j], grid, job, dense)
+        saturated += sat
+        writer.write(row, maps_p, maps_f)
+        row += len(maps_p)
+    if report is not None and loaded + 1 < len(reader):
+        report(len(reader) - loaded - 1)
+    return {
+        "name": job["name"],
+        "samples": row - int(job["offset"]),
+        "saturated_cells": saturated,
+        "peak_map_entries": peak_entries,
+        "peak_cached_frames": peak_cached,
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def _frame_map(frame, pose: np.ndarray, job: dict, grid: Grid, delta=None) -> FineMap:
+    """One sweep's filtered points as a fine world map (deskewed by `delta` if given)."""
+    xyz = frame.xyz
+    if delta is not None and len(xyz):
+        xyz = deskew_points(xyz, frame.t, delta, job["period_s"])
+    keep = xyz[:, 2] + job["mount_height"] <= job["max_height"]
+    label = emb = None
+    if job["mode"] == "counts":
+        lookup = job["lookup"]
+        rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+        keep &= rows >= 0
+        keep[keep] = np.asarray(job["keep"])[rows[keep]]
+        label = rows[keep]
+    else:
+        e = frame.embedding[keep].astype(np.float32)
+        norm = np.linalg.norm(e, axis=1)
+        e = np.divide(e, norm[:, None], out=np.zeros_like(e), where=norm[:, None] > 0)
+        if job.get("tau") is not None:
+            static = e @ np.asarray(job["dynamic"], np.float32) <= job["tau"]
+            static &= norm > 0
+        else:
+            static = norm > 0
+        keep[keep] = static
+        emb = e[static]
+    world = xyz[keep].astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    return FineMap.from_points(world[:, :2], grid.fine, label=label, emb=emb)
+
+
+def _view_radius(params: np.ndarray, span: float) -> float:
+    """Radius around the ego beyond which no point of any copy can land in the grid."""
+    half_diag = span / 2 * np.sqrt(2)
+    warp = np.abs(params[:, 4:6]).max(initial=0) * np.sqrt(2)
+    shift = np.hypot(params[:, 1], params[:, 2]).max(initial=0)
+    zoom = params[:, 3].min(initial=1)
+    return float((half_diag + warp) / zoom + shift + 1e-6)
+
+
+def _bin_sample(a_map, b_map, pose, params, grid: Grid, job, dense: bool):
+    """Both maps of every copy of one sample: (present, future, saturated cells)."""
+    radius = _view_radius(params, grid.span)
+    parts = []
+    for m in (a_map, b_map):
+        xy = world_to_ego(m.centroids(), pose) if len(m) else np.zeros((0, 2))
+        near = np.einsum("ij,ij->i", xy, xy) <= radius * radius
+        parts.append(
+            (
+                xy[near],
+                m.count[near].astype(np.float64),
+                None if dense else key_labels(m.keys[near]),
+                m.emb[near] if dense else None,
+            )
+        )
+    presents, futures, saturated = [], [], 0
+    for copy in params:
+        binned = []
+        for xy, w, labels, emb in parts:
+            moved = xy if aug.is_identity(copy) else aug.apply(xy, copy, grid.span)
+            cells = cell_index(moved, grid.size, grid.resolution)
+            if dense:
+                binned.append(bin_sums(cells, emb, w, grid.size))
+            else:
+                binned.append(bin_counts(cells, labels, w, grid.size, job["num_classes"]))
+        if dense:
+            (sa, na), (sb, nb) = binned
+            presents.append(_unit(sa, na))
+            futures.append(_unit(sa + sb, na + nb))
+        else:
+            p, sat_p = to_uint16(binned[0])
+            f, sat_f = to_uint16(binned[0] + binned[1])
+            presents.append(p)
+            futures.append(f)
+            saturated += sat_p + sat_f
+    return np.stack(presents), np.stack(futures), saturated
+
+
+def _unit(sums: np.ndarray, n: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(sums, axis=-1, keepdims=True)
+    ok = (norm > 0) & (n[..., None] > 0)
+    return np.divide(sums, norm, out=np.zeros_like(sums), where=ok).astype(np.float16)
+
+
+# ---- running tasks -------------------------------------------------------------------------
+
+
+def _init_worker(queue) -> None:
+    global _QUEUE
+    _QUEUE = queue
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _call(fn_name: str, job: dict) -> dict:
+    fn = globals()[fn_name]
+    key = job["name"]
+
+    def report(n: int) -> None:
+        _QUEUE.put((key, n))
+
+    return fn(job, report if _QUEUE is not None else None)
+
+
+def run_tasks(
+    fn: Callable[[dict, Report | None], dict],
+    jobs: list[dict],
+    workers: int,
+    on_progress: Callable[[str, int], None] | None = None,
+) -> list[dict]:
+    """fn(job) for every job, in a spawn process pool of `workers` (in-process for 1);
+    results in job order. `on_progress(name, frames)` as frames are done."""
+    if workers <= 1 or len(jobs) <= 1:
+        results = []
+        for job in jobs:
+            name = job["name"]
+            cb = (lambda n, name=name: on_progress(name, n)) if on_progress else None
+            results.append(fn(job, cb))
+        return results
+
+    import multiprocessing as mp
+    import queue as queue_mod
+    from concurrent.futures import ProcessPoolExecutor, wait
+
+    ctx = mp.get_context("spawn")
+    progress_queue = ctx.Queue()
+    with ProcessPoolExecutor(
+        max_workers=min(workers, len(jobs)),
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(progress_queue,),
+    ) as pool:
+        futures = [pool.submit(_call, fn.__name__, job) for job in jobs]
+        pending = set(futures)
+        while pending:
+            _, pending = wait(pending, timeout=0.2)
+            while True:
+                try:
+                    name, n = progress_queue.get_nowait()
+                except queue_mod.Empty:
+                    break
+                if on_progress is not None:
+                    on_progress(name, n)
+        return [f.result() for f in futures]

@@ -1,0 +1,53 @@
+"""`bevbuild accumulate`: sensor logs -> BEV datasets (x past->present, x* past->future)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import typer
+
+from . import PipelineOpt, WorkspaceOpt, resolve
+
+ORDER = 20
+
+
+def register(app: typer.Typer) -> None:
+    @app.command(rich_help_panel="Stages")
+    def accumulate(
+        ctx: typer.Context,
+        poses: Annotated[
+            str | None,
+            typer.Option(
+                "--poses",
+                help="Odometry: kiss-icp, open3d (the paper's ICP) or gt (the log's poses)."
+                " Default: the recipe's.",
+            ),
+        ] = None,
+        splits: Annotated[
+            str | None,
+            typer.Option("--splits", help="Comma-separated splits to build (default: all)."),
+        ] = None,
+        workspace: WorkspaceOpt = None,
+        pipeline: PipelineOpt = None,
+    ) -> None:
+        """Accumulate the logs of every split into BEV datasets WORKSPACE/bev/<split>.zarr.
+
+        Odometry per sequence (its error against ground truth in WORKSPACE/bev/odometry.json),
+        present frames every [italic]spacing[/] metres with [italic]past[/] and
+        [italic]future[/] metres of travel around them, x and x* in the ego frame of the
+        present, heading up; the [bold]train[/bold] split augmented.
+
+        [bold]Examples[/bold]
+
+          bevbuild accumulate
+          bevbuild accumulate --poses gt
+          bevbuild accumulate --splits urban,highway
+          bevbuild -p paper accumulate --poses open3d
+        """
+        from ..accumulate import accumulate as run
+
+        ws, recipe = resolve(ctx, workspace, pipeline)
+        names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
+        result = run(ws, recipe, poses=poses, splits=names, progress=True)
+        total = sum(s["samples"] for s in result["splits"].values())
+        typer.echo(f"{ws.bev}: {total} samples in {len(result['splits'])} split(s)")

@@ -1,0 +1,465 @@
+"""The BEV dataset format `bevbuild-bev/1`: a zarr v3 group per split, `WORKSPACE/bev/<split>.zarr`.
+
+Arrays (N samples, H = W = grid_size, C classes, D embedding dimension):
+- `present`, `future`: (N, H, W, C) uint16 per-cell class counts of x (past->present) and x*
+  (past->future), chunk = one sample, zstd. Open-vocabulary stores hold `present_emb`,
+  `future_emb` (N, H, W, D) float16 unit vectors instead (zero = unobserved).
+- `embedding_table` (C, D) float32: the taxonomy's h*, rows in taxonomy order.
+- per sample: `sequence_index` int32 (into attrs `sequences`), `frame` int32 (present frame
+  id), `pose` (4, 4) float64 (present sensor pose in world), `augmentation` (6,) float32
+  `[rotation_rad, tx_m, ty_m, zoom, warp_x, warp_y]`, `copy` int16 (0 = original).
+
+Attributes: `format`, `mode` ("counts" | "dense"), `grid_size`, `resolution_m`, `taxonomy`,
+`class_names`, `embedding_model`, `dim`, `split`, `sequences`, `recipe`, `recipe_hash`,
+`version`, and what the accumulation did (`odometry`, `filters`, `samples`).
+
+The cell embedding of a counts store is the paper's normalised mean of its points' h*:
+normalise(counts @ E). docs/formats.md is the full description.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import BevbuildError
+
+FORMAT = "bevbuild-bev/1"
+MODES = ("counts", "dense")
+SAMPLE_ARRAYS = {
+    "sequence_index": ("int32", ()),
+    "frame": ("int32", ()),
+    "pose": ("float64", (4, 4)),
+    "augmentation": ("float32", (6,)),
+    "copy": ("int16", ()),
+}
+REQUIRED_ATTRS = {
+    "format": str,
+    "mode": str,
+    "grid_size": int,
+    "resolution_m": (int, float),
+    "taxonomy": str,
+    "class_names": list,
+    "embedding_model": str,
+    "dim": int,
+    "split": str,
+    "sequences": list,
+    "recipe": dict,
+    "recipe_hash": str,
+    "version": str,
+}
+IDENTITY_AUGMENTATION = np.array([0, 0, 0, 1, 0, 0], np.float32)
+
+
+def map_names(mode: str) -> tuple[str, str]:
+    return ("present", "future") if mode == "counts" else ("present_emb", "future_emb")
+
+
+# ---- writing -------------------------------------------------------------------------------
+
+
+def create_store(
+    path: str | Path,
+    *,
+    n: int,
+    grid: int,
+    mode: str,
+    embedding_table: np.ndarray,
+    attrs: dict[str, Any],
+):
+    """Create the group and its arrays at `path` (a temporary folder: the caller renames it).
+
+    The maps stay unwritten (zero) until `write_maps`; per-sample arrays are written whole by
+    `write_sample_arrays`.
+    """
+    import zarr
+    from zarr.codecs import ZstdCodec
+
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}")
+    group = zarr.open_group(str(path), mode="w", zarr_format=3)
+    c, d = embedding_table.shape
+    depth, dtype = (c, "uint16") if mode == "counts" else (d, "float16")
+    for name in map_names(mode):
+        group.create_array(
+            name,
+            shape=(n, grid, grid, depth),
+            chunks=(1, grid, grid, depth),
+            dtype=dtype,
+            compressors=ZstdCodec(level=3),
+            fill_value=0,
+            chunk_key_encoding={"name": "default", "separator": "."},  # one file per sample
+            dimension_names=("sample", "row", "col", "class" if mode == "counts" else "dim"),
+        )
+    group.create_array("embedding_table", data=np.asarray(embedding_table, np.float32))
+    for name, (dt, shape) in SAMPLE_ARRAYS.items():
+        group.create_array(name, shape=(n, *shape), dtype=dt, chunks=(max(n, 1), *shape))
+    group.attrs.update({"format": FORMAT, "mode": mode, "grid_size": grid, **attrs})
+    return group
+
+
+class MapWriter:
+    """Writes samples start..start+n of both maps (any process, disjoint rows)."""
+
+    def __init__(self, path: str | Path):
+        import zarr
+
+        group = zarr.open_group(str(path), mode="r+")
+        self._present, self._future = (group[n] for n in map_names(group.attrs["mode"]))
+
+    def write(self, start: int, present: np.ndarray, future: np.ndarray) -> None:
+        self._present[start : start + len(present)] = present
+        self._future[start : start + len(future)] = future
+
+
+def write_sample_arrays(path: str | Path, arrays: dict[str, np.ndarray]) -> None:
+    import zarr
+
+    group = zarr.open_group(str(path), mode="r+")
+    for name, (dt, _) in SAMPLE_ARRAYS.items():
+        values = np.asarray(arrays[name], dtype=dt)
+        if len(values):
+            group[name][...] = values
+
+
+# ---- reading -------------------------------------------------------------------------------
+
+
+def _open_group(path: Path):
+    import zarr
+
+    if not (path / "zarr.json").is_file():
+        raise BevbuildError(
+            f"not a {FORMAT} dataset (no zarr.json); run `bevbuild accumulate`", path
+        )
+    try:
+        group = zarr.open_group(str(path), mode="r")
+    except Exception as exc:  # zarr raises several types for a broken store
+        raise BevbuildError(f"cannot open zarr group: {exc}", path) from None
+    if group.attrs.get("format") != FORMAT:
+        raise BevbuildError(f"format attribute is not {FORMAT!r}", path)
+    return group
+
+
+class BevStore:
+    """Read access to a `bevbuild-bev/1` dataset; `open_dataset(path)` makes one."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.group = _open_group(self.path)
+        self.attrs: dict[str, Any] = dict(self.group.attrs)
+        self.mode: str = self.attrs.get("mode", "counts")
+        self._maps = [self.group[name] for name in map_names(self.mode)]
+        self.embedding_table: np.ndarray = np.asarray(self.group["embedding_table"][...])
+
+    def __len__(self) -> int:
+        return int(self._maps[0].shape[0])
+
+    @property
+    def grid_size(self) -> int:
+        return int(self.attrs["grid_size"])
+
+    @property
+    def resolution_m(self) -> float:
+        return float(self.attrs["resolution_m"])
+
+    @property
+    def num_classes(self) -> int:
+        return int(self.embedding_table.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.embedding_table.shape[1])
+
+    def _check(self, i: int) -> int:
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return i % len(self)
+
+    def counts(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(present, future) (H, W, C) uint16 class counts of sample i."""
+        if self.mode != "counts":
+            raise BevbuildError("a dense (open-vocabulary) dataset has no class counts", self.path)
+        i = self._check(i)
+        return np.asarray(self._maps[0][i]), np.asarray(self._maps[1][i])
+
+    def embeddings(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(present, future) (H, W, D) float32 cell embeddings, zero where unobserved."""
+        i = self._check(i)
+        if self.mode == "counts":
+            from .accumulate.bev import counts_to_embedding
+
+            p, f = self.counts(i)
+            return counts_to_embedding(p, self.embedding_table), counts_to_embedding(
+                f, self.embedding_table
+            )
+        return (
+            np.asarray(self._maps[0][i], np.float32),
+            np.asarray(self._maps[1][i], np.float32),
+        )
+
+    def sample_info(self, i: int) -> dict[str, Any]:
+        i = self._check(i)
+        g = self.group
+        seq = int(g["sequence_index"][i])
+        return {
+            "sequence": self.attrs["sequences"][seq],
+            "sequence_index": seq,
+            "frame": int(g["frame"][i]),
+            "pose": np.asarray(g["pose"][i]),
+            "augmentation": np.asarray(g["augmentation"][i]),
+            "copy": int(g["copy"][i]),
+        }
+
+
+def open_dataset(path: str | Path) -> BevStore:
+    """Open a dataset; BevbuildError on a missing or foreign store."""
+    path = Path(path)
+    if not path.exists():
+        raise BevbuildError("no such dataset; run `bevbuild accumulate`", path)
+    return BevStore(path)
+
+
+def downsample_sum(maps: np.ndarray, factor: int) -> np.ndarray:
+    """(H, W, K) -> (H/f, W/f, K) sums over f x f blocks."""
+    if factor == 1:
+        return maps
+    h, w, k = maps.shape
+    return maps.reshape(h // factor, factor, w // factor, factor, k).sum(axis=(1, 3))
+
+
+def _make_torch_dataset():
+    import torch
+    from torch.utils.data import Dataset
+
+    class BevDataset(Dataset):
+        """A torch Dataset over a `bevbuild-bev/1` store: `ds[i] -> (present, future)` float32.
+
+        - mode "dense": (D, H/f, W/f) = normalise(counts @ E) per cell, zero where unobserved.
+        - mode "counts": (C, H/f, W/f) = counts / |counts @ E| per cell (zero where
+          unobserved), so einsum("chw,cd->dhw", x, E) is the dense map exactly.
+        - downsample f: counts (or embeddings, for a dense store) summed over f x f blocks
+          before normalising.
+        The store is opened lazily in each process, so DataLoader workers can fork or spawn.
+        """
+
+        def __init__(self, path: str | Path, downsample: int = 1, mode: str = "dense"):
+            self.path = Path(path)
+            store = open_dataset(self.path)
+            if mode not in MODES:
+                raise BevbuildError(f"mode must be one of {MODES}, got {mode!r}", self.path)
+            if mode == "counts" and store.mode != "counts":
+                raise BevbuildError(
+                    "counts mode needs a counts dataset (this one is open-vocabulary)", self.path
+                )
+            grid = store.grid_size
+            if downsample < 1 or grid % downsample:
+                raise BevbuildError(
+                    f"downsample {downsample} does not divide the grid size {grid}", self.path
+                )
+            self.mode = mode
+            self.downsample = int(downsample)
+            self.attrs = store.attrs
+            self._table = store.embedding_table.astype(np.float32)
+            self.embedding_table = torch.from_numpy(self._table.copy())
+            self.dim = int(self._table.shape[1])
+            self.num_classes = int(self._table.shape[0])
+            self.grid_size = grid // self.downsample
+            self._len = len(store)
+            self._store: BevStore | None = None
+
+        def __len__(self) -> int:
+            return self._len
+
+        def __getstate__(self):
+            state = self.__dict__.copy()
+            state["_store"] = None
+            return state
+
+        def _maps(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+            if self._store is None:
+                self._store = open_dataset(self.path)
+            store = self._store
+            if store.mode == "counts":
+                raw = store.counts(i)
+            else:
+                raw = tuple(np.asarray(m[store._check(i)], np.float32) for m in store._maps)
+            return tuple(downsample_sum(m.astype(np.float32), self.downsample) for m in raw)
+
+        def _convert(self, m: np.ndarray) -> np.ndarray:
+            emb = m @ self._table if self.attrs.get("mode") == "counts" else m
+            norm = np.linalg.norm(emb, axis=-1, keepdims=True)
+            if self.mode == "dense":
+                out = np.divide(emb, norm, out=np.zeros_like(emb), where=norm > 0)
+            else:
+                out = np.divide(m, norm, out=np.zeros_like(m), where=norm > 0)
+            return np.ascontiguousarray(out.transpose(2, 0, 1))
+
+        def __getitem__(self, i: int):
+            if not -self._len <= i < self._len:
+                raise IndexError(i)
+            present, future = self._maps(int(i))
+            return (
+                torch.from_numpy(self._convert(present)),
+                torch.from_numpy(self._convert(future)),
+            )
+
+    BevDataset.__module__ = __name__
+    BevDataset.__qualname__ = "BevDataset"
+    return BevDataset
+
+
+def __getattr__(name: str):
+    # torch is imported only when the Dataset class is first used (`bevbuild validate` and
+    # `bevbuild show` stay light).
+    if name == "BevDataset":
+        cls = _make_torch_dataset()
+        globals()["BevDataset"] = cls
+        return cls
+    raise AttributeError(name)
+
+
+# ---- validation ----------------------------------------------------------------------------
+
+
+def validate_dataset(path: str | Path, max_problems: int = 50) -> list[str]:
+    """Every problem of a dataset, one line each; empty when valid. Streams by sample.
+
+    Checks the schema (attributes, arrays, shapes, dtypes, chunks), the embedding table
+    (unit rows, C x D as the attributes say, equal to the taxonomy's where it has the same
+    embedding model), the per-sample arrays (sequence index in range, originals and every
+    evaluation sample un-augmented, poses rigid), and each sample's maps: every cell observed
+    in x is observed in x*, counts of x* at least those of x, dense vectors unit or zero.
+    """
+    path = Path(path)
+    problems: list[str] = []
+
+    def bad(what: str) -> bool:
+        problems.append(f"{path}: {what}")
+        return len(problems) >= max_problems
+
+    try:
+        group = _open_group(path)
+    except BevbuildError as exc:
+        return [str(exc)]
+    attrs = dict(group.attrs)
+    for key, kind in REQUIRED_ATTRS.items():
+        if key not in attrs:
+            bad(f"missing attribute {key!r}")
+        elif not isinstance(attrs[key], kind) or isinstance(attrs[key], bool):
+            bad(f"attribute {key!r} has type {type(attrs[key]).__name__}")
+    if problems:
+        return problems
+    mode = attrs["mode"]
+    if mode not in MODES:
+        return [f"{path}: attribute 'mode' is {mode!r}, not one of {MODES}"]
+    grid, dim, names = attrs["grid_size"], attrs["dim"], attrs["class_names"]
+    keys = set(group.array_keys())
+    needed = {*map_names(mode), "embedding_table", *SAMPLE_ARRAYS}
+    for name in sorted(needed - keys):
+        bad(f"missing array {name!r}")
+    if problems:
+        return problems
+
+    table = np.asarray(group["embedding_table"][...])
+    if table.dtype != np.float32 or table.shape != (len(names), dim):
+        bad(
+            f"embedding_table is {table.dtype} {table.shape}, expected float32 "
+            f"({len(names)}, {dim}) from class_names and dim"
+        )
+        return problems
+    norms = np.linalg.norm(table, axis=1)
+    if not np.all(np.isfinite(table)) or np.any(np.abs(norms - 1) > 1e-3):
+        bad("embedding_table rows are not unit vectors")
+    _check_table_against_taxonomy(attrs, table, bad)
+
+    p_name, f_name = map_names(mode)
+    depth, dtype = (len(names), np.uint16) if mode == "counts" else (dim, np.float16)
+    n = None
+    for name in (p_name, f_name):
+        arr = group[name]
+        if arr.dtype != dtype or arr.ndim != 4 or arr.shape[1:] != (grid, grid, depth):
+            want = f"{np.dtype(dtype)} (N, {grid}, {grid}, {depth})"
+            bad(f"array {name!r} is {arr.dtype} {arr.shape}, expected {want}")
+            return problems
+        if tuple(arr.chunks) != (1, grid, grid, depth):
+            bad(f"array {name!r} chunks are {arr.chunks}, expected one sample per chunk")
+        n = arr.shape[0] if n is None else n
+        if arr.shape[0] != n:
+            bad(f"arrays {p_name!r} and {f_name!r} hold different numbers of samples")
+            return problems
+
+    per: dict[str, np.ndarray] = {}
+    for name, (dt, shape) in SAMPLE_ARRAYS.items():
+        arr = group[name]
+        if arr.dtype != np.dtype(dt) or arr.shape != (n, *shape):
+            want = f"{dt} {(n, *shape)}"
+            bad(f"array {name!r} is {arr.dtype} {arr.shape}, expected {want}")
+        else:
+            per[name] = np.asarray(arr[...])
+    if len(per) == len(SAMPLE_ARRAYS) and n:
+        _check_sample_arrays(attrs, per, bad)
+    if len(problems) >= max_problems:
+        return problems
+
+    p_arr, f_arr = group[p_name], group[f_name]
+    for i in range(n or 0):
+        p, f = np.asarray(p_arr[i]), np.asarray(f_arr[i])
+        if mode == "counts":
+            seen_p, seen_f = p.any(axis=-1), f.any(axis=-1)
+            fewer = int(np.any(f < p, axis=-1).sum())
+            if fewer and bad(f"sample {i}: x* has fewer points than x in {fewer} cells"):
+                break
+        else:
+            pn = np.linalg.norm(p.astype(np.float32), axis=-1)
+            fn = np.linalg.norm(f.astype(np.float32), axis=-1)
+            seen_p, seen_f = pn > 0, fn > 0
+            off = (np.abs(pn[seen_p] - 1) > 1e-2).sum() + (np.abs(fn[seen_f] - 1) > 1e-2).sum()
+            if not (np.all(np.isfinite(pn)) and np.all(np.isfinite(fn))) or off:
+                if bad(f"sample {i}: cell vectors are neither unit nor zero"):
+                    break
+        lost = int(np.count_nonzero(seen_p & ~seen_f))
+        if lost and bad(f"sample {i}: {lost} cells observed in x are unobserved in x*"):
+            break
+    return problems
+
+
+def _check_sample_arrays(attrs: dict, per: dict[str, np.ndarray], bad) -> None:
+    seq = per["sequence_index"]
+    if np.any((seq < 0) | (seq >= len(attrs["sequences"]))):
+        bad(f"sequence_index outside 0..{len(attrs['sequences']) - 1}")
+    aug, copy = per["augmentation"], per["copy"]
+    identity = np.all(aug == IDENTITY_AUGMENTATION, axis=1)
+    if np.any(copy < 0):
+        bad("negative copy number")
+    if np.any(~identity & (copy == 0)):
+        bad(f"{int(np.sum(~identity & (copy == 0)))} original samples (copy 0) are augmented")
+    if attrs["split"] != "train" and np.any(~identity):
+        bad(f"evaluation split {attrs['split']!r} has augmented samples")
+    if not np.all(np.isfinite(aug)) or np.any(aug[:, 3] <= 0):
+        bad("augmentation zoom is not positive and finite")
+    pose = per["pose"]
+    rot = pose[:, :3, :3]
+    eye = np.broadcast_to(np.eye(3), rot.shape)
+    ok = np.all(np.isfinite(pose)) and np.allclose(rot @ rot.transpose(0, 2, 1), eye, atol=1e-4)
+    if not ok or not np.allclose(pose[:, 3], [0, 0, 0, 1], atol=1e-6):
+        bad("pose matrices are not rigid transforms")
+
+
+def _check_table_against_taxonomy(attrs: dict, table: np.ndarray, bad) -> None:
+    from .taxonomy import Taxonomy
+
+    try:
+        tax = Taxonomy.load(attrs["taxonomy"])
+    except BevbuildError:
+        return  # a taxonomy this installation does not ship: nothing to compare against
+    if tax.embedding_model != attrs["embedding_model"]:
+        return
+    if tax.names != list(attrs["class_names"]):
+        bad(f"class_names differ from taxonomy {tax.name!r}")
+    elif tax.embedding_table.shape != table.shape or not np.allclose(
+        tax.embedding_table, table, atol=1e-5
+    ):
+        bad(f"embedding_table differs from the h* of taxonomy {tax.name!r} ({tax.embedding_model})")

@@ -1,0 +1,145 @@
+"""Odometry and trajectory errors: the metrics against KISS-ICP's own (C++) implementation and
+known answers; KISS-ICP and Open3D ICP on ray-cast scenes against ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _fixtures_accumulate import acc_make_log
+
+from bevbuild.accumulate.odometry import (
+    absolute_trajectory_error,
+    estimate_poses,
+    kitti_relative_errors,
+    non_ground,
+    relative_to_first,
+    trajectory_errors,
+)
+from bevbuild.logs import LogReader
+
+
+def _rot(yaw, pitch=0.0):
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    return rz @ ry
+
+
+def _trajectory(n, rng, step=1.2):
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    yaw = np.cumsum(rng.normal(0, 0.02, n))
+    pos = np.cumsum(np.stack([np.cos(yaw), np.sin(yaw), rng.normal(0, 0.01, n)], 1) * step, 0)
+    for k in range(n):
+        poses[k, :3, :3] = _rot(yaw[k], rng.normal(0, 0.005))
+        poses[k, :3, 3] = pos[k]
+    return poses
+
+
+def _drifted(gt, rng, sigma_t=0.02, sigma_r=0.002):
+    """gt with noise accumulated on its relative motions."""
+    est = [gt[0].copy()]
+    for k in range(1, len(gt)):
+        delta = np.linalg.inv(gt[k - 1]) @ gt[k]
+        noise = np.eye(4)
+        noise[:3, :3] = _rot(rng.normal(0, sigma_r), rng.normal(0, sigma_r))
+        noise[:3, 3] = rng.normal(0, sigma_t, 3)
+        est.append(est[-1] @ delta @ noise)
+    return np.stack(est)
+
+
+@pytest.mark.parametrize("seed, n", [(0, 300), (1, 700), (2, 120)])
+def test_errors_match_kiss_icp_metrics(seed, n):
+    from kiss_icp.metrics import absolute_trajectory_error as kiss_ate
+    from kiss_icp.metrics import sequence_error
+
+    rng = np.random.default_rng(seed)
+    gt = relative_to_first(_trajectory(n, rng))
+    est = relative_to_first(_drifted(gt, rng))
+    t_pct, r_deg = kitti_relative_errors(gt, est)
+    kiss_t, kiss_r = sequence_error(gt, est)  # percent, degrees per metre
+    assert t_pct == pytest.approx(kiss_t, rel=1e-5)
+    # KISS-ICP takes acos of a float32 trace, imprecise for small angles: close, not equal
+    assert r_deg == pytest.approx(kiss_r * 100, rel=1e-2)
+    # ATE: against scipy's Kabsch solution (exact) and KISS-ICP's float32 one (close)
+    from scipy.spatial.transform import Rotation
+
+    p_gt, p_est = gt[:, :3, 3], est[:, :3, 3]
+    rot, _ = Rotation.align_vectors(p_gt - p_gt.mean(0), p_est - p_est.mean(0))
+    aligned = rot.apply(p_est - p_est.mean(0)) + p_gt.mean(0)
+    want = np.sqrt(np.mean(np.sum((aligned - p_gt) ** 2, axis=1)))
+    ate = absolute_trajectory_error(gt, est)
+    assert ate == pytest.approx(want, rel=1e-9)
+    assert ate == pytest.approx(kiss_ate(gt, est)[1], rel=2e-3)
+
+
+def test_known_answers():
+    rng = np.random.default_rng(3)
+    gt = relative_to_first(_trajectory(400, rng))
+    assert trajectory_errors(gt, gt) == pytest.approx(
+        {"ate_rmse_m": 0.0, "rel_translation_pct": 0.0, "rel_rotation_deg_per_100m": 0.0}, abs=1e-6
+    )
+    # A rigid transform of the whole estimate leaves the aligned ATE at zero.
+    moved = np.eye(4)
+    moved[:3, :3], moved[:3, 3] = _rot(0.7), [5.0, -3.0, 1.0]
+    assert absolute_trajectory_error(gt, moved @ gt) == pytest.approx(0.0, abs=1e-6)
+    # Straight motion with every step 1 % too long: 1 % translation error, no rotation error.
+    line = np.tile(np.eye(4), (300, 1, 1))
+    line[:, 0, 3] = np.arange(300) * 1.5
+    long = line.copy()
+    long[:, 0, 3] *= 1.01
+    t_pct, r_deg = kitti_relative_errors(line, long)
+    # (segments end at the first frame past their length: up to one 1.5 m step longer)
+    assert t_pct == pytest.approx(1.0, rel=1e-2) and r_deg == pytest.approx(0.0, abs=1e-9)
+    # A constant yaw-rate error of 0.1 degree per 1.5 m step: 6.67 degrees per 100 m.
+    turned = line.copy()
+    for k in range(300):
+        turned[k, :3, :3] = _rot(np.radians(0.1) * k)
+    assert kitti_relative_errors(line, turned)[1] == pytest.approx(100 / 1.5 * 0.1, rel=2e-2)
+    short = line[:20]  # 28.5 m: segments of 10..80 m
+    assert kitti_relative_errors(short, short)[0] == pytest.approx(0.0)
+    assert np.isnan(kitti_relative_errors(line[:5], line[:5])[0])
+
+
+def test_non_ground_drops_the_ground_plane():
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-30, 30, (500, 2)), rng.normal(-1.8, 0.02, 500)]
+    wall = np.c_[rng.uniform(-30, 30, (200, 2)), rng.uniform(-1.2, 4.0, 200)]
+    keep = non_ground(np.concatenate([ground, wall]), mount_height=1.8)
+    assert not keep[:500].any() and keep[500:].all()
+
+
+@pytest.fixture(scope="module")
+def scene_log(tmp_path_factory):
+    """A 120 m ray-cast street (32 x 512 sensor, 1 cm range noise) with ground truth."""
+    path = tmp_path_factory.mktemp("odo") / "street"
+    acc_make_log(
+        path, frames=120, step_m=1.0, channels=32, azimuth=512, max_range=60, noise=0.01, seed=3
+    )
+    return LogReader(path)
+
+
+@pytest.mark.parametrize("method, bound_pct", [("kiss-icp", 2.0), ("open3d", 6.0)])
+def test_odometry_tracks_a_ray_cast_street(scene_log, method, bound_pct):
+    gt = relative_to_first(scene_log.poses)
+    est = estimate_poses(scene_log, method, 60.0, 1.8)
+    assert est.shape == gt.shape
+    np.testing.assert_allclose(est[0], np.eye(4), atol=1e-9)
+    errors = trajectory_errors(gt, est)
+    assert errors["rel_translation_pct"] < bound_pct, errors
+    assert errors["ate_rmse_m"] < 0.5, errors
+    # the error grows with drift, not with the mere length of the path
+    path = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1).sum()
+    assert np.linalg.norm(est[-1, :3, 3] - gt[-1, :3, 3]) < bound_pct / 100 * path * 2
+
+
+def test_kiss_icp_deskews_raw_sweeps(tmp_path):
+    # 1.5 m per sweep, points in the sensor frame of their own firing time
+    acc_make_log(tmp_path / "raw", frames=70, step_m=1.5, channels=32, seed=3, raw=True)
+    reader = LogReader(tmp_path / "raw")
+    gt = relative_to_first(reader.poses)
+    plain = trajectory_errors(gt, estimate_poses(reader, "kiss-icp", 60.0, 1.8))
+    deskewed = trajectory_errors(
+        gt, estimate_poses(reader, "kiss-icp", 60.0, 1.8, deskew_period=0.1)
+    )
+    assert deskewed["rel_translation_pct"] < 0.75 * plain["rel_translation_pct"], (plain, deskewed)
+    assert deskewed["rel_translation_pct"] < 2.0
