@@ -62,8 +62,10 @@ class AugmentConfig(Section):
 
 class AccumulateConfig(Section):
     poses: Literal["kiss-icp", "open3d", "gt"] = "kiss-icp"  # odometry source
+    deskew: bool | None = None  # deskew raw sweeps by point time; unset: if sensor says raw
     grid_size: int = Field(128, gt=0)  # H = W cells
     resolution_m: float = Field(0.625, gt=0)  # metres per cell (paper: 0.3125 at 256)
+    fine_factor: int = Field(4, ge=1)  # fine world map cell = resolution_m / fine_factor
     past_horizon_m: float = Field(20.0, ge=0)  # travelled distance before the present
     future_horizon_m: float = Field(40.0, ge=0)  # travelled distance after the present
     spacing_m: float = Field(5.0, gt=0)  # minimum travel between two samples
