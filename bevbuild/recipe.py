@@ -10,7 +10,7 @@ import hashlib
 import json
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
@@ -33,11 +33,25 @@ class SensorConfig(Section):
     range_noise_m: float = Field(0.01, ge=0)  # std of Gaussian range noise
     dropout: float = Field(0.0, ge=0, lt=1)  # fraction of returns dropped at random
     rate_hz: float = Field(10.0, gt=0)  # sweeps per second
+    # points in the sensor frame of the sweep's pose (true) or of their own firing time (raw)
+    motion_compensated: bool = True
+
+    @model_validator(mode="after")
+    def _fov_is_ordered(self) -> SensorConfig:
+        lo, hi = self.vertical_fov_deg
+        if not -90 < lo < hi < 90:
+            raise ValueError(f"vertical_fov_deg must be [low, high] in (-90, 90), got {[lo, hi]}")
+        return self
+
+
+# town, highway: procedural; the others: highway-env's road networks of those names
+Scenario = Literal["town", "highway", "merge", "intersection", "roundabout", "racetrack", "exit"]
+SCENARIOS: tuple[str, ...] = get_args(Scenario)
 
 
 class SequenceSpec(Section):
-    name: str  # sequence id, the folder under WORKSPACE/logs/
-    scenario: str = "town"  # town | highway | merge | intersection | roundabout | racetrack | exit
+    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # folder under WORKSPACE/logs/
+    scenario: Scenario = "town"  # one of SCENARIOS (docs/world.md)
     seed: int = 0  # world seed: same seed, same bytes
     frames: int = Field(300, gt=0)  # sweeps at the sensor rate
 

@@ -1,0 +1,324 @@
+"""`generate_world`: the recipe's sequences of the procedural world, as bevbuild-log/1 logs.
+
+One sequence: road layout (roads.py) -> static labelled mesh (scene.py) -> traffic stepped at
+the sensor rate (traffic.py) -> one LiDAR sweep per step (lidar.py) -> LogWriter, frame by
+frame, so memory does not grow with the number of frames. A top-down PNG goes beside the log.
+Everything depends only on the sequence spec and the sensor: same seed, same bytes.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import BevbuildError
+from ..recipe import Recipe, SensorConfig, SequenceSpec
+
+WORLD_VERSION = 1  # bump when the same spec would give other bytes
+FIGURE_NAME = "topdown.png"
+
+
+def default_sequences(recipe: Recipe) -> list[SequenceSpec]:
+    return list(recipe.world.sequences) or [SequenceSpec(name="town-000", seed=recipe.seed)]
+
+
+def generator_config(spec: SequenceSpec, sensor: SensorConfig) -> dict:
+    """Everything that determines a sequence: written into meta.json["generator"]."""
+    return {
+        "name": "bevbuild.world",
+        "version": WORLD_VERSION,
+        "scenario": spec.scenario,
+        "seed": spec.seed,
+        "frames": spec.frames,
+        "sensor": sensor.model_dump(mode="json"),
+    }
+
+
+def generate_sequence(
+    spec: SequenceSpec,
+    sensor: SensorConfig,
+    path: str | Path,
+    *,
+    taxonomy: str = "carla",
+    on_frame: Callable[[int], None] | None = None,
+) -> dict:
+    """Generate one sequence into `path` (written to a temporary folder, renamed when done)."""
+    from ..logs import LogWriter
+    from ..taxonomy import Taxonomy
+    from .figure import write_topdown
+    from .ground import Ground
+    from .lidar import Lidar, StaticScene
+    from .roads import build_layout
+    from .scene import (
+        BUS,
+        CAR,
+        PEDESTRIAN,
+        TRUCK,
+        build_static_world,
+        pedestrian_template,
+        vehicle_template,
+    )
+    from .traffic import Traffic
+
+    started = time.perf_counter()
+    path = Path(path)
+    tax = Taxonomy.load(taxonomy)
+    duration = spec.frames / sensor.rate_hz
+    layout = build_layout(spec.scenario, spec.seed, duration, sensor.max_range_m + 40.0)
+    ground = Ground(spec.seed)
+    mesh = build_static_world(layout, ground, spec.seed)
+    static = StaticScene(mesh)
+    templates = {lab: vehicle_template(lab) for lab in (CAR, TRUCK, BUS)}
+    templates[PEDESTRIAN] = pedestrian_template()
+    lidar = Lidar(sensor, templates)
+    traffic = Traffic(layout, ground, spec.seed, sensor.rate_hz, sensor.max_range_m)
+
+    counts = np.zeros(max(len(tax.classes), 256), np.int64)
+    path_xy = np.zeros((spec.frames, 2))
+    n_points = 0
+    world = {
+        "extent_m": [round(float(v), 3) for v in layout.extent],
+        "static_triangles": len(mesh),
+        "lanes": len(layout.lanes()),
+    }
+    with LogWriter(
+        path,
+        sequence=spec.name,
+        source="procedural",
+        taxonomy=taxonomy,
+        sensor={**sensor.model_dump(mode="json"), "model": "spinning, clockwise from behind"},
+        seed=spec.seed,
+        generator=generator_config(spec, sensor),
+        extra={"world": world},
+    ) as writer:
+        for f in range(spec.frames):
+            start, end = traffic.step()
+            pose0 = traffic.sensor_pose(start, sensor.mount_height_m)
+            pose1 = traffic.sensor_pose(end, sensor.mount_height_m)
+            rng = np.random.default_rng([spec.seed, 0x5EED, f])
+            sweep = lidar.scan(static, pose0, pose1, traffic.objects_between(start, end), rng)
+            writer.write_frame(
+                f, f / sensor.rate_hz, pose0, sweep.xyz, sweep.t, sweep.instance, label=sweep.label
+            )
+            counts += np.bincount(sweep.label, minlength=len(counts))[: len(counts)]
+            n_points += len(sweep.xyz)
+            path_xy[f] = pose0[:2, 3]
+            if on_frame is not None:
+                on_frame(f + 1)
+        steps = np.linalg.norm(np.diff(path_xy, axis=0), axis=1)
+        world["distance_m"] = round(float(steps.sum()), 3)
+        names = [c.name for c in tax.classes]
+        labels = {names[i]: int(counts[i]) for i in np.flatnonzero(counts) if i < len(names)}
+        world["label_points"] = labels
+    write_topdown(
+        path / FIGURE_NAME,
+        mesh,
+        layout.extent,
+        path_xy,
+        tax.colors,
+        names,
+        f"{spec.name}: {spec.scenario}, seed {spec.seed}, {spec.frames} frames",
+    )
+    return {
+        "sequence": spec.name,
+        "scenario": spec.scenario,
+        "seed": spec.seed,
+        "frames": spec.frames,
+        "points": n_points,
+        "distance_m": world["distance_m"],
+        "labels": labels,
+        "seconds": time.perf_counter() - started,
+        "path": str(path),
+    }
+
+
+def _unit(args) -> dict:
+    """One sequence in a worker process; frame progress goes to a queue when there is one."""
+    spec, sensor, path, taxonomy, queue, index = args
+    if queue is None:
+        return generate_sequence(spec, sensor, path, taxonomy=taxonomy)
+
+    def report(done: int) -> None:
+        if done % 10 == 0 or done == spec.frames:
+            queue.put((index, done))
+
+    return generate_sequence(spec, sensor, path, taxonomy=taxonomy, on_frame=report)
+
+
+def resolve_sequences(
+    recipe: Recipe, sequences: Sequence[SequenceSpec | str] | None
+) -> list[SequenceSpec]:
+    """The specs to build: the recipe's, the named ones of them, or the given specs."""
+    known = {s.name: s for s in default_sequences(recipe)}
+    if sequences is None:
+        specs = list(known.values())
+    else:
+        specs = []
+        for s in sequences:
+            if isinstance(s, SequenceSpec):
+                specs.append(s)
+            elif s in known:
+                specs.append(known[s])
+            else:
+                raise BevbuildError(
+                    f"no sequence {s!r} in the recipe (it has: {', '.join(known) or 'none'})",
+                    recipe.source,
+                )
+    names = [s.name for s in specs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise BevbuildError(f"sequence names must be unique: {', '.join(dup)}", recipe.source)
+    return specs
+
+
+def _check_writable(directory: Path) -> None:
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BevbuildError(f"cannot write here: {exc.strerror or exc}", directory) from None
+
+
+def generate_world(
+    ws,
+    recipe: Recipe,
+    *,
+    sequences: Sequence[SequenceSpec | str] | None = None,
+    workers: int | None = None,
+    progress: bool = True,
+) -> list[dict]:
+    """Write WORKSPACE/logs/<name>/ for each sequence (default: the recipe's); one summary
+    dict per sequence, in the order given. Runs `workers` processes, one sequence each."""
+    from ..atomic import clean_stale
+    from ..executor import run_units
+
+    specs = resolve_sequences(recipe, sequences)
+    workers = int(workers or recipe.world.workers)
+    if workers < 1:
+        raise BevbuildError("workers must be at least 1", "--workers")
+    sensor = recipe.world.sensor
+    _check_writable(ws.logs)
+    clean_stale(ws.logs)
+    results: list[dict | None] = [None] * len(specs)
+    bar = _Progress(specs, progress)
+    try:
+        with bar:
+            if workers == 1 or len(specs) == 1:
+                for i, spec in enumerate(specs):
+                    results[i] = generate_sequence(
+                        spec, sensor, ws.log(spec.name), taxonomy=recipe.taxonomy,
+                        on_frame=lambda done, i=i: bar.update(i, done),
+                    )  # fmt: skip
+            else:
+                queue = bar.start_queue()
+                units = [
+                    (spec, sensor, ws.log(spec.name), recipe.taxonomy, queue, i)
+                    for i, spec in enumerate(specs)
+                ]
+                for i, summary in run_units(_unit, units, workers=workers):
+                    results[i] = summary
+                    bar.update(i, specs[i].frames)
+    except OSError as exc:
+        raise BevbuildError(f"cannot write the logs: {exc}", ws.logs) from None
+    finally:
+        bar.stop_queue()
+        clean_stale(ws.logs)
+    recipe.write_resolved(ws.logs)
+    if progress:
+        print_summary(results)
+    return results  # type: ignore[return-value]
+
+
+class _Progress:
+    """A rich progress bar per sequence, fed in-process or from worker processes' queue."""
+
+    def __init__(self, specs: list[SequenceSpec], enabled: bool):
+        self.specs = specs
+        self.enabled = enabled
+        self.bar = None
+        self.tasks: list = []
+        self._manager = None
+        self._thread = None
+        self._queue = None
+
+    def __enter__(self):
+        if self.enabled:
+            from ..progress import progress
+
+            self.bar = progress()
+            self.bar.__enter__()
+            self.tasks = [
+                self.bar.add_task(f"{s.name} ({s.scenario})", total=s.frames) for s in self.specs
+            ]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.bar is not None:
+            self.bar.__exit__(*exc)
+
+    def update(self, i: int, done: int) -> None:
+        if self.bar is not None and (done % 5 == 0 or done == self.specs[i].frames):
+            self.bar.update(self.tasks[i], completed=done)
+
+    def start_queue(self):
+        if self.bar is None:
+            return None
+        import multiprocessing
+
+        self._manager = multiprocessing.get_context("spawn").Manager()
+        self._queue = self._manager.Queue()
+        self._thread = threading.Thread(target=self._drain, daemon=True)
+        self._thread.start()
+        return self._queue
+
+    def _drain(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            self.update(*item)
+
+    def stop_queue(self) -> None:
+        if self._queue is not None:
+            self._queue.put(None)
+            self._thread.join(timeout=5)
+            self._manager.shutdown()
+            self._queue = None
+
+
+def print_summary(results: list[dict]) -> None:
+    """The closing table: frames, points, label histogram and seconds per sequence."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title="generate-world")
+    for col in (
+        "sequence",
+        "scenario",
+        "frames",
+        "points",
+        "distance",
+        "labels (share of points)",
+        "seconds",
+    ):
+        table.add_column(
+            col, justify="right" if col in ("frames", "points", "distance", "seconds") else "left"
+        )
+    for r in results:
+        total = max(1, r["points"])
+        top = sorted(r["labels"].items(), key=lambda kv: -kv[1])
+        hist = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in top[:8])
+        if len(top) > 8:
+            hist += f", +{len(top) - 8} more"
+        table.add_row(
+            r["sequence"], r["scenario"], str(r["frames"]), f"{r['points']:,}",
+            f"{r['distance_m']:.0f} m", hist, f"{r['seconds']:.1f}",
+        )  # fmt: skip
+    Console(highlight=False).print(table)

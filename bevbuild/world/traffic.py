@@ -1,0 +1,357 @@
+"""The ego and the traffic: highway-env vehicles stepped at the LiDAR rate, and pedestrians.
+
+The ego is a highway-env `IDMVehicle` following the layout's route (it keeps its distance to
+the vehicle ahead, and slows for curves and turns: its target speed is capped so that it
+reaches each curve at sqrt(a_lat · radius), a_lat = 3.5 m/s², braking at 2 m/s²). Traffic is
+IDM/MOBIL vehicles (cars, trucks, buses) that pick a random road at every junction; a fixed
+number of them is kept around the ego: vehicles far behind are removed and new ones appear
+beyond the sensor range.
+Pedestrians walk back and forth along the sidewalks. Everything is deterministic for a seed.
+
+Vehicles look up their lane among the current lane's neighbours and successors only (highway-
+env searches every lane of the network at each step, which dominates a large town).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+
+from .ground import Ground
+from .lidar import DynamicObjects
+from .roads import RoadLayout, lane_points, lane_radius, successors
+from .scene import BUS, CAR, CURB_HEIGHT, PEDESTRIAN, PEDESTRIAN_HEIGHT, TRUCK, VEHICLE_SIZE
+
+LATERAL_ACCEL = 3.5  # m/s², for curve speeds
+BRAKING = 2.0  # m/s², before curves
+SIDEWALK_LIFT = CURB_HEIGHT
+VEHICLE_INSTANCE0 = 1_000_000  # instance ids of traffic vehicles start here
+PEDESTRIAN_INSTANCE0 = 2_000_000
+
+
+class Car(IDMVehicle):
+    """An IDM vehicle with a fast lane lookup, curve speeds, and random turns when it has no
+    route of its own."""
+
+    # highway-env's IDM/MOBIL defaults, pinned: its environments overwrite IDMVehicle's class
+    # attributes (intersection-v0 does), which would change our traffic from run to run
+    ACC_MAX = 6.0
+    COMFORT_ACC_MAX = 3.0
+    COMFORT_ACC_MIN = -5.0
+    DISTANCE_WANTED = 5.0 + IDMVehicle.LENGTH
+    TIME_WANTED = 1.5
+    DELTA = 4.0
+    POLITENESS = 0.0
+    LANE_CHANGE_MIN_ACC_GAIN = 0.2
+    LANE_CHANGE_MAX_BRAKING_IMPOSED = 2.0
+    LANE_CHANGE_DELAY = 1.0
+
+    def __init__(self, road, position, heading, speed, lane_index, cruise, route, label, traffic):
+        self.traffic = traffic
+        self.label = label
+        self.cruise = cruise
+        self.LENGTH, self.WIDTH = VEHICLE_SIZE[label][:2]
+        # created off the road, then put on its lane: highway-env would search every lane
+        super().__init__(
+            None, position, heading, speed, target_lane_index=lane_index, target_speed=cruise,
+            route=route, enable_lane_change=traffic.lane_changes,
+        )  # fmt: skip
+        self.road = road
+        self.lane_index = lane_index
+        self.lane = road.network.get_lane(lane_index)
+
+    def on_state_update(self) -> None:
+        net = self.road.network
+        a, b, i = self.target_lane_index
+        cands = {self.lane_index, self.target_lane_index, *net.side_lanes(self.target_lane_index)}
+        for c, lanes in net.graph.get(b, {}).items():
+            cands.add((b, c, min(i, len(lanes) - 1)))
+        best = min(
+            sorted(cands, key=str),
+            key=lambda li: net.get_lane(li).distance_with_heading(self.position, self.heading),
+        )
+        self.lane_index = best
+        self.lane = net.get_lane(best)
+
+    def act(self, action=None) -> None:
+        if self is not self.traffic.ego and len(self.route) < 3:
+            self.traffic.extend_route(self)
+        self.target_speed = min(self.cruise, self._curve_speed())
+        super().act(action)
+
+    def lane_distance_to(self, other, lane=None) -> float:
+        # Past the switch to the next road, measure gaps along it: projected on the lane being
+        # left, a vehicle just ahead on a curve the other way can seem right on top of us.
+        if lane is None and self.target_lane_index[:2] != self.lane_index[:2]:
+            lane = self.road.network.get_lane(self.target_lane_index)
+        return super().lane_distance_to(other, lane)
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        self.speed = max(
+            self.speed, 0.0
+        )  # IDM brakes hard behind a close vehicle: stop, never reverse
+
+    def _curve_speed(self) -> float:
+        """The highest speed from which every curve ahead is reached at its own speed limit,
+        sqrt(a_lat R), braking at BRAKING: min over curves of sqrt(a_lat R + 2 b d)."""
+        net = self.road.network
+        lane = net.get_lane(self.target_lane_index)
+        limit = _curve_limit(self.traffic.radius(self.target_lane_index[:2]), 0.0)
+        ahead = lane.length - lane.local_coordinates(self.position)[0]
+        look = 10.0 + self.speed**2 / (2 * BRAKING)
+        for a, b, _ in self.route or []:
+            if ahead > look:
+                break
+            if (a, b) == self.target_lane_index[:2] or b not in net.graph.get(a, {}):
+                continue
+            limit = min(limit, _curve_limit(self.traffic.radius((a, b)), max(ahead, 0.0)))
+            ahead += net.graph[a][b][0].length
+        return limit
+
+
+def _curve_limit(radius: float, distance: float) -> float:
+    if not math.isfinite(radius):
+        return math.inf
+    return math.sqrt(LATERAL_ACCEL * radius + 2 * BRAKING * distance)
+
+
+class Pedestrians:
+    """People walking to and fro along sidewalk paths (polylines of equal vertex count)."""
+
+    def __init__(self, layout: RoadLayout, rng: np.random.Generator):
+        paths, lengths = [], []
+        m = 24
+        for e in layout.edges:
+            if e.kind != "curb" or e.s1 - e.s0 < 20:
+                continue
+            for _ in range(int(rng.poisson((e.s1 - e.s0) / 30.0))):
+                length = float(min(e.s1 - e.s0 - 2, rng.uniform(15, 50)))
+                s0 = float(rng.uniform(e.s0 + 1, e.s1 - 1 - length))
+                d = float(rng.uniform(0.6, max(0.7, layout.sidewalk_width - 0.6)))
+                s = np.linspace(s0, s0 + length, m)
+                xy, _ = lane_points(e.lane, s, e.side * (e.offset + d))
+                paths.append(xy)
+                lengths.append(float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()))
+        k = len(paths)
+        self.paths = np.array(paths).reshape(k, m, 2)
+        self.length = np.array(lengths)
+        self.phase = rng.uniform(0, 2, k)  # position in the to-and-fro cycle, in path lengths
+        self.speed = rng.uniform(1.1, 1.6, k)
+        self.center = self.paths.mean(1) if k else np.zeros((0, 2))
+        self.extent = (
+            np.linalg.norm(self.paths - self.center[:, None], axis=2).max(1) if k else np.zeros(0)
+        )
+        self.instance = PEDESTRIAN_INSTANCE0 + np.arange(k, dtype=np.uint32)
+
+    def near(self, point: np.ndarray, radius: float) -> np.ndarray:
+        """Indices of the pedestrians whose path comes within `radius` of a point."""
+        if not len(self.length):
+            return np.zeros(0, np.int64)
+        return np.flatnonzero(np.linalg.norm(self.center - point, axis=1) < radius + self.extent)
+
+    def at(self, times: np.ndarray, sel: np.ndarray):
+        """(x, y, yaw), each (S, len(sel)), of pedestrians `sel` at S times."""
+        times = np.asarray(times, dtype=np.float64)[:, None]
+        cycle = (self.phase[sel] + self.speed[sel] * times / self.length[sel]) % 2.0
+        u = np.where(cycle < 1, cycle, 2 - cycle)  # 0..1 along the path, to and fro
+        m = self.paths.shape[1]
+        f = u * (m - 1)
+        i = np.minimum(f.astype(np.int64), m - 2)
+        w = (f - i)[..., None]
+        p0, p1 = self.paths[sel[None, :], i], self.paths[sel[None, :], i + 1]
+        xy = p0 + w * (p1 - p0)
+        d = (p1 - p0) * np.where(cycle < 1, 1.0, -1.0)[..., None]
+        return xy[..., 0], xy[..., 1], np.arctan2(d[..., 1], d[..., 0])
+
+
+class Traffic:
+    def __init__(
+        self, layout: RoadLayout, ground: Ground, seed: int, rate_hz: float, sensor_range: float
+    ):
+        self.layout = layout
+        self.ground = ground
+        self.dt = 1.0 / rate_hz
+        self.rng = np.random.default_rng([seed, 0x7A])
+        self.lane_changes = layout.style == "highway"
+        self.keep_radius = sensor_range + 60.0
+        self.spawn_radius = sensor_range + 15.0
+        self.road = Road(network=layout.network, np_random=np.random.default_rng([seed, 0x7B]))
+        self._radius: dict = {}
+        self._succ: dict = {}
+        self.time = 0.0
+        self.next_id = 0
+        net = layout.network
+        a, b, _ = layout.route[0]
+        lanes = net.graph[a][b]
+        lane_id = len(lanes) // 2 if len(lanes) > 2 else len(lanes) - 1
+        lane = lanes[lane_id]
+        pos, heading = lane_points(lane, layout.start_s)
+        self.ego = Car(
+            self.road, pos.copy(), float(heading), layout.ego_speed, (a, b, lane_id),
+            layout.ego_speed, [tuple(r) for r in layout.route], CAR, self,
+        )  # fmt: skip
+        self.ego.traffic_id = -1
+        self.road.vehicles.append(self.ego)
+        self._spawn_table()
+        self._populate(initial=True)
+        self.pedestrians = Pedestrians(layout, np.random.default_rng([seed, 0x7C]))
+        self.snapshot = self._state()
+
+    # ---- road graph caches ------------------------------------------------------------------
+
+    def radius(self, road: tuple[str, str]) -> float:
+        if road not in self._radius:
+            lanes = self.layout.network.graph[road[0]][road[1]]
+            self._radius[road] = min(lane_radius(lane) for lane in lanes)
+        return self._radius[road]
+
+    def successors(self, road: tuple[str, str]) -> list[str]:
+        if road not in self._succ:
+            self._succ[road] = successors(self.layout.network, road)
+        return self._succ[road]
+
+    def extend_route(self, car: Car) -> None:
+        """Extend a traffic vehicle's route by a random next road (none at a dead end)."""
+        a, b, _ = car.route[-1] if car.route else car.target_lane_index
+        if not car.route:
+            car.route.append((a, b, None))
+        nxt = self.successors((a, b))
+        if nxt:
+            c = nxt[int(self.rng.integers(len(nxt)))]
+            car.route.append((b, c, None))
+
+    # ---- population -------------------------------------------------------------------------
+
+    def _spawn_table(self) -> None:
+        rows = []
+        for (a, b, i), lane in self.layout.lanes():
+            if lane.length < 20 or (a, b, i) in self.layout.no_markings:
+                continue
+            s = np.arange(8.0, lane.length - 8.0, 9.0)
+            if not len(s):
+                continue
+            xy, h = lane_points(lane, s)
+            for k in range(len(s)):
+                rows.append((a, b, i, s[k], xy[k, 0], xy[k, 1], h[k]))
+        self.spawn_roads = [(r[0], r[1], r[2]) for r in rows]
+        self.spawn_xy = np.array([[r[4], r[5]] for r in rows]).reshape(-1, 2)
+        self.spawn_h = np.array([r[6] for r in rows])
+        x0, y0, x1, y1 = self.layout.extent
+        inside = (self.spawn_xy[:, 0] > x0 + 20) & (self.spawn_xy[:, 0] < x1 - 20)
+        inside &= (self.spawn_xy[:, 1] > y0 + 20) & (self.spawn_xy[:, 1] < y1 - 20)
+        self.spawn_ok = inside
+
+    def _populate(self, initial: bool) -> None:
+        ego_xy = self.ego.position
+        traffic = [v for v in self.road.vehicles if v is not self.ego]
+        for v in traffic:
+            if np.linalg.norm(v.position - ego_xy) > self.keep_radius + 20 or v.crashed:
+                self.road.vehicles.remove(v)
+        need = self.layout.traffic_count - (len(self.road.vehicles) - 1)
+        if need <= 0:
+            return
+        d = np.linalg.norm(self.spawn_xy - ego_xy, axis=1)
+        lo = 12.0 if initial else self.spawn_radius
+        cand = np.flatnonzero(self.spawn_ok & (d > lo) & (d < self.keep_radius))
+        if not len(cand):
+            return
+        cand = cand[self.rng.permutation(len(cand))]
+        others = np.array([v.position for v in self.road.vehicles])
+        lo_speed, hi_speed = self.layout.traffic_speed
+        for k in cand:
+            if need <= 0:
+                break
+            p = self.spawn_xy[k]
+            if np.min(np.linalg.norm(others - p, axis=1)) < 14.0:
+                continue
+            a, b, i = self.spawn_roads[k]
+            u = self.rng.random()
+            if self.layout.style == "highway":
+                label = CAR if u < 0.75 else (TRUCK if u < 0.95 else BUS)
+            else:
+                label = CAR if u < 0.88 else (TRUCK if u < 0.95 else BUS)
+            cruise = float(self.rng.uniform(lo_speed, hi_speed)) * (0.85 if label != CAR else 1.0)
+            car = Car(
+                self.road, p.copy(), float(self.spawn_h[k]), cruise, (a, b, i), cruise,
+                [(a, b, None)], label, self,
+            )  # fmt: skip
+            car.traffic_id = self.next_id
+            self.next_id += 1
+            self.road.vehicles.append(car)
+            others = np.vstack([others, p])
+            need -= 1
+
+    # ---- stepping ---------------------------------------------------------------------------
+
+    def _state(self) -> dict:
+        vs = [v for v in self.road.vehicles if v is not self.ego]
+        return {
+            "time": self.time,
+            "ego": (
+                float(self.ego.position[0]),
+                float(self.ego.position[1]),
+                float(self.ego.heading),
+            ),
+            "id": np.array([v.traffic_id for v in vs], dtype=np.int64),
+            "label": np.array([v.label for v in vs], dtype=np.uint16),
+            "x": np.array([v.position[0] for v in vs]),
+            "y": np.array([v.position[1] for v in vs]),
+            "yaw": np.array([v.heading for v in vs]),
+        }
+
+    def step(self) -> tuple[dict, dict]:
+        """Advance one sweep; the states at its start and end (same vehicles in both)."""
+        self._populate(initial=False)
+        start = self._state()
+        for v in self.road.vehicles:
+            v.act()
+        for v in self.road.vehicles:
+            v.step(self.dt)
+        self.time += self.dt
+        end = self._state()
+        return start, end
+
+    def sensor_pose(self, state: dict, mount_height: float) -> np.ndarray:
+        x, y, yaw = state["ego"]
+        rot = self.ground.frame(x, y, yaw)
+        pose = np.eye(4)
+        pose[:3, :3] = rot
+        pose[:3, 3] = np.array([x, y, float(self.ground.height(x, y))]) + rot[:, 2] * mount_height
+        return pose
+
+    def objects_between(self, start: dict, end: dict):
+        """A function: times (S,) into the sweep -> DynamicObjects, (S, K) poses."""
+        ex0, ey0, _ = start["ego"]
+        label = start["label"]
+        size = np.array([VEHICLE_SIZE[int(lab)] for lab in label]).reshape(-1, 3)
+        radius = np.hypot(size[:, 0], size[:, 1]) / 2
+        dyaw = (end["yaw"] - start["yaw"] + np.pi) % (2 * np.pi) - np.pi
+        inst = (VEHICLE_INSTANCE0 + start["id"]).astype(np.uint32)
+        peds = self.pedestrians.near(np.array([ex0, ey0]), self.spawn_radius + 40)
+        n_ped = len(peds)
+        labels = np.concatenate([label, np.full(n_ped, PEDESTRIAN, np.uint16)])
+        insts = np.concatenate([inst, self.pedestrians.instance[peds]])
+        radii = np.concatenate([radius, np.full(n_ped, 0.3)])
+        heights = np.concatenate([size[:, 2], np.full(n_ped, PEDESTRIAN_HEIGHT)])
+
+        def at(times: np.ndarray) -> DynamicObjects:
+            a = (np.asarray(times, dtype=np.float64) / self.dt)[:, None]
+            x = start["x"] + a * (end["x"] - start["x"])
+            y = start["y"] + a * (end["y"] - start["y"])
+            yaw = start["yaw"] + a * dyaw
+            lift = np.zeros(len(labels))
+            if n_ped:
+                px, py, pyaw = self.pedestrians.at(start["time"] + times, peds)
+                x, y, yaw = np.hstack([x, px]), np.hstack([y, py]), np.hstack([yaw, pyaw])
+                lift[len(label) :] = SIDEWALK_LIFT  # they walk on the curb-high sidewalk
+            z = self.ground.height(x, y) + lift
+            return DynamicObjects(
+                label=labels, instance=insts, radius=radii, height=heights, x=x, y=y, z=z,
+                yaw=yaw,
+            )  # fmt: skip
+
+        return at
