@@ -118,10 +118,27 @@ def scene_log(tmp_path_factory):
     return LogReader(path)
 
 
-@pytest.mark.parametrize("method, bound_pct", [("kiss-icp", 2.0), ("open3d", 6.0)])
+def _semantic_select():
+    from bevbuild.accumulate.pipeline import registration_mask
+    from bevbuild.taxonomy import Taxonomy
+
+    tax = Taxonomy.load("carla")
+    return registration_mask(tax, tax.index_of(np.arange(int(tax.ids.max()) + 2)))
+
+
+def test_registration_mask_drops_ground_classes():
+    from bevbuild.logs import Frame
+
+    select = _semantic_select()
+    labels = np.array([1, 2, 10, 24, 25, 3, 6, 14, 9, 999], np.uint16)
+    frame = Frame(0, 0.0, None, np.zeros((10, 3), np.float32), np.zeros(10), np.zeros(10), labels)
+    assert select(frame).tolist() == [False] * 5 + [True] * 5
+
+
+@pytest.mark.parametrize("method, bound_pct", [("kiss-icp", 1.5), ("open3d", 6.0)])
 def test_odometry_tracks_a_ray_cast_street(scene_log, method, bound_pct):
     gt = relative_to_first(scene_log.poses)
-    est = estimate_poses(scene_log, method, 60.0, 1.8)
+    est = estimate_poses(scene_log, method, 60.0, 1.8, select=_semantic_select())
     assert est.shape == gt.shape
     np.testing.assert_allclose(est[0], np.eye(4), atol=1e-9)
     errors = trajectory_errors(gt, est)
@@ -143,3 +160,27 @@ def test_kiss_icp_deskews_raw_sweeps(tmp_path):
     )
     assert deskewed["rel_translation_pct"] < 0.75 * plain["rel_translation_pct"], (plain, deskewed)
     assert deskewed["rel_translation_pct"] < 2.0
+
+
+def test_kiss_icp_on_a_generated_town(request):
+    """The issue's acceptance: KISS-ICP (the stage's own odometry task) on a generated town
+    sequence stays below 1 % relative translation error."""
+    try:
+        town = request.getfixturevalue("town_log")  # tests/_fixtures_world.py
+    except pytest.FixtureLookupError:
+        pytest.skip("the world generator's town_log fixture is not in this tree")
+    from bevbuild.accumulate.pipeline import odometry_task
+
+    result = odometry_task(
+        {
+            "name": "town",
+            "log": str(town),
+            "method": "kiss-icp",
+            "num_classes": 29,
+            "taxonomy": "carla",
+            "filter_dynamic": False,
+            "max_per_class": 1000,
+            "seed": 0,
+        }
+    )
+    assert result["has_gt"] and result["errors"]["rel_translation_pct"] < 1.0, result["errors"]

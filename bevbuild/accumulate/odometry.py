@@ -3,6 +3,13 @@
 Estimated poses are sensor->world 4x4 matrices in the frame of the first sweep; where the log
 has ground truth they are anchored at its first pose, so both live in the same world frame.
 
+Only non-ground points are registered: planar ground defeats scan matching (the ring pattern
+moves with the sensor). Ground is semantic where the log has it: the classes that are members
+of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*). Without
+semantics, the points within 0.3 m of the sensor's ground plane z = -mount_height. The
+semantic test follows slopes and keeps the base of every wall; on a sloping generated town
+the plane test let the rising road through and KISS-ICP drifted (21 % against 0.6 %).
+
 Errors against ground truth:
 - ATE: root mean square of the translation differences after the rigid (rotation and
   translation, no scale) least-squares alignment of the estimate onto the ground truth.
@@ -23,12 +30,7 @@ GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-gro
 
 def non_ground(xyz: np.ndarray, mount_height: float) -> np.ndarray:
     """(N,) bool: points more than GROUND_CLEARANCE_M above the sensor's ground plane, the
-    plane z = -mount_height of the sensor frame.
-
-    Planar ground defeats scan matching (the ring pattern moves with the sensor), so only
-    these points are registered. (A per-cell lowest-point ground follows slopes but drops the
-    base of every wall and car, and tracked worse on flat test scenes.)
-    """
+    plane z = -mount_height of the sensor frame (the test for logs without semantics)."""
     return xyz[:, 2] > GROUND_CLEARANCE_M - mount_height
 
 
@@ -70,26 +72,23 @@ def _half(delta: np.ndarray) -> np.ndarray:
 
 
 class KissOdometry:
-    """KISS-ICP on the non-ground points of each sweep.
+    """KISS-ICP, one sweep (its non-ground points) at a time.
 
     With `deskew` (raw sweeps), KISS-ICP's own motion compensation by point time: it registers
     each sweep in the sensor frame of mid-sweep, so the pose returned is moved back by half the
     sweep's motion to the sweep's start, the log's pose convention.
     """
 
-    def __init__(
-        self, max_range: float, mount_height: float, threads: int = 0, deskew: bool = False
-    ):
+    def __init__(self, max_range: float, threads: int = 0, deskew: bool = False):
         from kiss_icp.kiss_icp import KissICP
 
         self.icp = KissICP(kiss_icp_config(max_range, threads, deskew))
-        self.mount_height = mount_height
         self.deskew = deskew
 
     def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
-        keep = non_ground(xyz, self.mount_height)
-        points = np.ascontiguousarray(xyz[keep], dtype=np.float64)
-        times = np.ascontiguousarray(t[keep], dtype=np.float64)
+        """The pose of a sweep from its points to register (non-ground) and their times."""
+        points = np.ascontiguousarray(xyz, dtype=np.float64)
+        times = np.ascontiguousarray(t, dtype=np.float64)
         if len(points) < 10:  # nothing to match: constant-velocity prediction
             self.icp.last_pose = self.icp.last_pose @ self.icp.last_delta
         else:
@@ -103,11 +102,10 @@ class KissOdometry:
 class Open3dOdometry:
     """Frame-to-frame point-to-plane ICP (Open3D), the paper's method (eq. 4-6)."""
 
-    def __init__(self, max_range: float, mount_height: float, voxel: float | None = None):
+    def __init__(self, max_range: float, voxel: float | None = None):
         from ..open3d_loader import open3d
 
         self.o3d = open3d()
-        self.mount_height = mount_height
         self.voxel = voxel or max(0.2, max_range / 320.0)
         self.prev = None
         self.pose = np.eye(4)
@@ -122,7 +120,7 @@ class Open3dOdometry:
 
     def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
         reg = self.o3d.pipelines.registration
-        cloud = self._cloud(xyz[non_ground(xyz, self.mount_height)])
+        cloud = self._cloud(xyz)
         if self.prev is not None and len(cloud.points) >= 10 and len(self.prev.points) >= 10:
             result = reg.registration_icp(
                 cloud,
@@ -141,16 +139,12 @@ class Open3dOdometry:
 
 
 def make_odometry(
-    method: str,
-    max_range: float,
-    mount_height: float,
-    threads: int = 0,
-    deskew_period: float | None = None,
+    method: str, max_range: float, threads: int = 0, deskew_period: float | None = None
 ):
     if method == "kiss-icp":
-        return KissOdometry(max_range, mount_height, threads, deskew=bool(deskew_period))
+        return KissOdometry(max_range, threads, deskew=bool(deskew_period))
     if method == "open3d":  # frame-to-frame as the paper: raw sweeps are registered as they are
-        return Open3dOdometry(max_range, mount_height)
+        return Open3dOdometry(max_range)
     raise ValueError(f"no odometry {method!r}")
 
 
@@ -162,17 +156,20 @@ def estimate_poses(
     *,
     threads: int = 0,
     deskew_period: float | None = None,
+    select: Callable[[object], np.ndarray] | None = None,
     on_frame: Callable[[object], None] | None = None,
 ) -> np.ndarray:
     """(N, 4, 4) sensor->world poses relative to the first sweep, streaming over `frames`
-    (objects with `.xyz` and `.t`). With `deskew_period` (s, the sweep period) raw sweeps are
-    motion-compensated by their point times (KISS-ICP; Open3D ICP registers sweeps as they
-    are, frame to frame, as the paper did). `on_frame(frame)` is called for each, after
-    registration."""
-    odo = make_odometry(method, max_range, mount_height, threads, deskew_period)
+    (objects with `.xyz` and `.t`). `select(frame)` is the (N,) mask of the points to register
+    (default: `non_ground` by the sensor's ground plane). With `deskew_period` (s, the sweep
+    period) raw sweeps are motion-compensated by their point times (KISS-ICP; Open3D ICP
+    registers sweeps as they are, frame to frame, as the paper did). `on_frame(frame)` is
+    called for each, after registration."""
+    odo = make_odometry(method, max_range, threads, deskew_period)
     poses: list[np.ndarray] = []
     for frame in frames:
-        poses.append(odo.register(frame.xyz, frame.t))
+        keep = select(frame) if select is not None else non_ground(frame.xyz, mount_height)
+        poses.append(odo.register(frame.xyz[keep], frame.t[keep]))
         if on_frame is not None:
             on_frame(frame)
     return np.stack(poses) if poses else np.zeros((0, 4, 4))

@@ -99,6 +99,7 @@ def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str
     lookup = tax.index_of(np.arange(int(tax.ids.max()) + 2))
     if reader.embedding_dim is not None:
         lookup = None
+    select = registration_mask(tax, lookup)
     hist = np.zeros(job["num_classes"], np.int64) if lookup is not None else None
 
     def count(frame) -> None:
@@ -134,6 +135,7 @@ def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str
             mount,
             threads=job.get("threads", 0),
             deskew_period=out["period_s"] if out["deskew"] else None,
+            select=select,
             on_frame=count,
         )
         if reader.has_poses and len(reader):
@@ -154,6 +156,24 @@ def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str
             seed=job["seed"],
         )
     return out
+
+
+def registration_mask(tax, lookup: np.ndarray | None):
+    """The points to register: not of a class that is a member of `ground` or `drivable`
+    (by label, or for an open-vocabulary point by its most similar class h*); None (the
+    geometric test) when the taxonomy has no such class."""
+    ground = tax.membership("ground") | tax.membership("drivable")
+    if not ground.any():
+        return None
+    table = tax.embedding_table.astype(np.float32)
+
+    def select(frame) -> np.ndarray:
+        if lookup is not None:
+            rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+            return (rows < 0) | ~ground[np.maximum(rows, 0)]
+        return ~ground[(frame.embedding.astype(np.float32) @ table.T).argmax(axis=1)]
+
+    return select
 
 
 def _label_histogram(reader, lookup: np.ndarray, hist: np.ndarray) -> None:
