@@ -1,0 +1,120 @@
+"""The training objective (paper eqs. 28-32, DESIGN.md "Reference HVAE").
+
+Per map: the masked mean over cells observed in x* of the cosine distance 1 - cos(x̂, x*)
+(eq. 31: the negative log-likelihood of a unit-variance Gaussian on the sphere, up to a
+constant), plus the KL of the oracle posterior to the prior (eq. 29) and the posterior-
+matching KL of the oracle posterior to the posterior-matching posterior (eq. 30), each summed
+over all latents and divided by the number of cells H·W. The batch loss is the mean over maps.
+
+Unobserved cells of x* (zero vectors, or all-zero counts) contribute nothing: they are outside
+the mask, and the prediction there is free.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def gaussian_kl(mu1: Tensor, logsig1: Tensor, mu2: Tensor, logsig2: Tensor) -> Tensor:
+    """Elementwise KL(N(mu1, sig1²) || N(mu2, sig2²)), computed in float32."""
+    mu1, logsig1, mu2, logsig2 = (t.float() for t in (mu1, logsig1, mu2, logsig2))
+    var_ratio = torch.exp(2.0 * (logsig1 - logsig2))
+    mean_term = (mu1 - mu2).square() * torch.exp(-2.0 * logsig2)
+    return 0.5 * (var_ratio + mean_term - 1.0) + (logsig2 - logsig1)
+
+
+def observed_mask(target: Tensor) -> Tensor:
+    """(B, H, W) bool: cells observed in a dense (B, D, H, W) or counts (B, C, H, W) map."""
+    return target.abs().amax(dim=1) > 0
+
+
+def cosine_similarity_map(
+    prediction: Tensor, target: Tensor, embedding_table: Tensor | None = None
+) -> Tensor:
+    """(B, H, W) cos(x̂, x*) for unit x̂ (B, D, H, W). Dense targets are unit or zero cells;
+    counts targets s (B, C, H, W) are scaled so Eᵀs is the unit cell, hence
+    cos = x̂ · Eᵀs = (E x̂) · s."""
+    prediction = prediction.float()
+    target = target.float()
+    if embedding_table is None:
+        return (prediction * target).sum(1)
+    projected = torch.einsum("cd,bdhw->bchw", embedding_table.float(), prediction)
+    return (projected * target).sum(1)
+
+
+NORM_EPS = 1e-6  # x̂ = y / max(|y|, eps), as torch.nn.functional.normalize
+
+
+def head_cosine_map(
+    features: Tensor,
+    weight: Tensor,
+    bias: Tensor,
+    target: Tensor,
+    embedding_table: Tensor | None = None,
+) -> Tensor:
+    """(B, H, W) cos(x̂, x*) for x̂ = normalise(W h + b), without forming the D-channel x̂.
+
+    The output layer and the cosine are both linear in their inputs, so with t = Eᵀs (counts)
+    or t = x* (dense): x̂·t = ((W h)·t + b·t) / |y| and |y|² = hᵀ(WᵀW)h + 2(Wᵀb)·h + b·b. On
+    counts the first term is ((E W) h + E b)·s: C·width work per cell instead of D·(width + C),
+    and no (B, D, H, W) tensor at all (about 50x faster for the `small` head on a CPU)."""
+    h = features.float()
+    w = weight.float().flatten(1)  # (D, width)
+    b = bias.float()
+    target = target.float()
+    if embedding_table is not None:
+        e = embedding_table.float()
+        num = (F.conv2d(h, (e @ w)[:, :, None, None], e @ b) * target).sum(1)
+    else:
+        projected = F.conv2d(target, w.t()[:, :, None, None])  # Wᵀx*: (B, width, H, W)
+        num = (h * projected).sum(1) + torch.einsum("d,bdhw->bhw", b, target)
+    gram = F.conv2d(h, (w.t() @ w)[:, :, None, None], 2.0 * (w.t() @ b))
+    sq_norm = (h * gram).sum(1) + b @ b
+    return num * sq_norm.clamp_min(NORM_EPS**2).rsqrt()
+
+
+def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
+    """(B,) mean of (B, H, W) values over the mask; 0 where a map has no masked cell."""
+    mask = mask.float()
+    return (values * mask).flatten(1).sum(1) / mask.flatten(1).sum(1).clamp_min(1.0)
+
+
+def masked_cosine_distance(
+    prediction: Tensor, target: Tensor, embedding_table: Tensor | None = None
+) -> Tensor:
+    """(B,) mean over cells observed in x* of 1 - cos(x̂, x*); 0 for a map with none."""
+    cos = cosine_similarity_map(prediction, target, embedding_table)
+    return masked_mean(1.0 - cos, observed_mask(target))
+
+
+@dataclass
+class LossTerms:
+    loss: Tensor  # scalar to minimise: mean over maps of cos + w·kl_prior + kl_pm
+    elbo: Tensor  # scalar: cos + kl_prior (the negative ELBO per cell, eq. 32)
+    cos_distance: Tensor  # scalar
+    kl_prior: Tensor  # scalar, nats per cell
+    kl_pm: Tensor  # scalar, nats per cell
+
+    def as_floats(self) -> dict[str, float]:
+        return {k: float(v.detach()) for k, v in vars(self).items()}
+
+
+def hvae_loss(
+    cos_distance: Tensor,
+    kl_prior: Tensor,
+    kl_pm: Tensor,
+    cells: int,
+    kl_weight: float = 1.0,
+) -> LossTerms:
+    """The loss of one batch from its (B,) masked cosine distances and (B,) KL sums over all
+    latents; `cells` = H·W. `kl_weight` scales the prior KL during an optional KL warm-up
+    (1 = the paper's objective)."""
+    cos = cos_distance.float().mean()
+    klp = (kl_prior.float() / cells).mean()
+    klm = (kl_pm.float() / cells).mean()
+    loss = cos + kl_weight * klp + klm
+    return LossTerms(loss=loss, elbo=cos + klp, cos_distance=cos, kl_prior=klp, kl_pm=klm)

@@ -1,0 +1,490 @@
+"""`bevbuild train`: fit the reference HVAE to WORKSPACE/bev/train.zarr.
+
+AdamW with a linear learning-rate warm-up, an EMA of the weights (used for sampling),
+gradient-norm clipping, and updates skipped when the gradient norm is not finite or at least
+the skip threshold (VDVAE's guard; the skip rate is logged, since a threshold below the
+typical gradient norm stalls training for good). CUDA when present, with bf16 autocast.
+
+Output `WORKSPACE/models/<name>/`: `checkpoint.pt` (model, EMA, optimizer, step and every RNG
+state; written atomically), `model.json` (config, the dataset it was trained on, hashes),
+`recipe.toml`, `log.jsonl` (one line per step) and `curves.png` (the paper's Figure 4).
+
+Resuming continues exactly: the data order is a function of (seed, step) and the RNG states
+are restored, so on a CPU with a fixed seed the losses after `--resume` equal those of an
+uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import hashlib
+import json
+import math
+import random
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .. import __version__
+from ..atomic import atomic_file, write_json, write_text
+from ..errors import BevbuildError
+from .config import ModelConfig, get_config
+from .vdvae import HVAE
+
+CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
+MODEL_FORMAT = "bevbuild-model/1"
+LOG_KEYS = ("loss", "elbo", "cos_distance", "kl_prior", "kl_pm")
+
+
+# ---- device and data --------------------------------------------------------------------------
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    """CUDA when present (for "auto"), else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def autocast(device: torch.device):
+    """bf16 autocast on CUDA; nothing on the CPU (float32 there, for exact resumes)."""
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
+    """The sample order of one epoch: a permutation fixed by (seed, epoch)."""
+    return np.random.default_rng([seed, epoch, 0x7EA1]).permutation(n)
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """Index batches for steps `start`, `start + 1`, ... (endless). Step s takes positions
+    s·B ... s·B + B - 1 of the concatenated epoch orders, so the batch of any step is known
+    without replaying the ones before it."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0):
+        self.n, self.batch_size, self.seed, self.start = n, batch_size, seed, start
+
+    def batch(self, step: int) -> list[int]:
+        out, pos = [], step * self.batch_size
+        while len(out) < self.batch_size:
+            epoch, offset = divmod(pos, self.n)
+            order = epoch_order(self.n, self.seed, epoch)
+            take = min(self.batch_size - len(out), self.n - offset)
+            out += order[offset : offset + take].tolist()
+            pos += take
+        return out
+
+    def __iter__(self) -> Iterator[list[int]]:
+        step = self.start
+        while True:
+            yield self.batch(step)
+            step += 1
+
+
+def open_training_dataset(path: Path, downsample: int):
+    """`BevDataset` over the store at `path` in its stored mode (counts or dense)."""
+    from ..dataset import BevDataset, open_dataset
+
+    path = Path(path)
+    if not path.exists():
+        raise BevbuildError("no training dataset; run `bevbuild accumulate` first", path)
+    store = open_dataset(path)
+    mode = "counts" if store.attrs.get("mode") == "counts" else "dense"
+    return BevDataset(path, downsample=downsample, mode=mode)
+
+
+def check_dataset(cfg: ModelConfig, dataset, path: Path | str, downsample: int) -> None:
+    """One-line errors for a dataset the config cannot train on."""
+    if len(dataset) == 0:
+        raise BevbuildError("the training dataset has no samples", path)
+    if int(dataset.dim) != cfg.dim:
+        raise BevbuildError(
+            f"dataset embeddings are {dataset.dim}-d but model config {cfg.name!r} is"
+            f" {cfg.dim}-d; pick a config of this D (--model-config, [model] config)",
+            path,
+        )
+    grid = int(dataset.grid_size)
+    if grid != cfg.image_size:
+        hint = ""
+        full = grid * downsample
+        if full % cfg.image_size == 0:
+            hint = f"; set [train] downsample = {full // cfg.image_size}"
+        raise BevbuildError(
+            f"dataset grid is {grid}x{grid} (downsample {downsample}) but model config"
+            f" {cfg.name!r} reads {cfg.image_size}x{cfg.image_size}{hint}",
+            path,
+        )
+
+
+# ---- checkpoints ------------------------------------------------------------------------------
+
+
+def _rng_state() -> dict:
+    np_state = np.random.get_state()  # noqa: NPY002 (the legacy global state, restored too)
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": [np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+        "python": random.getstate(),
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))  # noqa: NPY002
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def state_hash(state: dict[str, torch.Tensor]) -> str:
+    """A short hash of a state dict's tensors (the identity of a trained model)."""
+    h = hashlib.sha256()
+    for key in sorted(state):
+        t = state[key].detach().cpu().contiguous()
+        h.update(key.encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()[:16]
+
+
+def load_checkpoint(path: Path) -> dict:
+    """The checkpoint dict; a one-line BevbuildError when it is missing or corrupt."""
+    path = Path(path)
+    if not path.is_file():
+        raise BevbuildError("no checkpoint; train a model first (`bevbuild train`)", path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # zip, pickle and torch errors all mean the same to a user
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise BevbuildError(f"corrupt checkpoint ({reason[:120]})", path) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise BevbuildError(f"not a {CHECKPOINT_FORMAT} checkpoint", path)
+    return ckpt
+
+
+# ---- training ---------------------------------------------------------------------------------
+
+
+@dataclass
+class TrainState:
+    step: int = 0  # completed steps
+    skipped: int = 0  # skipped updates so far
+    elapsed_s: float = 0.0  # training wall time over all runs
+    last: dict = field(default_factory=dict)  # the last step's log record
+
+
+def lr_at(cfg: ModelConfig, step: int) -> float:
+    """Linear warm-up over `warmup_iters` steps, then constant (VDVAE)."""
+    return cfg.lr * min(1.0, (step + 1) / max(1, cfg.warmup_iters))
+
+
+def kl_weight_at(cfg: ModelConfig, step: int) -> float:
+    if cfg.kl_warmup_iters <= 0:
+        return 1.0
+    return min(1.0, (step + 1) / cfg.kl_warmup_iters)
+
+
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, model: torch.nn.Module, rate: float) -> None:
+    for pe, p in zip(ema.parameters(), model.parameters(), strict=True):
+        pe.lerp_(p.detach(), 1.0 - rate)
+    for be, b in zip(ema.buffers(), model.buffers(), strict=True):
+        be.copy_(b)
+
+
+def _read_log(path: Path, upto: int) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):
+            rec = json.loads(line)
+            if rec.get("step", 0) <= upto:
+                records.append(rec)
+    return records
+
+
+def fit(
+    model_dir: str | Path,
+    cfg: ModelConfig,
+    dataset,
+    *,
+    seed: int = 0,
+    steps: int | None = None,
+    minutes: float | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    workers: int = 0,
+    checkpoint_every: int = 200,
+    log_every: int = 10,
+    device: str = "auto",
+    dataset_info: dict | None = None,
+    recipe=None,
+) -> Path:
+    """Train `cfg` on `dataset` (BevDataset's interface) into `model_dir`. `steps` is the
+    total step count to reach (a resumed run continues towards it); `minutes` bounds this
+    run's wall time. Neither: the config's `iterations`."""
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = model_dir / "checkpoint.pt"
+    log_path = model_dir / "log.jsonl"
+    dev = pick_device(device)
+    table = dataset.embedding_table if dataset.mode == "counts" else None
+    info = {
+        "dim": int(dataset.dim),
+        "grid_size": int(dataset.grid_size),
+        "input_mode": dataset.mode,
+        "num_classes": int(dataset.num_classes),
+        "samples": len(dataset),
+        **(dataset_info or {}),
+    }
+
+    ckpt = None
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        if ckpt["config"] != cfg.to_dict():
+            raise BevbuildError(
+                f"the checkpoint is of model config {ckpt['config'].get('name')!r} with other"
+                " values; train afresh (without --resume) or pick that config",
+                ckpt_path,
+            )
+        for key in ("dim", "grid_size", "input_mode"):
+            if ckpt["dataset"].get(key) != info[key]:
+                raise BevbuildError(
+                    f"the checkpoint was trained on {key} {ckpt['dataset'].get(key)!r}, the"
+                    f" dataset has {info[key]!r}; train afresh (without --resume)",
+                    ckpt_path,
+                )
+
+    # Tiny gradients and Adam moments go subnormal on the CPU, and subnormal arithmetic is
+    # 10x slower there (measured: 11.9 s vs 1.0 s per `small` step). Flush them to zero.
+    torch.set_flush_denormal(True)
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 (for any code using the global RNG)
+    random.seed(seed)
+    model = HVAE(cfg, table).to(dev)
+    ema = copy.deepcopy(model).requires_grad_(False)
+    opt = torch.optim.AdamW(
+        model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.adam_betas
+    )
+    state = TrainState()
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        ema.load_state_dict(ckpt["ema"])
+        opt.load_state_dict(ckpt["optimizer"])
+        state = TrainState(ckpt["step"], ckpt["skipped"], ckpt["elapsed_s"], ckpt.get("last", {}))
+        _set_rng_state(ckpt["rng"])
+        records = _read_log(log_path, state.step)
+        write_text(log_path, "".join(json.dumps(r) + "\n" for r in records))
+    else:
+        for name in ("checkpoint.pt", "log.jsonl", "curves.png", "model.json"):
+            (model_dir / name).unlink(missing_ok=True)
+        log_path.touch()
+    if recipe is not None:
+        recipe.write_resolved(model_dir)
+
+    if steps is None and minutes is None:
+        steps = cfg.iterations
+    target = steps if steps is not None else math.inf
+    deadline = time.monotonic() + minutes * 60 if minutes is not None else math.inf
+
+    def save() -> None:
+        ema_state = ema.state_dict()
+        model_hash = state_hash(ema_state)
+        blob = {
+            "format": CHECKPOINT_FORMAT,
+            "step": state.step,
+            "skipped": state.skipped,
+            "elapsed_s": state.elapsed_s,
+            "last": state.last,
+            "config": cfg.to_dict(),
+            "dataset": info,
+            "model": model.state_dict(),
+            "ema": ema_state,
+            "optimizer": opt.state_dict(),
+            "rng": _rng_state(),
+            "seed": seed,
+            "model_hash": model_hash,
+        }
+        with atomic_file(ckpt_path, "wb") as f:
+            torch.save(blob, f)
+        write_json(model_dir / "model.json", _model_json(cfg, info, state, model_hash, seed, dev))
+        from .curves import plot_curves
+
+        plot_curves(log_path, model_dir / "curves.png", title=f"{cfg.name} on {info['samples']}")
+
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_sampler=StepBatches(len(dataset), cfg.batch_size, seed, state.step),
+        num_workers=workers,
+        pin_memory=dev.type == "cuda",
+        generator=torch.Generator().manual_seed(seed),  # keeps the global RNG untouched
+    )
+    bar, task = _progress(progress, target, state.step)
+    params = [p for p in model.parameters() if p.requires_grad]
+    run_start = time.monotonic()
+    t_last = run_start
+    log = open(log_path, "a")  # noqa: SIM115 (closed in finally)
+    try:
+        batches = iter(loader)
+        while state.step < target and time.monotonic() < deadline:
+            present, future = next(batches)
+            present = present.to(dev, non_blocking=True)
+            future = future.to(dev, non_blocking=True)
+            lr = lr_at(cfg, state.step)
+            for group in opt.param_groups:
+                group["lr"] = lr
+            kl_w = kl_weight_at(cfg, state.step)
+            model.train()
+            with autocast(dev):
+                terms = model.loss(present, future, kl_w)
+            opt.zero_grad(set_to_none=True)
+            terms.loss.backward()
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+            loss_ok = math.isfinite(float(terms.loss.detach()))
+            skipped = not (loss_ok and math.isfinite(grad_norm) and grad_norm < cfg.skip_threshold)
+            if not skipped:
+                opt.step()
+                ema_update(ema, model, cfg.ema_rate)
+            state.step += 1
+            state.skipped += int(skipped)
+            now = time.monotonic()
+            state.elapsed_s += now - t_last
+            t_last = now
+            record = {
+                "step": state.step,
+                **{k: round(v, 7) for k, v in terms.as_floats().items()},
+                "grad_norm": round(grad_norm, 5) if math.isfinite(grad_norm) else None,
+                "skipped": skipped,
+                "skip_rate": round(state.skipped / state.step, 5),
+                "lr": lr,
+                "kl_weight": kl_w,
+                "time_s": round(state.elapsed_s, 3),
+            }
+            state.last = record
+            log.write(json.dumps(record) + "\n")
+            if state.step % log_every == 0:
+                log.flush()
+            if bar is not None and (state.step % log_every == 0 or state.step >= target):
+                bar.update(
+                    task,
+                    completed=state.step,
+                    description=f"train  loss {record['loss']:.4f}"
+                    f"  cos {record['cos_distance']:.4f}  skip {record['skip_rate']:.1%}",
+                )
+            if state.step % checkpoint_every == 0:
+                log.flush()
+                save()
+    except KeyboardInterrupt:
+        # Keep what was done: the last completed step is a valid place to resume from.
+        log.flush()
+        if state.step:
+            save()
+        raise
+    finally:
+        log.close()
+        if bar is not None:
+            bar.stop()
+    if state.step and (ckpt is None or state.step != ckpt["step"]):
+        save()
+    elif not ckpt_path.exists():
+        save()
+    return model_dir
+
+
+def _model_json(cfg, info, state: TrainState, model_hash: str, seed: int, dev) -> dict:
+    return {
+        "format": MODEL_FORMAT,
+        "config": cfg.to_dict(),
+        "dataset": info,
+        "step": state.step,
+        "skipped": state.skipped,
+        "skip_rate": round(state.skipped / state.step, 5) if state.step else 0.0,
+        "train_minutes": round(state.elapsed_s / 60, 3),
+        "last": state.last,
+        "model_hash": model_hash,
+        "seed": seed,
+        "device": dev.type,
+        "version": __version__,
+    }
+
+
+def _progress(enabled: bool, target: float, start: int):
+    if not enabled:
+        return None, None
+    from ..progress import progress
+
+    bar = progress()
+    total = None if math.isinf(target) else int(target)
+    task = bar.add_task("train", total=total, completed=start)
+    bar.start()
+    return bar, task
+
+
+def dataset_fingerprint(path: Path, dataset) -> str:
+    """A short hash of what the training dataset is: its recipe hash, size and shape."""
+    attrs = dict(getattr(dataset, "attrs", {}) or {})
+    blob = json.dumps(
+        [attrs.get("recipe_hash"), attrs.get("version"), len(dataset), dataset.grid_size,
+         dataset.dim, dataset.mode],
+        default=str,
+    )  # fmt: skip
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def train(
+    ws,
+    recipe,
+    *,
+    model_config: str | None = None,
+    steps: int | None = None,
+    minutes: float | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Train the recipe's model on WORKSPACE/bev/train.zarr into ws.model(recipe.model.name).
+
+    `model_config` overrides `[model] config`; `steps`/`minutes` override `[train]`'s."""
+    cfg = get_config(model_config or recipe.model.config)
+    if recipe.train.batch_size is not None:
+        cfg = cfg.replace(batch_size=recipe.train.batch_size)
+    downsample = recipe.train.downsample
+    path = ws.dataset("train")
+    dataset = open_training_dataset(path, downsample)
+    check_dataset(cfg, dataset, path, downsample)
+    if steps is None and minutes is None:
+        steps, minutes = recipe.train.steps, recipe.train.minutes
+    info = {
+        "path": str(path),
+        "downsample": downsample,
+        "hash": dataset_fingerprint(path, dataset),
+        "recipe_hash": (getattr(dataset, "attrs", {}) or {}).get("recipe_hash"),
+        "embedding_model": (getattr(dataset, "attrs", {}) or {}).get("embedding_model"),
+    }
+    return fit(
+        ws.model(recipe.model.name),
+        cfg,
+        dataset,
+        seed=recipe.seed,
+        steps=steps,
+        minutes=minutes,
+        resume=resume,
+        progress=progress,
+        workers=recipe.train.workers,
+        checkpoint_every=recipe.train.checkpoint_every,
+        log_every=recipe.train.log_every,
+        dataset_info=info,
+        recipe=recipe,
+    )

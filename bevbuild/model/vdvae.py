@@ -1,0 +1,342 @@
+"""The reference HVAE: VDVAE (Child 2021) with a posterior-matching encoder (paper §4, Fig. 3).
+
+Two encoders of the same structure read the maps: the oracle encoder reads x* (past->future),
+the posterior-matching encoder reads x (past->present). A single top-down decoder runs from
+the coarsest resolution to the map resolution; each of its blocks holds a prior head
+p(z_k | z_>k), an oracle posterior head q(z_k | z_>k, x*) and a posterior-matching head
+q_pm(z_k | z_>k, x), all diagonal Gaussians over `zdim` latent channels at the block's
+resolution. The output is a 1x1 convolution to D channels followed by L2 normalisation, so
+every output cell is a unit embedding.
+
+Inputs come dense, (B, D, H, W), or as scaled class counts, (B, C, H, W) with
+`einsum("bchw,cd->bdhw", counts, E)` the dense map. The encoders' first convolution is linear
+in its input, so on counts it runs with its kernel composed with E: the same result, D/C times
+cheaper (see `FirstConv`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .config import DecoderLayer, ModelConfig
+from .loss import (
+    NORM_EPS,
+    LossTerms,
+    gaussian_kl,
+    head_cosine_map,
+    hvae_loss,
+    masked_mean,
+    observed_mask,
+)
+
+
+def _conv(cin: int, cout: int, k: int, scale: float = 1.0, zero: bool = False) -> nn.Conv2d:
+    conv = nn.Conv2d(cin, cout, k, padding=k // 2)
+    if zero:
+        nn.init.zeros_(conv.weight)
+        nn.init.zeros_(conv.bias)
+    elif scale != 1.0:
+        with torch.no_grad():
+            conv.weight.mul_(scale)
+    return conv
+
+
+class Block(nn.Module):
+    """Residual bottleneck block: GELU then conv 1x1 (in->mid), 3x3, 3x3 (mid->mid), 1x1
+    (mid->out); the 3x3s become 1x1 at resolutions of 2 and below. `last_scale` shrinks the
+    last layer's initial weights (1/sqrt(depth) in VDVAE) so deep stacks start near identity;
+    `zero_last` starts it at zero."""
+
+    def __init__(
+        self,
+        cin: int,
+        mid: int,
+        cout: int,
+        *,
+        residual: bool,
+        use_3x3: bool,
+        down: int | None = None,
+        last_scale: float = 1.0,
+        zero_last: bool = False,
+    ):
+        super().__init__()
+        k = 3 if use_3x3 else 1
+        self.residual = residual
+        self.down = down
+        self.c1 = _conv(cin, mid, 1)
+        self.c2 = _conv(mid, mid, k)
+        self.c3 = _conv(mid, mid, k)
+        self.c4 = _conv(mid, cout, 1, scale=last_scale, zero=zero_last)
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.c1(F.gelu(x))
+        h = self.c2(F.gelu(h))
+        h = self.c3(F.gelu(h))
+        h = self.c4(F.gelu(h))
+        out = x + h if self.residual else h
+        if self.down:
+            out = F.avg_pool2d(out, self.down)
+        return out
+
+
+class FirstConv(nn.Module):
+    """3x3 convolution from D input channels. On counts input (B, C, H, W) with the table E
+    (C, D) it convolves with the kernel W·Eᵀ (width, C, 3, 3): conv(Eᵀs, W) = conv(s, W·Eᵀ)
+    because convolution is linear and zero padding maps to zero padding."""
+
+    def __init__(self, dim: int, width: int):
+        super().__init__()
+        self.conv = nn.Conv2d(dim, width, 3, padding=1)
+
+    def forward(self, x: Tensor, embedding_table: Tensor | None = None) -> Tensor:
+        if embedding_table is None:
+            return self.conv(x)
+        weight = torch.einsum("wdij,cd->wcij", self.conv.weight, embedding_table)
+        return F.conv2d(x, weight, self.conv.bias, padding=1)
+
+
+class Encoder(nn.Module):
+    """Bottom-up encoder per the block string; returns the last activation at each resolution."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        widths = cfg.widths
+        layers = cfg.encoder_layers
+        scale = math.sqrt(1.0 / len(layers))
+        self.first = FirstConv(cfg.dim, widths[cfg.image_size])
+        self.blocks = nn.ModuleList()
+        self.adapt = nn.ModuleDict()  # 1x1 width changes between resolutions
+        for layer in layers:
+            w = widths[layer.res]
+            mid = max(1, int(w * cfg.bottleneck_multiple))
+            self.blocks.append(
+                Block(
+                    w, mid, w, residual=True, use_3x3=layer.res > 2, down=layer.down,
+                    last_scale=scale,
+                )
+            )  # fmt: skip
+            if layer.down:
+                out_res = layer.res // layer.down
+                if widths[out_res] != w:
+                    self.adapt[str(out_res)] = _conv(w, widths[out_res], 1)
+
+    def forward(self, x: Tensor, embedding_table: Tensor | None = None) -> dict[int, Tensor]:
+        h = self.first(x, embedding_table)
+        acts = {h.shape[-1]: h}
+        for block in self.blocks:
+            h = block(h)
+            res = h.shape[-1]
+            if block.down and str(res) in self.adapt:
+                h = self.adapt[str(res)](h)
+            acts[res] = h
+        return acts
+
+
+@dataclass
+class BlockStats:
+    kl_prior: Tensor | None  # (B,) KL(q_oracle || p) summed over the block's latents
+    kl_pm: Tensor | None  # (B,) KL(q_oracle || q_pm)
+
+
+class DecoderBlock(nn.Module):
+    """One top-down block: prior head, oracle and posterior-matching posterior heads, the
+    latent projection and a residual block."""
+
+    def __init__(self, cfg: ModelConfig, layer: DecoderLayer, n_blocks: int):
+        super().__init__()
+        widths = cfg.widths
+        w = widths[layer.res]
+        mid = max(1, int(w * cfg.bottleneck_multiple))
+        use_3x3 = layer.res > 2
+        scale = math.sqrt(1.0 / n_blocks)
+        self.res = layer.res
+        self.mixin = layer.mixin
+        self.zdim = cfg.zdim
+        z = cfg.zdim
+        self.prior = Block(w, mid, 2 * z + w, residual=False, use_3x3=use_3x3, zero_last=True)
+        self.posterior = Block(2 * w, mid, 2 * z, residual=False, use_3x3=use_3x3)
+        self.posterior_pm = Block(2 * w, mid, 2 * z, residual=False, use_3x3=use_3x3)
+        self.z_proj = _conv(z, w, 1, scale=scale)
+        self.resnet = Block(w, mid, w, residual=True, use_3x3=use_3x3, last_scale=scale)
+        self.mix = None
+        if layer.mixin is not None and widths[layer.mixin] != w:
+            self.mix = _conv(widths[layer.mixin], w, 1)
+
+    def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        return out[:, : self.zdim], out[:, self.zdim :]
+
+    def forward(
+        self,
+        x: Tensor,
+        act: Tensor | None,
+        act_pm: Tensor | None,
+        source: str,
+        temperature: float,
+    ) -> tuple[Tensor, BlockStats]:
+        """`source`: which distribution z is drawn from: "oracle" (training), "pm"
+        (conditional sampling) or "prior" (unconditional, at `temperature`)."""
+        p = self.prior(x)
+        zd = self.zdim
+        p_mu, p_logsig, x_prior = p[:, :zd], p[:, zd : 2 * zd], p[:, 2 * zd :]
+        x = x + x_prior
+        kl_prior = kl_pm = None
+        if source == "oracle":
+            q_mu, q_logsig = self._split(self.posterior(torch.cat([x, act], 1)))
+            z = q_mu + torch.exp(q_logsig) * torch.randn_like(q_mu)
+            kl_prior = gaussian_kl(q_mu, q_logsig, p_mu, p_logsig).flatten(1).sum(1)
+            if act_pm is not None:
+                m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([x, act_pm], 1)))
+                kl_pm = gaussian_kl(q_mu, q_logsig, m_mu, m_logsig).flatten(1).sum(1)
+        elif source == "pm":
+            m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([x, act_pm], 1)))
+            z = m_mu + torch.exp(m_logsig) * torch.randn_like(m_mu)
+        elif source == "prior":
+            z = p_mu + torch.exp(p_logsig) * torch.randn_like(p_mu) * temperature
+        else:
+            raise ValueError(f"unknown latent source {source!r}")
+        x = x + self.z_proj(z)
+        x = self.resnet(x)
+        return x, BlockStats(kl_prior, kl_pm)
+
+
+class Decoder(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        widths = cfg.widths
+        layers = cfg.decoder_layers
+        self.image_size = cfg.image_size
+        self.blocks = nn.ModuleList(DecoderBlock(cfg, layer, len(layers)) for layer in layers)
+        resolutions = sorted({layer.res for layer in layers})
+        # Learned per-resolution starting states (VDVAE's bias_xs).
+        self.biases = nn.ParameterDict(
+            {
+                str(r): nn.Parameter(torch.zeros(1, widths[r], r, r))
+                for r in resolutions
+                if r <= cfg.no_bias_above
+            }
+        )
+        self.widths = {r: widths[r] for r in resolutions}
+        w = widths[cfg.image_size]
+        self.gain = nn.Parameter(torch.ones(1, w, 1, 1))
+        self.bias = nn.Parameter(torch.zeros(1, w, 1, 1))
+        self.out = nn.Conv2d(w, cfg.dim, 1)
+
+    def _start(self, res: int, batch: int, like: Tensor) -> Tensor:
+        if str(res) in self.biases:
+            return self.biases[str(res)].expand(batch, -1, -1, -1).to(like.dtype)
+        return like.new_zeros(batch, self.widths[res], res, res)
+
+    def forward(
+        self,
+        batch: int,
+        acts: dict[int, Tensor] | None,
+        acts_pm: dict[int, Tensor] | None,
+        source: str,
+        temperature: float = 1.0,
+    ) -> tuple[Tensor, list[BlockStats]]:
+        like = next(self.parameters())
+        states: dict[int, Tensor] = {}
+        stats: list[BlockStats] = []
+        for block in self.blocks:
+            x = states.get(block.res)
+            if x is None:
+                x = self._start(block.res, batch, like)
+            if block.mixin is not None:
+                up = states[block.mixin]
+                if block.mix is not None:
+                    up = block.mix(up)
+                x = x + F.interpolate(up, scale_factor=block.res // block.mixin, mode="nearest")
+            act = acts[block.res] if acts is not None else None
+            act_pm = acts_pm[block.res] if acts_pm is not None else None
+            x, s = block(x, act, act_pm, source, temperature)
+            states[block.res] = x
+            stats.append(s)
+        return states[self.image_size] * self.gain + self.bias, stats
+
+    def project(self, features: Tensor) -> Tensor:
+        """Output cells: the 1x1 convolution to D channels, then L2 normalisation."""
+        return F.normalize(self.out(features), dim=1, eps=NORM_EPS)
+
+
+@dataclass
+class ForwardOutput:
+    features: Tensor  # (B, width, H, W) decoder output before the 1x1 head
+    kl_prior: Tensor  # (B,) sum over blocks of KL(q_oracle || p)
+    kl_pm: Tensor  # (B,) sum over blocks of KL(q_oracle || q_pm)
+
+
+class HVAE(nn.Module):
+    """VDVAE with a posterior-matching encoder. `embedding_table` (C, D) is set for models
+    trained on counts datasets: inputs and targets are then (B, C, H, W) scaled counts."""
+
+    def __init__(self, cfg: ModelConfig, embedding_table: Tensor | None = None):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(cfg)  # oracle: reads x*
+        self.encoder_pm = Encoder(cfg)  # posterior matching: reads x
+        self.decoder = Decoder(cfg)
+        if embedding_table is not None:
+            embedding_table = torch.as_tensor(embedding_table, dtype=torch.float32)
+            if embedding_table.ndim != 2 or embedding_table.shape[1] != cfg.dim:
+                raise ValueError(f"embedding table {tuple(embedding_table.shape)} is not (C, D)")
+        self.register_buffer("embedding_table", embedding_table, persistent=True)
+
+    @property
+    def input_mode(self) -> str:
+        return "counts" if self.embedding_table is not None else "dense"
+
+    @property
+    def in_channels(self) -> int:
+        et = self.embedding_table
+        return self.cfg.dim if et is None else et.shape[0]
+
+    def forward(self, present: Tensor, future: Tensor) -> ForwardOutput:
+        """Training pass: z from the oracle posterior of x*, with both KL terms."""
+        acts = self.encoder(future, self.embedding_table)
+        acts_pm = self.encoder_pm(present, self.embedding_table)
+        features, stats = self.decoder(future.shape[0], acts, acts_pm, "oracle")
+        kl_prior = torch.stack([s.kl_prior for s in stats]).sum(0)
+        kl_pm = torch.stack([s.kl_pm for s in stats]).sum(0)
+        return ForwardOutput(features, kl_prior, kl_pm)
+
+    def loss(self, present: Tensor, future: Tensor, kl_weight: float = 1.0) -> LossTerms:
+        """The training objective of a batch (see `loss.py`)."""
+        out = self(present, future)
+        cos = head_cosine_map(
+            out.features, self.decoder.out.weight, self.decoder.out.bias, future,
+            self.embedding_table,
+        )  # fmt: skip
+        dist = masked_mean(1.0 - cos, observed_mask(future))
+        cells = future.shape[-2] * future.shape[-1]
+        return hvae_loss(dist, out.kl_prior, out.kl_pm, cells, kl_weight)
+
+    def project(self, features: Tensor) -> Tensor:
+        return self.decoder.project(features)
+
+    def reconstruct(self, future: Tensor) -> Tensor:
+        """x̂* decoded from the oracle posterior of x* (a diagnostic: the upper bound)."""
+        acts = self.encoder(future, self.embedding_table)
+        return self.project(self.decoder(future.shape[0], acts, None, "oracle")[0])
+
+    def sample(self, present: Tensor, n: int = 1) -> Tensor:
+        """(B, n, D, H, W): n draws per map from the posterior-matching encoder, in one
+        batched decoder pass (the encoder runs once per map)."""
+        b = present.shape[0]
+        acts_pm = self.encoder_pm(present, self.embedding_table)
+        acts_pm = {r: a.repeat_interleave(n, dim=0) for r, a in acts_pm.items()}
+        features, _ = self.decoder(b * n, None, acts_pm, "pm")
+        pred = self.project(features)
+        return pred.view(b, n, *pred.shape[1:])
+
+    def unconditional(self, n: int, temperature: float = 0.8) -> Tensor:
+        """(n, D, H, W) drawn from the prior, latents scaled by `temperature`."""
+        return self.project(self.decoder(n, None, None, "prior", temperature)[0])
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
