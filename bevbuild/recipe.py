@@ -104,13 +104,13 @@ class ModelSection(Section):
 
 
 class TrainConfig(Section):
-    steps: int | None = Field(None, gt=0)  # stop after this many steps
-    minutes: float | None = Field(None, gt=0)  # or after this much wall time
-    batch_size: int = Field(8, gt=0)
+    steps: int | None = Field(None, gt=0)  # total steps to reach (neither: the config's)
+    minutes: float | None = Field(None, gt=0)  # or stop after this much wall time of a run
+    batch_size: int | None = Field(None, gt=0)  # maps per step; default the model config's
     workers: int = Field(0, ge=0)  # DataLoader workers
     downsample: int = Field(1, ge=1)  # train on maps pooled by this factor
-    log_every: int = Field(10, gt=0)
-    checkpoint_every: int = Field(200, gt=0)
+    log_every: int = Field(10, gt=0)  # steps between progress-bar updates
+    checkpoint_every: int = Field(200, gt=0)  # steps between checkpoints (and at the end)
 
 
 class BenchmarkConfig(Section):
