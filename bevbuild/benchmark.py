@@ -78,6 +78,16 @@ def _inputs(ws, recipe, queries: list[str]) -> Inputs:
         raise BevbuildError("no thresholds; run `bevbuild fit-thresholds`", ws.thresholds)
     thresholds = json.loads(ws.thresholds.read_text())
     missing = [q for q in queries if q not in thresholds.get("queries", {})]
+    unfit = {
+        q: thresholds.get("skipped", {})[q] for q in missing if q in thresholds.get("skipped", {})
+    }
+    if unfit:
+        q, why = next(iter(unfit.items()))
+        raise BevbuildError(
+            f"no threshold for {q!r}: fit-thresholds found {why}; benchmark other queries"
+            " ([benchmark] queries) or build a dataset that has them",
+            ws.thresholds,
+        )
     if missing:
         raise BevbuildError(
             f"no threshold for {', '.join(map(repr, missing))}; run `bevbuild fit-thresholds"
@@ -178,12 +188,14 @@ def score_split(
     model_input: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
     device: str | torch.device = "cpu",
     keep: int = 0,
+    indices: list[int] | None = None,
     progress_bar=None,
     description: str = "",
 ) -> tuple[dict, list[dict]]:
     """Score `methods` ({name: (method, deterministic)}) on every sample of `pairs`.
 
-    Returns ({name: summary}, examples): `examples` holds, for the first `keep` samples,
+    `indices`: the samples to score (default all). Returns ({name: summary}, examples):
+    `examples` holds, for the first `keep` samples scored,
     x, x* and the first draw of each method as dense (D, H, W) tensors for figures.
     """
     n_values = best_of_n_values(samples)
@@ -197,8 +209,9 @@ def score_split(
         for name, (_, deterministic) in methods.items()
     }
     examples: list[dict] = []
-    task = progress_bar.add_task(description, total=len(pairs)) if progress_bar else None
-    for i in range(len(pairs)):
+    indices = list(range(len(pairs))) if indices is None else list(indices)
+    task = progress_bar.add_task(description, total=len(indices)) if progress_bar else None
+    for order, i in enumerate(indices):
         present, future = (t[None].to(device) for t in pairs[i])
         x = _dense(present, tab, mode)
         xs = _dense(future, tab, mode)
@@ -206,7 +219,7 @@ def score_split(
         masks = {"all": seen_future, "unobs": seen_future & ~(x != 0).any(dim=1)}
         target = torch.einsum("bdhw,qd->bqhw", xs, q_emb) > tau[None, :, None, None]
         inp = model_input(present, x) if model_input is not None else x
-        example = {"present": x[0].cpu(), "future": xs[0].cpu()} if i < keep else None
+        example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
         per_map = max(1, int(xs[0].numel()) * 4)
         for name, (method, deterministic) in methods.items():
             score = scores[name]
@@ -302,6 +315,7 @@ def benchmark(
             pairs = _open_pairs(path, int(predictor.downsample))
             _check_compatible(pairs, predictor, path)
             table = _table(pairs)
+            indices = evenly_spaced(len(pairs), cfg.max_samples)
             torch.manual_seed(recipe.seed)
             summary, examples = score_split(
                 pairs,
@@ -312,11 +326,16 @@ def benchmark(
                 model_input=_model_input(predictor, pairs),
                 device=dev,
                 keep=cfg.figures,
+                indices=indices,
                 progress_bar=bar,
                 description=f"benchmark {split}",
             )
             attrs = dict(getattr(pairs, "attrs", {}))
-            results["splits"][split] = {"samples": len(pairs), "methods": summary}
+            results["splits"][split] = {
+                "samples": len(indices),
+                "dataset_samples": len(pairs),
+                "methods": summary,
+            }
             results["hashes"]["datasets"][split] = {
                 "recipe_hash": attrs.get("recipe_hash"),
                 "samples": len(pairs),
@@ -328,6 +347,13 @@ def benchmark(
         unconditional = predictor.unconditional(8, 0.8).cpu()
     write_report(ws.report(name), recipe, results, inputs, figures, table, unconditional)
     return results
+
+
+def evenly_spaced(n: int, limit: int | None) -> list[int]:
+    """All of range(n), or `limit` indices spread evenly over it (first and last included)."""
+    if limit is None or limit >= n:
+        return list(range(n))
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, limit)})
 
 
 def _table(pairs) -> torch.Tensor | None:
@@ -425,7 +451,7 @@ def markdown_table(results: dict) -> str:
     lines.append("not in x (Unobs.); definitions in docs/metrics.md.")
     for split, res in results["splits"].items():
         methods = res["methods"]
-        lines += ["", f"## {split} ({res['samples']} samples)", ""]
+        lines += ["", f"## {split} ({_count(res)})", ""]
         head = ["query", "mask", *[f"n = {n}" for n in n_values], *BASELINES]
         lines.append("| " + " | ".join(head) + " |")
         lines.append("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
@@ -449,6 +475,11 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _count(res: dict) -> str:
+    n, total = res["samples"], res.get("dataset_samples", res["samples"])
+    return f"{n} samples" if n == total else f"{n} of {total} samples, evenly spaced"
+
+
 def _fmt3(v) -> str:
     return "—" if v is None else f"{v:.3f}"
 
@@ -460,10 +491,7 @@ def rich_tables(results: dict) -> list:
     n_values = results["n_values"]
     out = []
     for split, res in results["splits"].items():
-        t = Table(
-            title=f"{split}: IoU (%) best of n, model {results['model']!r}"
-            f" ({res['samples']} samples)"
-        )
+        t = Table(title=f"{split}: IoU (%) best of n, model {results['model']!r} ({_count(res)})")
         t.add_column("query")
         t.add_column("mask")
         for n in n_values:

@@ -118,6 +118,7 @@ class BenchmarkConfig(Section):
     queries: list[str] = PAPER_QUERIES
     splits: list[str] | None = None  # evaluation splits to score; default every non-train split
     figures: int = Field(4, ge=0)  # qualitative examples per split
+    max_samples: int | None = Field(None, gt=0)  # score this many per split, evenly spaced
 
 
 class Recipe(Section):

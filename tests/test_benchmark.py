@@ -300,6 +300,36 @@ def test_benchmark_command_prints_the_table(bench_trained, tmp_path, capsys):
     assert not (ws.report("tiny") / "unconditional.png").exists()  # figures = 0
 
 
+def test_max_samples_scores_an_evenly_spaced_subset(bench_trained, tmp_path):
+    ws, _, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    recipe = bench_model_recipe(benchmark={"samples": 2, "figures": 0, "max_samples": 2})
+    results = bm.benchmark(ws, recipe, progress=False)
+    split = results["splits"]["urban"]
+    assert (split["samples"], split["dataset_samples"]) == (2, 3)
+    for counts in split["methods"]["present"]["scored"].values():
+        assert max(counts["all"]) <= 2
+    assert (
+        "## urban (2 of 3 samples, evenly spaced)" in (ws.report("tiny") / "table.md").read_text()
+    )
+    assert bm.evenly_spaced(10, 4) == [0, 3, 6, 9]
+    assert bm.evenly_spaced(3, None) == bm.evenly_spaced(3, 5) == [0, 1, 2]
+    assert bm.evenly_spaced(7, 1) == [0]
+
+
+def test_a_query_without_a_threshold_names_the_reason(scored_ws, tmp_path):
+    from bevbuild.workspace import Workspace
+
+    ws, recipe, inputs = scored_ws
+    data = json.loads(ws.thresholds.read_text())
+    data["queries"].pop("road marking")
+    data["skipped"] = {"road marking": "no member cells among the observed cells of split 'train'"}
+    other = Workspace(tmp_path)
+    other.thresholds.write_text(json.dumps(data))
+    with pytest.raises(Exception, match="fit-thresholds found no member cells"):
+        bm._inputs(other, recipe, QUERIES)
+
+
 def test_a_dataset_the_model_cannot_read_is_an_error(bench_trained, tmp_path):
     from _fixtures_bench import bench_scene_counts, bench_write_dataset
 

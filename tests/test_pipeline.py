@@ -169,3 +169,51 @@ def test_run_command_prints_the_benchmark_table(bench_trained, tmp_path, capsys)
     assert rc == 0
     assert "up to date, skipped" in out and "stages run: none" in out
     assert "urban: IoU (%) best of n" in out and "mIoU" in out
+
+
+TINY_WORLD = {
+    "name": "tiny-world",
+    "splits": {"train": ["t-a"], "urban": ["t-e"]},
+    "world": {
+        "sensor": {"channels": 16, "azimuth_steps": 256, "max_range_m": 30.0},
+        "sequences": [
+            {"name": "t-a", "scenario": "town", "seed": 1, "frames": 60},
+            {"name": "t-e", "scenario": "town", "seed": 101, "frames": 50},
+        ],
+    },
+    "accumulate": {
+        "poses": "gt",
+        "grid_size": 16,
+        "resolution_m": 2.0,
+        "past_horizon_m": 5.0,
+        "future_horizon_m": 10.0,
+        "spacing_m": 2.0,
+        "augment": {"copies": 1},
+    },
+    "model": {"name": "tiny", "config": "tiny"},
+    "train": {"steps": 4},
+    "benchmark": {"samples": 2, "figures": 1},
+}
+
+
+def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(tmp_path, capsys):
+    import tomli_w
+
+    recipe = tmp_path / "tiny.toml"
+    recipe.write_text(tomli_w.dumps(TINY_WORLD))
+    args = ["-w", str(tmp_path / "ws"), "-p", str(recipe), "run"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "stages run: world, accumulate, thresholds, train, benchmark" in out
+    assert "urban: IoU (%) best of n, model 'tiny'" in out  # the table, printed at the end
+    report = tmp_path / "ws" / "reports" / "tiny" / "results.json"
+    first = json.loads(report.read_text())
+    assert set(first["splits"]["urban"]["methods"]) == {"hvae", "present", "nearest"}
+    assert main(args) == 0
+    assert "stages run: none" in capsys.readouterr().out
+    # New thresholds change the benchmark's input, not the model's.
+    changed = {**TINY_WORLD, "thresholds": {"member_fraction": 0.4}}
+    recipe.write_text(tomli_w.dumps(changed))
+    assert main(args) == 0
+    assert "stages run: thresholds, benchmark" in capsys.readouterr().out
+    assert json.loads(report.read_text())["hashes"]["thresholds"] != first["hashes"]["thresholds"]
