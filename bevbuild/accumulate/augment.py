@@ -45,17 +45,21 @@ def sample_augmentations(rng: np.random.Generator, n: int, config, span_m: float
     return out.astype(np.float32)
 
 
-def apply(xy: np.ndarray, params: np.ndarray, span_m: float) -> np.ndarray:
-    """(N, 2) ego-frame coordinates -> augmented coordinates (float64)."""
+def apply_xy(x: np.ndarray, y: np.ndarray, params: np.ndarray, span_m: float):
+    """Ego-frame x, y (N,) -> augmented x, y (float64)."""
     rot, tx, ty, zoom, wx, wy = (float(v) for v in np.asarray(params, np.float32))
-    c, s = np.cos(rot), np.sin(rot)
-    x = zoom * (c * xy[:, 0] - s * xy[:, 1] + tx)
-    y = zoom * (s * xy[:, 0] + c * xy[:, 1] + ty)
+    c, s = zoom * np.cos(rot), zoom * np.sin(rot)
+    x, y = c * x - s * y + zoom * tx, s * x + c * y + zoom * ty
     if wx:
         x = x + wx * np.maximum(0.0, 1.0 - (2.0 * x / span_m) ** 2)
     if wy:
         y = y + wy * np.maximum(0.0, 1.0 - (2.0 * y / span_m) ** 2)
-    return np.stack([x, y], axis=1)
+    return x, y
+
+
+def apply(xy: np.ndarray, params: np.ndarray, span_m: float) -> np.ndarray:
+    """(N, 2) ego-frame coordinates -> augmented coordinates (float64)."""
+    return np.stack(apply_xy(xy[:, 0], xy[:, 1], params, span_m), axis=1)
 
 
 def is_identity(params: np.ndarray) -> bool:

@@ -156,11 +156,15 @@ class FineMap:
                 emb = emb[keep]
         return FineMap(keys, count, sx, sy, self.cell, emb)
 
-    def centroids(self) -> np.ndarray:
-        """(n, 2) world x, y of each entry's points' centroid."""
+    def centroid_xy(self) -> tuple[np.ndarray, np.ndarray]:
+        """World x and y (n,) of each entry's points' centroid."""
         ix, iy = key_cells(self.keys)
         n = self.count * _Q
-        return np.stack([-(ix + self.sx / n) * self.cell, -(iy + self.sy / n) * self.cell], axis=1)
+        return -(ix + self.sx / n) * self.cell, -(iy + self.sy / n) * self.cell
+
+    def centroids(self) -> np.ndarray:
+        """(n, 2) world x, y of each entry's points' centroid."""
+        return np.stack(self.centroid_xy(), axis=1)
 
 
 def _segment_sum(inv: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
@@ -174,18 +178,23 @@ def _segment_sum(inv: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def world_to_ego(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+def world_to_ego_xy(x: np.ndarray, y: np.ndarray, pose: np.ndarray):
     """World x, y -> the present frame's heading-up plane: translate to the sensor, undo yaw.
 
     Only the yaw of the pose is used (a BEV is a projection along the world vertical).
     """
     yaw = np.arctan2(pose[1, 0], pose[0, 0])
     c, s = np.cos(yaw), np.sin(yaw)
-    dx, dy = xy[:, 0] - pose[0, 3], xy[:, 1] - pose[1, 3]
-    return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+    dx, dy = x - pose[0, 3], y - pose[1, 3]
+    return c * dx + s * dy, c * dy - s * dx
 
 
-def cell_index(xy: np.ndarray, grid: int, resolution: float) -> np.ndarray:
+def world_to_ego(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(N, 2) world x, y -> (N, 2) ego frame, heading up (see `world_to_ego_xy`)."""
+    return np.stack(world_to_ego_xy(xy[:, 0], xy[:, 1], pose), axis=1)
+
+
+def cell_index_xy(x: np.ndarray, y: np.ndarray, grid: int, resolution: float) -> np.ndarray:
     """(N,) flat cell index i * W + j of ego-frame points, -1 outside the grid.
 
     i = H/2 - ceil(x / res): rounding the point before adding H/2 keeps a point just inside a
@@ -193,23 +202,27 @@ def cell_index(xy: np.ndarray, grid: int, resolution: float) -> np.ndarray:
     """
     half = grid / 2
     if grid % 2 == 0:
-        i = half - np.ceil(xy[:, 0] / resolution)
-        j = half - np.ceil(xy[:, 1] / resolution)
+        i = half - np.ceil(x / resolution)
+        j = half - np.ceil(y / resolution)
     else:
-        i = np.floor(half - xy[:, 0] / resolution)
-        j = np.floor(half - xy[:, 1] / resolution)
+        i = np.floor(half - x / resolution)
+        j = np.floor(half - y / resolution)
     ok = (i >= 0) & (i < grid) & (j >= 0) & (j < grid)
     return np.where(ok, i * grid + j, -1).astype(np.int64)
+
+
+def cell_index(xy: np.ndarray, grid: int, resolution: float) -> np.ndarray:
+    return cell_index_xy(xy[:, 0], xy[:, 1], grid, resolution)
 
 
 def bin_counts(
     cells: np.ndarray, labels: np.ndarray, weights: np.ndarray, grid: int, num_classes: int
 ) -> np.ndarray:
     """(H, W, C) float64 per-cell class counts of entries at flat `cells` (-1 = outside)."""
-    ok = cells >= 0
-    flat = cells[ok] * num_classes + labels[ok]
-    out = np.bincount(flat, weights=weights[ok], minlength=grid * grid * num_classes)
-    return out.reshape(grid, grid, num_classes)
+    dump = grid * grid * num_classes  # entries outside the grid go to one extra bin
+    flat = np.where(cells >= 0, cells * num_classes + labels, dump)
+    out = np.bincount(flat, weights=weights, minlength=dump + 1)
+    return out[:dump].reshape(grid, grid, num_classes)
 
 
 def bin_sums(cells: np.ndarray, values: np.ndarray, weights: np.ndarray, grid: int):

@@ -25,10 +25,10 @@ from .bev import (
     FineMap,
     bin_counts,
     bin_sums,
-    cell_index,
+    cell_index_xy,
     key_labels,
     to_uint16,
-    world_to_ego,
+    world_to_ego_xy,
 )
 from .odometry import deskew_points, estimate_poses, relative_to_first, trajectory_errors
 
@@ -353,37 +353,43 @@ def _bin_sample(a_map, b_map, pose, params, grid: Grid, job, dense: bool):
     radius = _view_radius(params, grid.span)
     parts = []
     for m in (a_map, b_map):
-        xy = world_to_ego(m.centroids(), pose) if len(m) else np.zeros((0, 2))
-        near = np.einsum("ij,ij->i", xy, xy) <= radius * radius
+        x, y = world_to_ego_xy(*m.centroid_xy(), pose)
+        near = x * x + y * y <= radius * radius
         parts.append(
             (
-                xy[near],
+                x[near],
+                y[near],
                 m.count[near].astype(np.float64),
                 None if dense else key_labels(m.keys[near]),
                 m.emb[near] if dense else None,
             )
         )
-    presents, futures, saturated = [], [], 0
-    for copy in params:
+    n, size = len(params), grid.size
+    depth = len(job["dynamic"]) if dense else job["num_classes"]
+    dtype = np.float16 if dense else np.uint16
+    presents = np.empty((n, size, size, depth), dtype)
+    futures = np.empty_like(presents)
+    saturated = 0
+    for c, copy in enumerate(params):
         binned = []
-        for xy, w, labels, emb in parts:
-            moved = xy if aug.is_identity(copy) else aug.apply(xy, copy, grid.span)
-            cells = cell_index(moved, grid.size, grid.resolution)
+        for x, y, w, labels, emb in parts:
+            if not aug.is_identity(copy):
+                x, y = aug.apply_xy(x, y, copy, grid.span)
+            cells = cell_index_xy(x, y, size, grid.resolution)
             if dense:
-                binned.append(bin_sums(cells, emb, w, grid.size))
+                binned.append(bin_sums(cells, emb, w, size))
             else:
-                binned.append(bin_counts(cells, labels, w, grid.size, job["num_classes"]))
+                binned.append(bin_counts(cells, labels, w, size, job["num_classes"]))
         if dense:
             (sa, na), (sb, nb) = binned
-            presents.append(_unit(sa, na))
-            futures.append(_unit(sa + sb, na + nb))
+            presents[c] = _unit(sa, na)
+            futures[c] = _unit(sa + sb, na + nb)
         else:
-            p, sat_p = to_uint16(binned[0])
-            f, sat_f = to_uint16(binned[0] + binned[1])
-            presents.append(p)
-            futures.append(f)
+            presents[c], sat_p = to_uint16(binned[0])
+            binned[1] += binned[0]
+            futures[c], sat_f = to_uint16(binned[1])
             saturated += sat_p + sat_f
-    return np.stack(presents), np.stack(futures), saturated
+    return presents, futures, saturated
 
 
 def _unit(sums: np.ndarray, n: np.ndarray) -> np.ndarray:
