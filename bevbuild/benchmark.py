@@ -76,7 +76,12 @@ def _inputs(ws, recipe, queries: list[str]) -> Inputs:
 
     if not ws.thresholds.is_file():
         raise BevbuildError("no thresholds; run `bevbuild fit-thresholds`", ws.thresholds)
-    thresholds = json.loads(ws.thresholds.read_text())
+    try:
+        thresholds = json.loads(ws.thresholds.read_text())
+    except ValueError as exc:
+        raise BevbuildError(
+            f"corrupt thresholds ({exc}); rerun `bevbuild fit-thresholds`", ws.thresholds
+        ) from None
     missing = [q for q in queries if q not in thresholds.get("queries", {})]
     unfit = {
         q: thresholds.get("skipped", {})[q] for q in missing if q in thresholds.get("skipped", {})

@@ -285,33 +285,31 @@ def test_results_json_table_and_figures_of_a_benchmark(bench_trained):
     assert (report / "recipe.toml").is_file()
 
 
-def test_benchmark_command_prints_the_table(bench_trained, tmp_path, capsys):
+def test_benchmark_command_prints_the_table_and_max_samples_subsets(
+    bench_trained, tmp_path, capsys
+):
     ws, _, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")
     recipe = tmp_path / "recipe.toml"
-    bench_model_recipe(benchmark={"samples": 2, "figures": 0}).write_resolved(tmp_path)
+    config = {"samples": 8, "figures": 0, "max_samples": 2}
+    bench_model_recipe(benchmark=config).write_resolved(tmp_path)
     rc = main(["-w", str(ws.root), "-p", str(recipe), "benchmark", "--samples", "2"])
     out = capsys.readouterr().out
     assert rc == 0
     assert "urban: IoU (%) best of n" in out and "nearest" in out and "mIoU" in out
     results = json.loads((ws.report("tiny") / "results.json").read_text())
-    assert results["samples"] == 2 and results["n_values"] == [1, 2]
+    assert results["samples"] == 2 and results["n_values"] == [1, 2]  # --samples wins
+    split = results["splits"]["urban"]
+    assert (split["samples"], split["dataset_samples"]) == (2, 3)  # max_samples
+    for counts in split["methods"]["present"]["scored"].values():
+        assert max(counts["all"]) <= 2
+    md = (ws.report("tiny") / "table.md").read_text()
+    assert "## urban (2 of 3 samples, evenly spaced)" in md
     assert f"{results['splits']['urban']['methods']['nearest']['miou']['all'][0]:.2f}" in out
     assert not (ws.report("tiny") / "unconditional.png").exists()  # figures = 0
 
 
-def test_max_samples_scores_an_evenly_spaced_subset(bench_trained, tmp_path):
-    ws, _, _ = bench_trained
-    ws = bench_copy_workspace(ws, tmp_path / "ws")
-    recipe = bench_model_recipe(benchmark={"samples": 2, "figures": 0, "max_samples": 2})
-    results = bm.benchmark(ws, recipe, progress=False)
-    split = results["splits"]["urban"]
-    assert (split["samples"], split["dataset_samples"]) == (2, 3)
-    for counts in split["methods"]["present"]["scored"].values():
-        assert max(counts["all"]) <= 2
-    assert (
-        "## urban (2 of 3 samples, evenly spaced)" in (ws.report("tiny") / "table.md").read_text()
-    )
+def test_evenly_spaced_subsets():
     assert bm.evenly_spaced(10, 4) == [0, 3, 6, 9]
     assert bm.evenly_spaced(3, None) == bm.evenly_spaced(3, 5) == [0, 1, 2]
     assert bm.evenly_spaced(7, 1) == [0]

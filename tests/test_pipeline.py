@@ -132,28 +132,28 @@ def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
 
     ws, _, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")
-    longer = bench_model_recipe(train={"steps": 8})
+    longer = bench_model_recipe(train={"steps": 7})
     real_update, calls = train_module.ema_update, {"n": 0}
 
-    def interrupt_in_step_3(*args, **kwargs):
+    def interrupt_in_step_2(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 3:
+        if calls["n"] == 2:
             raise KeyboardInterrupt
         return real_update(*args, **kwargs)
 
-    monkeypatch.setattr(train_module, "ema_update", interrupt_in_step_3)
+    monkeypatch.setattr(train_module, "ema_update", interrupt_in_step_2)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run(ws, longer, only=LATER, progress=False)
     monkeypatch.undo()
-    # Ctrl-C in step 3: the checkpoint holds the 2 completed steps, and no stamp was written.
-    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 2
+    # Ctrl-C in step 2: the checkpoint holds the completed step, and no stamp was written.
+    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 1
     assert not (pipeline.stamps_dir(ws) / "train.json").exists()
     results = pipeline.run(ws, longer, only=LATER, progress=False)
     assert _statuses(results) == {"thresholds": "skipped", "train": "ran", "benchmark": "ran"}
     assert [r.resumed for r in results if r.stage == "train"] == [True]
-    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 8
+    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 7
     steps = [json.loads(line)["step"] for line in (ws.model("tiny") / "log.jsonl").open()]
-    assert steps == list(range(1, 9))
+    assert steps == list(range(1, 8))
     assert _statuses(pipeline.run(ws, longer, only=LATER, progress=False)) == dict.fromkeys(
         LATER, "skipped"
     )
