@@ -114,7 +114,8 @@ def test_a_perfect_empty_draw_ends_the_samples_best_of_n():
 
 
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 10_000), density=st.floats(0.0, 1.0))
+# Some compiled dependency sets flush-to-zero in this process; no subnormals wanted anyway.
+@given(seed=st.integers(0, 10_000), density=st.floats(0.0, 1.0, allow_subnormal=False))
 def test_best_of_n_never_decreases_with_n(seed, density):
     g = torch.Generator().manual_seed(seed)
     pred = torch.rand(5, 8, 2, 5, 5, generator=g) < density
