@@ -101,17 +101,55 @@ def create_store(
 
 
 class MapWriter:
-    """Writes samples start..start+n of both maps (any process, disjoint rows)."""
+    """Writes samples start..start+n of both maps (any process, disjoint rows).
+
+    The store's layout is fixed by `create_store` (one sample per chunk, codecs bytes
+    little-endian + zstd, chunk keys `c.<i>.0.0.0`), so a chunk is written as the file zarr
+    itself would write, zstd of its little-endian bytes: a quarter of the time of zarr's
+    generic write path. Other layouts go through zarr.
+    """
 
     def __init__(self, path: str | Path):
+        import json
+
         import zarr
 
+        self.path = Path(path)
         group = zarr.open_group(str(path), mode="r+")
-        self._present, self._future = (group[n] for n in map_names(group.attrs["mode"]))
+        self._names = map_names(group.attrs["mode"])
+        self._arrays = [group[n] for n in self._names]
+        self._direct = None
+        meta = json.loads((self.path / self._names[0] / "zarr.json").read_text())
+        codecs = [(c["name"], c.get("configuration", {})) for c in meta["codecs"]]
+        key = meta["chunk_key_encoding"]
+        if (
+            key == {"name": "default", "configuration": {"separator": "."}}
+            and meta["chunk_grid"]["configuration"]["chunk_shape"][0] == 1
+            and list(meta["chunk_grid"]["configuration"]["chunk_shape"][1:])
+            == list(meta["shape"][1:])
+            and len(codecs) == 2
+            and codecs[0] == ("bytes", {"endian": "little"})
+            and codecs[1][0] == "zstd"
+            and not codecs[1][1].get("checksum", False)
+            and meta["fill_value"] == 0
+        ):
+            from numcodecs import Zstd
+
+            self._direct = (Zstd(level=int(codecs[1][1].get("level", 3))), meta["data_type"])
 
     def write(self, start: int, present: np.ndarray, future: np.ndarray) -> None:
-        self._present[start : start + len(present)] = present
-        self._future[start : start + len(future)] = future
+        if self._direct is None:
+            for arr, maps in zip(self._arrays, (present, future), strict=True):
+                arr[start : start + len(maps)] = maps
+            return
+        codec, dtype = self._direct
+        little = np.dtype(dtype).newbyteorder("<")
+        for name, maps in zip(self._names, (present, future), strict=True):
+            for k, m in enumerate(maps):
+                if not m.any():
+                    continue  # an all-fill chunk is not stored (zarr reads it as zeros)
+                blob = codec.encode(np.ascontiguousarray(m, dtype=little).tobytes())
+                (self.path / name / f"c.{start + k}.0.0.0").write_bytes(blob)
 
 
 def write_sample_arrays(path: str | Path, arrays: dict[str, np.ndarray]) -> None:

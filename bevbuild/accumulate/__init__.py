@@ -56,7 +56,8 @@ def accumulate(
 
     Returns {"splits": {split: {"path", "samples", "sequences", "bytes"}}, "sequences":
     {sequence: {"samples", "saturated_cells", "peak_map_entries", "peak_cached_frames",
-    "seconds"}}, "odometry": {sequence: entry}, "excluded": [sequences], "seconds"}.
+    "seconds"}}, "odometry": {sequence: entry}, "excluded": [sequences], "phase_seconds":
+    {"odometry", "accumulate"}, "seconds"}.
     """
     from ..atomic import atomic_dir, clean_stale, write_json
     from ..dataset import create_store, write_sample_arrays
@@ -148,8 +149,11 @@ def accumulate(
         }
         for name in names
     ]
+    phases: dict[str, float] = {}
+    t_phase = time.perf_counter()
     with bar.phase(f"odometry ({method})", {n: metas[n]["frames"] for n in names}) as cb:
         odo = {r["name"]: r for r in pipeline.run_tasks(pipeline.odometry_task, jobs, workers, cb)}
+    phases["odometry"] = time.perf_counter() - t_phase
 
     entries: dict[str, dict] = {}
     used_poses: dict[str, np.ndarray] = {}
@@ -264,8 +268,10 @@ def accumulate(
             }
 
         frames = {j["name"]: metas[j["name"]]["frames"] for j in phase2}
+        t_phase = time.perf_counter()
         with bar.phase("accumulate", frames) as cb:
             results = pipeline.run_tasks(pipeline.accumulate_task, phase2, workers, cb)
+        phases["accumulate"] = time.perf_counter() - t_phase
         per_sequence = {}
         for job, res in zip(phase2, results, strict=True):
             split = next(s for s, (p, _) in stores.items() if str(p) == job["store"])
@@ -296,6 +302,7 @@ def accumulate(
         "sequences": per_sequence,
         "odometry": entries,
         "excluded": excluded,
+        "phase_seconds": phases,
         "seconds": time.perf_counter() - t_start,
     }
     if progress:

@@ -216,12 +216,22 @@ def cell_index(xy: np.ndarray, grid: int, resolution: float) -> np.ndarray:
 
 
 def bin_counts(
-    cells: np.ndarray, labels: np.ndarray, weights: np.ndarray, grid: int, num_classes: int
+    cells: np.ndarray,
+    labels: np.ndarray,
+    weights: np.ndarray,
+    grid: int,
+    num_classes: int,
+    out: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(H, W, C) float64 per-cell class counts of entries at flat `cells` (-1 = outside)."""
+    """(H, W, C) uint32 per-cell class counts of entries at flat `cells` (-1 = outside),
+    added to `out` when given (np.add.at into uint32: no float64 grid per call)."""
     dump = grid * grid * num_classes  # entries outside the grid go to one extra bin
     flat = np.where(cells >= 0, cells * num_classes + labels, dump)
-    out = np.bincount(flat, weights=weights, minlength=dump + 1)
+    if out is None:
+        out = np.zeros(dump + 1, np.uint32)
+    else:
+        out = np.concatenate([out.reshape(-1), np.zeros(1, np.uint32)])
+    np.add.at(out, flat, weights.astype(np.uint32, copy=False))
     return out[:dump].reshape(grid, grid, num_classes)
 
 

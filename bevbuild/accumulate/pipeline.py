@@ -359,7 +359,7 @@ def _bin_sample(a_map, b_map, pose, params, grid: Grid, job, dense: bool):
             (
                 x[near],
                 y[near],
-                m.count[near].astype(np.float64),
+                m.count[near].astype(np.float64 if dense else np.uint32),
                 None if dense else key_labels(m.keys[near]),
                 m.emb[near] if dense else None,
             )
@@ -370,24 +370,25 @@ def _bin_sample(a_map, b_map, pose, params, grid: Grid, job, dense: bool):
     presents = np.empty((n, size, size, depth), dtype)
     futures = np.empty_like(presents)
     saturated = 0
+    # augmented copies move points anyway: float32 is precise enough there (1e-5 m at 100 m)
+    parts32 = [(x.astype(np.float32), y.astype(np.float32), *rest) for x, y, *rest in parts]
     for c, copy in enumerate(params):
-        binned = []
-        for x, y, w, labels, emb in parts:
+        cells = []
+        for x, y, *_ in parts if aug.is_identity(copy) else parts32:
             if not aug.is_identity(copy):
                 x, y = aug.apply_xy(x, y, copy, grid.span)
-            cells = cell_index_xy(x, y, size, grid.resolution)
-            if dense:
-                binned.append(bin_sums(cells, emb, w, size))
-            else:
-                binned.append(bin_counts(cells, labels, w, size, job["num_classes"]))
+            cells.append(cell_index_xy(x, y, size, grid.resolution))
+        (_, _, wa, la, ea), (_, _, wb, lb, eb) = parts
         if dense:
-            (sa, na), (sb, nb) = binned
+            sa, na = bin_sums(cells[0], ea, wa, size)
+            sb, nb = bin_sums(cells[1], eb, wb, size)
             presents[c] = _unit(sa, na)
             futures[c] = _unit(sa + sb, na + nb)
         else:
-            presents[c], sat_p = to_uint16(binned[0])
-            binned[1] += binned[0]
-            futures[c], sat_f = to_uint16(binned[1])
+            counts_a = bin_counts(cells[0], la, wa, size, job["num_classes"])
+            counts_f = bin_counts(cells[1], lb, wb, size, job["num_classes"], out=counts_a)
+            presents[c], sat_p = to_uint16(counts_a)
+            futures[c], sat_f = to_uint16(counts_f)
             saturated += sat_p + sat_f
     return presents, futures, saturated
 
@@ -404,7 +405,9 @@ def _unit(sums: np.ndarray, n: np.ndarray) -> np.ndarray:
 def _init_worker(queue) -> None:
     global _QUEUE
     _QUEUE = queue
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _call(fn_name: str, job: dict) -> dict:
@@ -434,11 +437,27 @@ def run_tasks(
         return results
 
     import multiprocessing as mp
-    import queue as queue_mod
-    from concurrent.futures import ProcessPoolExecutor, wait
 
     ctx = mp.get_context("spawn")
     progress_queue = ctx.Queue()
+    # one BLAS thread per worker process (spawned children read this environment at start):
+    # `workers` processes already use the cores
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    os.environ.update({k: "1" for k in _THREAD_VARS})
+    try:
+        return _run_pool(fn, jobs, workers, on_progress, ctx, progress_queue)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def _run_pool(fn, jobs, workers, on_progress, ctx, progress_queue) -> list[dict]:
+    import queue as queue_mod
+    from concurrent.futures import ProcessPoolExecutor, wait
+
     with ProcessPoolExecutor(
         max_workers=min(workers, len(jobs)),
         mp_context=ctx,
