@@ -185,7 +185,7 @@ def test_compensated_and_raw_sweeps_see_the_same_world(tmp_path):
     raw = LogReader(
         tiny(tmp_path, frames=4, sensor=SensorConfig(**base, motion_compensated=False), name="raw")
     )
-    lidar = Lidar(SensorConfig(**base), {})
+    lidar = Lidar(SensorConfig(**base))
     for i in (1, 2):
         a, b = comp[i], raw[i]
         assert np.array_equal(a.label, b.label) and np.array_equal(a.t, b.t)
@@ -211,6 +211,77 @@ def test_dropout_drops_that_share_of_returns(tmp_path):
     n_full = sum(len(f) for f in full)
     n_half = sum(len(f) for f in half)
     assert 0.45 < n_half / n_full < 0.55
+
+
+def test_moving_objects_hit_exactly_where_they_are_when_each_ray_fires():
+    """Against a brute-force reference: for every column, a RaycastingScene of all moving
+    objects' meshes posed at that column's firing time, cast with all of its rays (no
+    culling, no analytic boxes)."""
+    from bevbuild.open3d_loader import open3d
+    from bevbuild.world.ground import Ground
+    from bevbuild.world.lidar import Lidar, StaticScene
+    from bevbuild.world.roads import build_layout
+    from bevbuild.world.scene import SIZE, build_static_world, vehicle_template
+    from bevbuild.world.traffic import Traffic
+
+    o3d = open3d()
+    sensor = SensorConfig(channels=16, azimuth_steps=128, range_noise_m=0.0)
+    layout = build_layout("town", 3, 5.0, 120.0)
+    ground = Ground(3)
+    static = StaticScene(build_static_world(layout, ground, 3))
+    traffic = Traffic(layout, ground, 3, 10.0, sensor.max_range_m)
+    lidar = Lidar(sensor)
+    moving_hits = 0
+    for frame in range(12):
+        start, end = traffic.step()
+        if frame % 4 != 3:
+            continue
+        pose0, pose1 = (traffic.sensor_pose(s, 1.8) for s in (start, end))
+        objects = traffic.objects_between(start, end)
+        sweep = lidar.scan(static, pose0, pose1, objects, np.random.default_rng(0))
+
+        origin, rot = lidar.column_poses(pose0, pose1)
+        dirs = np.einsum("kij,kcj->kci", rot, lidar.dirs.astype(np.float64))
+        rays = np.concatenate([np.repeat(origin[:, None], 16, 1), dirs], 2).reshape(-1, 6)
+        t_static, prim = static.cast(rays.astype(np.float32))
+        ref_t = t_static.astype(np.float64)
+        ref_label = static.mesh.label.take(prim, mode="clip").astype(np.int64)
+        templates = {lab: vehicle_template(lab) for lab in SIZE}
+        for c in range(128):
+            a = lidar.column_time[c] / lidar.period
+            x = objects.x[0] + a * (objects.x[1] - objects.x[0])
+            y = objects.y[0] + a * (objects.y[1] - objects.y[0])
+            z = objects.z[0] + a * (objects.z[1] - objects.z[0])
+            dyaw = np.angle(np.exp(1j * (objects.yaw[1] - objects.yaw[0])))
+            yaw = objects.yaw[0] + a * dyaw
+            scene = o3d.t.geometry.RaycastingScene()
+            for k in range(len(x)):
+                v, t = templates[int(objects.label[k])]
+                cs, sn = np.cos(yaw[k]), np.sin(yaw[k])
+                world = np.stack(
+                    [
+                        x[k] + cs * v[:, 0] - sn * v[:, 1],
+                        y[k] + sn * v[:, 0] + cs * v[:, 1],
+                        z[k] + v[:, 2],
+                    ],
+                    1,
+                )
+                scene.add_triangles(
+                    o3d.core.Tensor(world.astype(np.float32)), o3d.core.Tensor(t.astype(np.uint32))
+                )
+            out = scene.cast_rays(o3d.core.Tensor(rays[c * 16 : (c + 1) * 16].astype(np.float32)))
+            t_dyn = out["t_hit"].numpy()
+            geo = out["geometry_ids"].numpy()
+            closer = t_dyn < ref_t[c * 16 : (c + 1) * 16]
+            ref_t[c * 16 : (c + 1) * 16][closer] = t_dyn[closer]
+            ref_label[c * 16 : (c + 1) * 16][closer] = objects.label[geo[closer]]
+        keep = (ref_t < sensor.max_range_m) & (ref_t > 0.5)
+        assert keep.sum() == len(sweep.xyz)
+        assert np.array_equal(ref_label[keep], sweep.label)
+        world = rays[keep, :3] + rays[keep, 3:] * ref_t[keep, None]
+        assert np.abs(world - (sweep.xyz @ pose0[:3, :3].T + pose0[:3, 3])).max() < 2e-3
+        moving_hits += int((sweep.instance >= 1_000_000).sum())
+    assert moving_hits > 20
 
 
 def test_moving_vehicles_are_seen_where_they_are_at_their_time(town_log):

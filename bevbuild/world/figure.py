@@ -19,19 +19,22 @@ def topdown_labels(mesh: Mesh, extent, max_pixels: int = 1100) -> tuple[np.ndarr
     res = max((x1 - x0), (y1 - y0)) / max_pixels
     xs = np.arange(x0 + res / 2, x1, res)
     ys = np.arange(y1 - res / 2, y0, -res)
-    xx, yy = np.meshgrid(xs, ys)
     top = float(mesh.vertices[:, 2].max()) + 10.0 if len(mesh) else 10.0
-    rays = np.zeros((xx.size, 6), np.float32)
-    rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = xx.ravel(), yy.ravel(), top, -1.0
     scene = o3d.t.geometry.RaycastingScene()
     if len(mesh):
         scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.triangles))
-    out = scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
-    prim = out["primitive_ids"].numpy().astype(np.int64)
-    hit = np.isfinite(out["t_hit"].numpy())
-    labels = np.zeros(len(rays), np.uint16)
-    labels[hit] = mesh.label[prim[hit]]
-    return labels.reshape(xx.shape), res
+    labels = np.zeros((len(ys), len(xs)), np.uint16)
+    rows = max(1, 200_000 // len(xs))  # a block of rows at a time: memory stays small
+    for r0 in range(0, len(ys), rows):
+        xx, yy = np.meshgrid(xs, ys[r0 : r0 + rows])
+        rays = np.zeros((xx.size, 6), np.float32)
+        rays[:, 0], rays[:, 1], rays[:, 2], rays[:, 5] = xx.ravel(), yy.ravel(), top, -1.0
+        out = scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+        hit = np.isfinite(out["t_hit"].numpy())
+        block = np.zeros(len(rays), np.uint16)
+        block[hit] = mesh.label[out["primitive_ids"].numpy()[hit]]
+        labels[r0 : r0 + rows] = block.reshape(xx.shape)
+    return labels, res
 
 
 def write_topdown(

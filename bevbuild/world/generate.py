@@ -9,6 +9,7 @@ Everything depends only on the sequence spec and the sensor: same seed, same byt
 from __future__ import annotations
 
 import os
+import queue
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -54,15 +55,7 @@ def generate_sequence(
     from .ground import Ground
     from .lidar import Lidar, StaticScene
     from .roads import build_layout
-    from .scene import (
-        BUS,
-        CAR,
-        PEDESTRIAN,
-        TRUCK,
-        build_static_world,
-        pedestrian_template,
-        vehicle_template,
-    )
+    from .scene import build_static_world
     from .traffic import Traffic
 
     started = time.perf_counter()
@@ -73,9 +66,7 @@ def generate_sequence(
     ground = Ground(spec.seed)
     mesh = build_static_world(layout, ground, spec.seed)
     static = StaticScene(mesh)
-    templates = {lab: vehicle_template(lab) for lab in (CAR, TRUCK, BUS)}
-    templates[PEDESTRIAN] = pedestrian_template()
-    lidar = Lidar(sensor, templates)
+    lidar = Lidar(sensor)
     traffic = Traffic(layout, ground, spec.seed, sensor.rate_hz, sensor.max_range_m)
 
     counts = np.zeros(max(len(tax.classes), 256), np.int64)
@@ -96,25 +87,26 @@ def generate_sequence(
         generator=generator_config(spec, sensor),
         extra={"world": world},
     ) as writer:
-        for f in range(spec.frames):
-            start, end = traffic.step()
-            pose0 = traffic.sensor_pose(start, sensor.mount_height_m)
-            pose1 = traffic.sensor_pose(end, sensor.mount_height_m)
-            rng = np.random.default_rng([spec.seed, 0x5EED, f])
-            sweep = lidar.scan(static, pose0, pose1, traffic.objects_between(start, end), rng)
-            writer.write_frame(
-                f, f / sensor.rate_hz, pose0, sweep.xyz, sweep.t, sweep.instance, label=sweep.label
-            )
-            counts += np.bincount(sweep.label, minlength=len(counts))[: len(counts)]
-            n_points += len(sweep.xyz)
-            path_xy[f] = pose0[:2, 3]
-            if on_frame is not None:
-                on_frame(f + 1)
+        with _WriterThread(writer) as background:
+            for f in range(spec.frames):
+                start, end = traffic.step()
+                pose0 = traffic.sensor_pose(start, sensor.mount_height_m)
+                pose1 = traffic.sensor_pose(end, sensor.mount_height_m)
+                rng = np.random.default_rng([spec.seed, 0x5EED, f])
+                sweep = lidar.scan(static, pose0, pose1, traffic.objects_between(start, end), rng)
+                background.write_frame(
+                    f, f / sensor.rate_hz, pose0, sweep.xyz, sweep.t, sweep.instance, sweep.label
+                )
+                counts += np.bincount(sweep.label, minlength=len(counts))[: len(counts)]
+                n_points += len(sweep.xyz)
+                path_xy[f] = pose0[:2, 3]
+                if on_frame is not None:
+                    on_frame(f + 1)
         steps = np.linalg.norm(np.diff(path_xy, axis=0), axis=1)
-        world["distance_m"] = round(float(steps.sum()), 3)
         names = [c.name for c in tax.classes]
         labels = {names[i]: int(counts[i]) for i in np.flatnonzero(counts) if i < len(names)}
-        world["label_points"] = labels
+        # meta.json is written when the writer closes: the world's totals go in now
+        writer.meta["world"].update(distance_m=round(float(steps.sum()), 3), label_points=labels)
     write_topdown(
         path / FIGURE_NAME,
         mesh,
@@ -130,11 +122,47 @@ def generate_sequence(
         "seed": spec.seed,
         "frames": spec.frames,
         "points": n_points,
-        "distance_m": world["distance_m"],
+        "distance_m": writer.meta["world"]["distance_m"],
         "labels": labels,
         "seconds": time.perf_counter() - started,
         "path": str(path),
     }
+
+
+class _WriterThread:
+    """Hands frames to the LogWriter in a second thread, at most one frame ahead, so the
+    parquet compression (which releases the GIL) overlaps the next sweep. Frames stay in
+    order; an error in the writer comes back on the next frame or at the end."""
+
+    def __init__(self, writer):
+        self.writer = writer
+        self.queue: queue.Queue = queue.Queue(maxsize=1)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="log-writer", daemon=True)
+
+    def _run(self) -> None:
+        while (item := self.queue.get()) is not None:
+            if self.error is None:
+                try:
+                    frame, ts, pose, xyz, t, instance, label = item
+                    self.writer.write_frame(frame, ts, pose, xyz, t, instance, label=label)
+                except BaseException as exc:  # re-raised in the main thread
+                    self.error = exc
+
+    def write_frame(self, *item) -> None:
+        if self.error is not None:
+            raise self.error
+        self.queue.put(item)
+
+    def __enter__(self) -> _WriterThread:
+        self.thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.queue.put(None)
+        self.thread.join()
+        if exc_type is None and self.error is not None:
+            raise self.error
 
 
 def _unit(args) -> dict:
@@ -294,31 +322,25 @@ class _Progress:
 
 
 def print_summary(results: list[dict]) -> None:
-    """The closing table: frames, points, label histogram and seconds per sequence."""
+    """The closing table: frames, points, distance, label histogram and seconds per sequence."""
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title="generate-world")
-    for col in (
-        "sequence",
-        "scenario",
-        "frames",
-        "points",
-        "distance",
-        "labels (share of points)",
-        "seconds",
-    ):
-        table.add_column(
-            col, justify="right" if col in ("frames", "points", "distance", "seconds") else "left"
-        )
+    table = Table(title="generate-world", title_justify="left")
+    table.add_column("sequence")
+    table.add_column("scenario")
+    for col in ("frames", "points", "metres"):
+        table.add_column(col, justify="right")
+    table.add_column("labels, % of points", ratio=1)
+    table.add_column("s", justify="right")
     for r in results:
         total = max(1, r["points"])
         top = sorted(r["labels"].items(), key=lambda kv: -kv[1])
-        hist = ", ".join(f"{k} {100 * v / total:.1f}%" for k, v in top[:8])
-        if len(top) > 8:
-            hist += f", +{len(top) - 8} more"
+        hist = " ".join(f"{k} {100 * v / total:.0f}" for k, v in top[:6])
+        if len(top) > 6:
+            hist += f" +{len(top) - 6}"
         table.add_row(
             r["sequence"], r["scenario"], str(r["frames"]), f"{r['points']:,}",
-            f"{r['distance_m']:.0f} m", hist, f"{r['seconds']:.1f}",
+            f"{r['distance_m']:.0f}", hist, f"{r['seconds']:.1f}",
         )  # fmt: skip
     Console(highlight=False).print(table)

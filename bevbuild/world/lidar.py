@@ -6,11 +6,9 @@ the vehicle, as on a roof-mounted spinning sensor). Column k fires at t = k / (s
 into the sweep, from where the sensor is at that instant (its pose interpolated between this
 sweep's and the next one's), so the scan has real rolling-shutter motion.
 
-Moving objects are placed where they are during the sweep: the sweep is split into
-`SECTORS` azimuth sectors and each object is posed at the middle time of each sector that
-can see it (a position error of at most v·T/(2·SECTORS), 4 cm at 14 m/s and 10 Hz). All sector
-copies share one small scene, each lifted by its own large height offset; a ray is lifted
-with its sector, so it can only reach its own copies within the sensor range.
+Moving objects (vehicles, pedestrians) are boxes intersected analytically, each posed where
+it is at the instant the ray fires (linearly between its poses at the sweep's start and
+end); only rays within an object's azimuth and elevation extent are tested.
 
 Points are written in the sensor frame of the sweep's pose (motion compensated: the
 world point is exact for that pose) unless `motion_compensated` is off, in which case each
@@ -19,15 +17,16 @@ point is in the sensor frame at its own firing time, as a raw sensor reports it.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .scene import Mesh
+from .scene import SIZE, Mesh, body_parts
 
-SECTORS = 16
 MIN_RANGE_M = 0.5
+NTHREADS = int(__import__("os").environ.get("BB_NT", "0"))
 
 
 @dataclass
@@ -40,17 +39,21 @@ class Sweep:
 
 @dataclass
 class DynamicObjects:
-    """Moving objects at S instants: (S, K) world poses, and per object its label, instance,
-    ground-plane bounding radius and height."""
+    """Moving objects during one sweep: each one's pose at the sweep's start (row 0) and at
+    its end (row 1); in between they move linearly."""
 
-    label: np.ndarray  # (K,) uint16
+    label: np.ndarray  # (K,) uint16: CAR, TRUCK, BUS or PEDESTRIAN
     instance: np.ndarray  # (K,) uint32
-    radius: np.ndarray  # (K,)
-    height: np.ndarray  # (K,)
-    x: np.ndarray  # (S, K)
+    x: np.ndarray  # (2, K) world, of the object's ground point
     y: np.ndarray
     z: np.ndarray
     yaw: np.ndarray
+
+    def subset(self, keep: np.ndarray) -> DynamicObjects:
+        return DynamicObjects(
+            self.label[keep], self.instance[keep],
+            self.x[:, keep], self.y[:, keep], self.z[:, keep], self.yaw[:, keep],
+        )  # fmt: skip
 
 
 class StaticScene:
@@ -68,7 +71,7 @@ class StaticScene:
 
     def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(t_hit, primitive id) of (N, 6) float32 rays; inf where nothing is hit."""
-        out = self.scene.cast_rays(self.o3d.core.Tensor(rays), nthreads=0)
+        out = self.scene.cast_rays(self.o3d.core.Tensor(rays), nthreads=NTHREADS)
         return out["t_hit"].numpy(), out["primitive_ids"].numpy()
 
 
@@ -80,7 +83,7 @@ def _pose_from(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
 
 
 class Lidar:
-    def __init__(self, sensor, templates: dict[int, tuple[np.ndarray, np.ndarray]]):
+    def __init__(self, sensor):
         self.sensor = sensor
         ch, steps = sensor.channels, sensor.azimuth_steps
         lo, hi = sensor.vertical_fov_deg
@@ -93,21 +96,24 @@ class Lidar:
             [ca[:, None] * ce[None], sa[:, None] * ce[None], np.broadcast_to(se, (steps, ch))],
             -1,
         ).astype(np.float32)
+        self._dirs_t = np.ascontiguousarray(self.dirs.reshape(-1, 3).T)
         self.period = 1.0 / sensor.rate_hz
         self.column_time = np.arange(steps) / steps * self.period
         self.ray_time = np.repeat(self.column_time, ch).astype(np.float32)
-        self.lift = 2.0 * sensor.max_range_m + 200.0  # height offset between sector copies
-        sector = np.arange(steps) * SECTORS // steps
-        width = int(np.bincount(sector, minlength=SECTORS).max())
-        self._sector_cols = np.full((SECTORS, width), -1, np.int64)
-        for j in range(SECTORS):
-            cols = np.flatnonzero(sector == j)
-            self._sector_cols[j, : len(cols)] = cols
-        first = np.maximum(self._sector_cols[:, :1], 0)[:, 0]
-        count = (self._sector_cols >= 0).sum(1)
-        self._sector_mid = first + np.maximum(count - 1, 0) // 2
         self._tan_el = np.tan(elevation)
-        self.templates = templates
+        # per label: the boxes of its body, its bounding radius and height
+        self._radius = np.zeros(256)
+        self._height = np.zeros(256)
+        self._bounds = np.zeros((3, 2, 2, 256))  # axis, part, (low, high), label
+        self._part_ok = np.zeros((2, 256), bool)
+        for lab, (length, width, height) in SIZE.items():
+            cx, cy, z0, z1, pl, pw = body_parts(lab).T
+            self._bounds[0, :, :, lab] = np.stack([cx - pl / 2, cx + pl / 2], 1)
+            self._bounds[1, :, :, lab] = np.stack([cy - pw / 2, cy + pw / 2], 1)
+            self._bounds[2, :, :, lab] = np.stack([z0, z1], 1)
+            self._part_ok[:, lab] = pl > 0
+            self._radius[lab] = math.hypot(length, width) / 2 + 0.2
+            self._height[lab] = height
 
     def column_poses(self, pose0: np.ndarray, pose1: np.ndarray):
         """Sensor position (steps, 3) and rotation (steps, 3, 3) at each column's firing time."""
@@ -122,128 +128,157 @@ class Lidar:
         static: StaticScene,
         pose0: np.ndarray,
         pose1: np.ndarray,
-        objects_at,
+        objects: DynamicObjects | None,
         rng: np.random.Generator,
     ) -> Sweep:
-        """One sweep from pose0 (this sweep's start) towards pose1 (the next sweep's start).
-
-        `objects_at(times)` gives the DynamicObjects at those times (s) into the sweep.
-        """
+        """One sweep from pose0 (this sweep's start) towards pose1 (the next sweep's start),
+        with the moving objects' poses at the same two instants."""
         sensor = self.sensor
         steps, ch = sensor.azimuth_steps, sensor.channels
         origin, rot = self.column_poses(pose0, pose1)
         rays = np.empty((steps, ch, 6), np.float32)
-        rays[..., :3] = origin[:, None, :]
-        rays[..., 3:] = self.dirs @ rot.transpose(0, 2, 1).astype(np.float32)
+        np.matmul(self.dirs, rot.transpose(0, 2, 1).astype(np.float32), out=rays[..., 3:])
+        rays[..., :3] = origin.astype(np.float32)[:, None, :]
         rays = rays.reshape(-1, 6)
         t_hit, prim = static.cast(rays)
-        hit = t_hit < sensor.max_range_m
-        label = np.zeros(len(rays), np.uint16)
-        instance = np.zeros(len(rays), np.uint32)
-        label[hit] = static.mesh.label[prim[hit]]
-        instance[hit] = static.mesh.instance[prim[hit]]
-        self._cast_dynamic(rays, origin, rot, objects_at, t_hit, label, instance)
+        # misses carry an invalid primitive id: clipped here, dropped below with their range
+        label = static.mesh.label.take(prim, mode="clip")
+        instance = static.mesh.instance.take(prim, mode="clip")
+        self._hit_moving(rays, origin, rot, objects, t_hit, label, instance)
 
         keep = (t_hit < sensor.max_range_m) & (t_hit > MIN_RANGE_M)
         if sensor.dropout > 0:
             keep &= rng.random(len(rays), dtype=np.float32) >= sensor.dropout
         idx = np.flatnonzero(keep)
-        r = t_hit[idx]
+        r = t_hit.take(idx)
         if sensor.range_noise_m > 0:
-            r = r + np.float32(sensor.range_noise_m) * rng.standard_normal(len(idx), np.float32)
+            r += np.float32(sensor.range_noise_m) * rng.standard_normal(len(idx), np.float32)
+        # coordinates as (3, n) rows: numpy is slow on many short (n, 3) rows
         if sensor.motion_compensated:
-            # each column's ray, expressed in the sensor frame of pose0
-            rel = pose0[:3, :3].T @ rot  # (steps, 3, 3)
-            offset = ((origin - pose0[:3, 3]) @ pose0[:3, :3]).astype(np.float32)
-            dirs = (self.dirs @ rel.transpose(0, 2, 1).astype(np.float32)).reshape(-1, 3)
-            col = idx // ch
-            xyz = offset[col] + dirs[idx] * r[:, None]
+            kept = rays.T.take(idx, axis=1)  # (6, n)
+            world = kept[3:] * r
+            world += kept[:3]
+            world -= pose0[:3, 3:4].astype(np.float32)
+            xyz = pose0[:3, :3].T.astype(np.float32) @ world
         else:
-            xyz = self.dirs.reshape(-1, 3)[idx] * r[:, None]
-        return Sweep(xyz=xyz, t=self.ray_time[idx], label=label[idx], instance=instance[idx])
+            xyz = self._dirs_t.take(idx, axis=1) * r
+        return Sweep(
+            xyz=np.ascontiguousarray(xyz.T),
+            t=self.ray_time.take(idx),
+            label=label.take(idx),
+            instance=instance.take(idx),
+        )
 
-    def _cast_dynamic(self, rays, origin, rot, objects_at, t_hit, label, instance) -> None:
-        """Cast the rays that can meet a moving object into one scene of per-sector copies.
+    def _candidate_columns(self, objects: DynamicObjects, origin, rot):
+        """(object, column) pairs where the column's beam can meet the object.
 
-        Per sector, an object is posed at the sector's middle time; the rays cast are those
-        of its columns within the object's azimuth extent and of beams within its elevation
-        extent, as seen from the sensor at that time.
+        The beam turns once per sweep while an object's bearing changes little: the column
+        that crosses it solves pi - 2 pi a = bearing(a) with the bearing linear in the sweep
+        fraction a; around it, the object's angular half-width (and a margin for the
+        bearing's curvature) in columns.
         """
+        steps = self.sensor.azimuth_steps
+        bearing, dist = [], []
+        for end, col in ((0, 0), (1, steps - 1)):
+            dx = objects.x[end] - origin[col, 0]
+            dy = objects.y[end] - origin[col, 1]
+            yaw = math.atan2(rot[col, 1, 0], rot[col, 0, 0])
+            bearing.append(np.arctan2(dy, dx) - yaw)
+            dist.append(np.hypot(dx, dy))
+        b0 = (bearing[0] + np.pi) % (2 * np.pi) - np.pi
+        turn = (bearing[1] - bearing[0] + np.pi) % (2 * np.pi) - np.pi
+        radius = self._radius[objects.label]
+        d_min = np.minimum(dist[0], dist[1])
+        half = np.arcsin(np.clip(radius / np.maximum(d_min, 1e-3), 0, 1))
+        half += 0.01 + 0.25 * np.abs(turn)
+        width = half / (2 * np.pi) * steps + 1.5
+        kk, lo, hi = [], [], []
+        for m in (-1, 0, 1):
+            cross = (np.pi - b0 + 2 * np.pi * m) / (2 * np.pi + turn) * steps
+            ok = (cross + width >= 0) & (cross - width <= steps - 1)
+            kk.append(np.flatnonzero(ok))
+            lo.append(np.clip(np.floor(cross - width), 0, steps - 1)[ok])
+            hi.append(np.clip(np.ceil(cross + width), 0, steps - 1)[ok])
+        kk, lo, hi = np.concatenate(kk), np.concatenate(lo), np.concatenate(hi)
+        inside = d_min[kk] <= radius[kk] + 0.5  # all around the sensor: every column
+        lo[inside], hi[inside] = 0, steps - 1
+        n = (hi - lo + 1).astype(np.int64)
+        pair = np.repeat(np.arange(len(kk)), n)
+        cols = lo[pair].astype(np.int64) + (np.arange(int(n.sum())) - (np.cumsum(n) - n)[pair])
+        k = kk[pair]
+        # one pair per (object, column), even where ranges overlap
+        key = np.unique(k * steps + cols)
+        return key // steps, key % steps
+
+    def _hit_moving(self, rays, origin, rot, objects, t_hit, label, instance) -> None:
+        """Intersect the rays with the moving objects' boxes, each posed exactly where it is
+        when the ray fires. Only rays within an object's azimuth and elevation extent (as
+        seen from the sensor at that instant) are tested."""
+        if objects is None or not len(objects.label):
+            return
         sensor = self.sensor
         ch = sensor.channels
-        sector_cols = self._sector_cols  # (S, C) column indices, -1 padding
-        mids = self._sector_mid
-        obj = objects_at(self.column_time[mids])
-        if obj is None or not len(obj.label):
+        # objects that can come within range during the sweep (they move < 5 m in it)
+        d0 = np.hypot(objects.x[0] - origin[0, 0], objects.y[0] - origin[0, 1])
+        reach = sensor.max_range_m + self._radius[objects.label] + 5.0
+        if not (d0 < reach).all():
+            objects = objects.subset(d0 < reach)
+            if not len(objects.label):
+                return
+        a = self.column_time / self.period  # (steps,) fraction of the sweep
+        kk, cc = self._candidate_columns(objects, origin, rot)
+        if not len(kk):
             return
-        p = origin[mids]  # (S, 3)
-        dx, dy = obj.x - p[:, :1], obj.y - p[:, 1:2]
-        dist = np.hypot(dx, dy)
-        r = obj.radius[None]
-        near = dist < sensor.max_range_m + r
-        if not near.any():
+        # each candidate (object, column): the object where it is when the column fires
+        x = objects.x[0][kk] + a[cc] * (objects.x[1] - objects.x[0])[kk]
+        y = objects.y[0][kk] + a[cc] * (objects.y[1] - objects.y[0])[kk]
+        d = np.hypot(x - origin[cc, 0], y - origin[cc, 1])
+        r = self._radius[objects.label[kk]]
+        near = d < sensor.max_range_m + r
+        kk, cc, x, y, d, r = kk[near], cc[near], x[near], y[near], d[near], r[near]
+        # beams that can meet the object: its elevation band from this column's origin
+        z0 = objects.z[0][kk] + a[cc] * (objects.z[1] - objects.z[0])[kk]
+        close = np.maximum(d - r, 0.3)
+        lo = (z0 - 0.2 - origin[cc, 2]) / close
+        top = z0 + self._height[objects.label[kk]] + 0.2 - origin[cc, 2]
+        hi = np.where(top > 0, top / close, top / (d + r))
+        b0 = np.searchsorted(self._tan_el, lo, "left")
+        n = np.searchsorted(self._tan_el, hi, "right") - b0
+        n = np.maximum(n, 0)
+        total = int(n.sum())
+        if not total:
             return
-        yaw_s = np.arctan2(rot[mids, 1, 0], rot[mids, 0, 0])
-        az = np.arctan2(dy, dx) - yaw_s[:, None]
-        half = np.arcsin(np.clip((r + 0.5) / np.maximum(dist, 1e-3), 0, 1))
-        half = np.where(dist <= r + 0.5, np.pi, half)
-        col_az = self.azimuth[np.maximum(sector_cols, 0)]  # (S, C)
-        diff = np.abs((col_az[:, None, :] - az[:, :, None] + np.pi) % (2 * np.pi) - np.pi)
-        seen = (diff <= half[:, :, None]) & near[:, :, None] & (sector_cols >= 0)[:, None, :]
-        vis = seen.any(2)  # (S, K)
-        if not vis.any():
+        pair = np.repeat(np.arange(len(kk)), n)
+        first = np.cumsum(n) - n
+        beam = b0[pair] + (np.arange(total) - first[pair])
+        k, c = kk[pair], cc[pair]
+        ray = c * ch + beam
+        # each ray in its object's frame, at the ray's firing time
+        dyaw = (objects.yaw[1] - objects.yaw[0] + np.pi) % (2 * np.pi) - np.pi
+        yaw = objects.yaw[0][k] + a[c] * dyaw[k]
+        cos, sin = np.cos(yaw), np.sin(yaw)
+        r6 = np.take(rays, ray, axis=0).astype(np.float64).T  # (6, P): long rows, fast
+        px, py, pz = r6[0] - x[pair], r6[1] - y[pair], r6[2] - z0[pair]
+        o = np.stack([cos * px + sin * py, cos * py - sin * px, pz])  # (axis, P)
+        u = np.stack([cos * r6[3] + sin * r6[4], cos * r6[4] - sin * r6[3], r6[5]])
+        labels = objects.label[k]
+        bounds = self._bounds.take(labels, axis=3)  # (axis, part, low/high, P)
+        with np.errstate(divide="ignore", invalid="ignore"):  # slabs; axis-parallel rays
+            inv = 1.0 / u
+            t1 = (bounds[:, :, 0] - o[:, None]) * inv[:, None]
+            t2 = (bounds[:, :, 1] - o[:, None]) * inv[:, None]
+            tn = np.fmin(t1, t2).max(0)  # (part, P)
+            tf = np.fmax(t1, t2).min(0)
+        hit = (tn <= tf) & (tn > 0) & self._part_ok.take(labels, axis=1)
+        best = np.where(hit, tn, np.inf).min(0)
+        better = best < np.minimum(t_hit.take(ray), sensor.max_range_m)
+        if not better.any():
             return
-        # elevation band of each object: tan(elevation) from its bottom to its top
-        close = np.maximum(dist - r, 0.5)
-        lo = (obj.z - 0.3 - p[:, 2:3]) / close
-        top = obj.z + obj.height[None] + 0.3 - p[:, 2:3]
-        hi = np.where(top > 0, top / close, top / (dist + r))
-        big = np.float64(1e9)
-        col_lo = np.where(seen, lo[:, :, None], big).min(1)  # (S, C)
-        col_hi = np.where(seen, hi[:, :, None], -big).max(1)
-        ray_ok = (self._tan_el[None, None] >= col_lo[..., None]) & (
-            self._tan_el[None, None] <= col_hi[..., None]
-        )  # (S, C, ch)
-        si, ci, bi = np.nonzero(ray_ok)
-        if not len(si):
-            return
-        ray_idx = sector_cols[si, ci] * ch + bi
-        # the posed copies of every visible (sector, object)
-        s_idx, k_idx = np.nonzero(vis)
-        parts_v, parts_t, parts_l, parts_i = [], [], [], []
-        nv = 0
-        for lab in np.unique(obj.label[k_idx]):
-            m = obj.label[k_idx] == lab
-            ss, kk = s_idx[m], k_idx[m]
-            tv, tt = self.templates[int(lab)]
-            c, s = np.cos(obj.yaw[ss, kk])[:, None], np.sin(obj.yaw[ss, kk])[:, None]
-            vx = obj.x[ss, kk][:, None] + c * tv[:, 0] - s * tv[:, 1]
-            vy = obj.y[ss, kk][:, None] + s * tv[:, 0] + c * tv[:, 1]
-            vz = (obj.z[ss, kk] + self.lift * (ss + 1))[:, None] + tv[:, 2]
-            parts_v.append(np.stack([vx, vy, vz], -1).reshape(-1, 3))
-            n = len(ss)
-            parts_t.append((tt[None] + (nv + len(tv) * np.arange(n))[:, None, None]).reshape(-1, 3))
-            parts_l.append(np.full(n * len(tt), lab, np.uint16))
-            parts_i.append(np.repeat(obj.instance[kk], len(tt)))
-            nv += n * len(tv)
-        o3d = self._o3d()
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(
-            o3d.core.Tensor(np.concatenate(parts_v).astype(np.float32)),
-            o3d.core.Tensor(np.concatenate(parts_t).astype(np.uint32)),
-        )
-        sub = rays[ray_idx]
-        sub[:, 2] += (self.lift * (si + 1)).astype(np.float32)
-        out = scene.cast_rays(o3d.core.Tensor(sub), nthreads=0)
-        t_dyn = out["t_hit"].numpy()
-        prim = out["primitive_ids"].numpy()
-        better = t_dyn < np.minimum(t_hit[ray_idx], sensor.max_range_m)
-        win = ray_idx[better]
-        t_hit[win] = t_dyn[better]
-        label[win] = np.concatenate(parts_l)[prim[better]]
-        instance[win] = np.concatenate(parts_i)[prim[better]]
-
-    def _o3d(self):
-        from ..open3d_loader import open3d
-
-        return open3d()
+        ray, best, k = ray[better], best[better], k[better]
+        order = np.lexsort((best, ray))  # nearest object per ray first
+        ray, best, k = ray[order], best[order], k[order]
+        first_of_ray = np.concatenate([[True], ray[1:] != ray[:-1]])
+        ray, best, k = ray[first_of_ray], best[first_of_ray], k[first_of_ray]
+        t_hit[ray] = best
+        label[ray] = objects.label[k]
+        instance[ray] = objects.instance[k]

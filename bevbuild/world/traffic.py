@@ -23,7 +23,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from .ground import Ground
 from .lidar import DynamicObjects
 from .roads import RoadLayout, lane_points, lane_radius, successors
-from .scene import BUS, CAR, CURB_HEIGHT, PEDESTRIAN, PEDESTRIAN_HEIGHT, TRUCK, VEHICLE_SIZE
+from .scene import BUS, CAR, CURB_HEIGHT, PEDESTRIAN, TRUCK, VEHICLE_SIZE
 
 LATERAL_ACCEL = 3.5  # m/s², for curve speeds
 BRAKING = 2.0  # m/s², before curves
@@ -119,6 +119,37 @@ def _curve_limit(radius: float, distance: float) -> float:
     return math.sqrt(LATERAL_ACCEL * radius + 2 * BRAKING * distance)
 
 
+class NearRoad(Road):
+    """A highway-env Road whose vehicles only look for neighbours within PERCEPTION metres
+    (highway-env projects every vehicle of the road onto the lane, for every vehicle)."""
+
+    PERCEPTION = 120.0
+
+    def refresh(self) -> None:
+        self._xy = np.array([v.position for v in self.vehicles]).reshape(-1, 2)
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        lane = self.network.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        s_front = s_rear = v_front = v_rear = None
+        near = np.flatnonzero(np.abs(self._xy - vehicle.position).max(1) < self.PERCEPTION)
+        for i in near:
+            v = self.vehicles[i]
+            if v is vehicle:
+                continue
+            s_v, lat_v = lane.local_coordinates(v.position)
+            if not lane.on_lane(v.position, s_v, lat_v, margin=1):
+                continue
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front, v_front = s_v, v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear, v_rear = s_v, v
+        return v_front, v_rear
+
+
 class Pedestrians:
     """People walking to and fro along sidewalk paths (polylines of equal vertex count)."""
 
@@ -179,7 +210,7 @@ class Traffic:
         self.lane_changes = layout.style == "highway"
         self.keep_radius = sensor_range + 60.0
         self.spawn_radius = sensor_range + 15.0
-        self.road = Road(network=layout.network, np_random=np.random.default_rng([seed, 0x7B]))
+        self.road = NearRoad(network=layout.network, np_random=np.random.default_rng([seed, 0x7B]))
         self._radius: dict = {}
         self._succ: dict = {}
         self.time = 0.0
@@ -307,6 +338,7 @@ class Traffic:
         """Advance one sweep; the states at its start and end (same vehicles in both)."""
         self._populate(initial=False)
         start = self._state()
+        self.road.refresh()
         for v in self.road.vehicles:
             v.act()
         for v in self.road.vehicles:
@@ -323,35 +355,29 @@ class Traffic:
         pose[:3, 3] = np.array([x, y, float(self.ground.height(x, y))]) + rot[:, 2] * mount_height
         return pose
 
-    def objects_between(self, start: dict, end: dict):
-        """A function: times (S,) into the sweep -> DynamicObjects, (S, K) poses."""
+    def objects_between(self, start: dict, end: dict) -> DynamicObjects:
+        """The moving objects near the ego at the sweep's start and end."""
         ex0, ey0, _ = start["ego"]
-        label = start["label"]
-        size = np.array([VEHICLE_SIZE[int(lab)] for lab in label]).reshape(-1, 3)
-        radius = np.hypot(size[:, 0], size[:, 1]) / 2
-        dyaw = (end["yaw"] - start["yaw"] + np.pi) % (2 * np.pi) - np.pi
-        inst = (VEHICLE_INSTANCE0 + start["id"]).astype(np.uint32)
-        peds = self.pedestrians.near(np.array([ex0, ey0]), self.spawn_radius + 40)
+        peds = self.pedestrians.near(np.array([ex0, ey0]), self.spawn_radius)
         n_ped = len(peds)
-        labels = np.concatenate([label, np.full(n_ped, PEDESTRIAN, np.uint16)])
-        insts = np.concatenate([inst, self.pedestrians.instance[peds]])
-        radii = np.concatenate([radius, np.full(n_ped, 0.3)])
-        heights = np.concatenate([size[:, 2], np.full(n_ped, PEDESTRIAN_HEIGHT)])
-
-        def at(times: np.ndarray) -> DynamicObjects:
-            a = (np.asarray(times, dtype=np.float64) / self.dt)[:, None]
-            x = start["x"] + a * (end["x"] - start["x"])
-            y = start["y"] + a * (end["y"] - start["y"])
-            yaw = start["yaw"] + a * dyaw
-            lift = np.zeros(len(labels))
-            if n_ped:
-                px, py, pyaw = self.pedestrians.at(start["time"] + times, peds)
-                x, y, yaw = np.hstack([x, px]), np.hstack([y, py]), np.hstack([yaw, pyaw])
-                lift[len(label) :] = SIDEWALK_LIFT  # they walk on the curb-high sidewalk
-            z = self.ground.height(x, y) + lift
-            return DynamicObjects(
-                label=labels, instance=insts, radius=radii, height=heights, x=x, y=y, z=z,
-                yaw=yaw,
-            )  # fmt: skip
-
-        return at
+        x = np.stack([start["x"], end["x"]])
+        y = np.stack([start["y"], end["y"]])
+        yaw = np.stack([start["yaw"], end["yaw"]])
+        lift = np.zeros(len(start["x"]) + n_ped)
+        if n_ped:
+            px, py, pyaw = self.pedestrians.at(start["time"] + np.array([0.0, self.dt]), peds)
+            x, y, yaw = np.hstack([x, px]), np.hstack([y, py]), np.hstack([yaw, pyaw])
+            lift[len(start["x"]) :] = SIDEWALK_LIFT  # they walk on the curb-high sidewalk
+        return DynamicObjects(
+            label=np.concatenate([start["label"], np.full(n_ped, PEDESTRIAN, np.uint16)]),
+            instance=np.concatenate(
+                [
+                    (VEHICLE_INSTANCE0 + start["id"]).astype(np.uint32),
+                    self.pedestrians.instance[peds],
+                ]
+            ),
+            x=x,
+            y=y,
+            z=self.ground.height(x, y) + lift,
+            yaw=yaw,
+        )

@@ -1,0 +1,171 @@
+"""generate-world speed and memory (issue 3). Results: benchmarks/README.md.
+
+    .venv/bin/python benchmarks/bench_world.py speed [--frames 200] [--rounds 3]
+    .venv/bin/python benchmarks/bench_world.py memory [--short 200] [--long 2000]
+    .venv/bin/python benchmarks/bench_world.py quickstart
+
+speed: a town (seed 1) with a 64x1024 sensor. `generate` is the steady frame rate of
+`generate_sequence` (traffic step, sweep, log write; world building excluded, timed apart);
+`bare` is `RaycastingScene.cast_rays` alone, on the same static scene, with the same rays
+(the sweep's rays, rebuilt from the logged poses). Rounds alternate between the two, so both
+see the same machine load; the ratio is taken per round.
+
+memory: peak RSS of a whole run at --short and at --long frames, each in a fresh process.
+
+quickstart: wall time of `bevbuild generate-world` on the quickstart recipe (6 sequences,
+2,200 frames of 32x1024, workers = 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+
+
+def _generate(frames: int, out: Path, channels=64, steps=1024, seed=1) -> tuple[float, float, dict]:
+    """(world build seconds, steady frames/s, summary) of one town sequence."""
+    from bevbuild.recipe import SensorConfig, SequenceSpec
+    from bevbuild.world import generate_sequence
+
+    stamps: dict[int, float] = {}
+    start = time.perf_counter()
+    summary = generate_sequence(
+        SequenceSpec(name="bench", scenario="town", seed=seed, frames=frames),
+        SensorConfig(channels=channels, azimuth_steps=steps),
+        out,
+        on_frame=lambda n: stamps.__setitem__(n, time.perf_counter()),
+    )
+    # the first frame carries the world build; the steady rate runs from frame 1 to the last
+    build = stamps[1] - start
+    fps = (frames - 1) / (stamps[frames] - stamps[1])
+    return build, fps, summary
+
+
+def _bare_rate(log_dir: Path) -> tuple[float, int]:
+    """cast_rays frames/s on the sequence's static scene, with each sweep's own rays."""
+    from bevbuild.logs import LogReader
+    from bevbuild.recipe import SensorConfig
+    from bevbuild.world.ground import Ground
+    from bevbuild.world.lidar import Lidar, StaticScene
+    from bevbuild.world.roads import build_layout
+    from bevbuild.world.scene import build_static_world
+
+    log = LogReader(log_dir)
+    gen = log.meta["generator"]
+    sensor = SensorConfig(**gen["sensor"])
+    layout = build_layout(
+        "town", gen["seed"], gen["frames"] / sensor.rate_hz, sensor.max_range_m + 40
+    )
+    mesh = build_static_world(layout, Ground(gen["seed"]), gen["seed"])
+    static = StaticScene(mesh)
+    lidar = Lidar(sensor)
+    poses = log.poses
+    elapsed = 0.0
+    n = len(poses) - 1
+    for i in range(n):
+        origin, rot = lidar.column_poses(poses[i], poses[i + 1])
+        rays = np.empty((sensor.azimuth_steps, sensor.channels, 6), np.float32)
+        rays[..., :3] = origin[:, None, :]
+        rays[..., 3:] = lidar.dirs @ rot.transpose(0, 2, 1).astype(np.float32)
+        tensor = static.o3d.core.Tensor(rays.reshape(-1, 6))
+        t0 = time.perf_counter()
+        static.scene.cast_rays(tensor, nthreads=0)
+        elapsed += time.perf_counter() - t0
+    return n / elapsed, len(mesh)
+
+
+def speed(frames: int, rounds: int) -> dict:
+    rows = []
+    for r in range(rounds):
+        with tempfile.TemporaryDirectory() as tmp:
+            out = Path(tmp) / "bench"
+            build, fps, summary = _generate(frames, out)
+            bare, triangles = _bare_rate(out)
+        rows.append(
+            {
+                "round": r,
+                "build_s": build,
+                "generate_fps": fps,
+                "bare_fps": bare,
+                "ratio": fps / bare,
+                "points_per_frame": summary["points"] / frames,
+                "triangles": triangles,
+            }
+        )
+        print(json.dumps(rows[-1]), flush=True)
+    med = {k: float(np.median([r[k] for r in rows])) for k in rows[0] if k != "round"}
+    return {"frames": frames, "rounds": rows, "median": med, "load": os.getloadavg()}
+
+
+def _rss_child(frames: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        _generate(frames, Path(tmp) / "bench")
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+
+
+def memory(short: int, long: int) -> dict:
+    out = {}
+    for frames in (short, long):
+        res = subprocess.run(
+            [sys.executable, __file__, "_rss", str(frames)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        out[frames] = float(res.stdout.strip().splitlines()[-1])
+        print(f"{frames} frames: peak RSS {out[frames]:.0f} MiB", flush=True)
+    return {"peak_rss_mib": out, "ratio": out[long] / out[short]}
+
+
+def quickstart() -> dict:
+    ws = Path(tempfile.mkdtemp(prefix="bench-world-"))
+    try:
+        t0 = time.perf_counter()
+        subprocess.run(
+            [str(Path(sys.executable).parent / "bevbuild"), "-w", str(ws), "generate-world", "-q"],
+            check=True,
+        )
+        wall = time.perf_counter() - t0
+        size = sum(p.stat().st_size for p in (ws / "logs").rglob("*") if p.is_file())
+    finally:
+        shutil.rmtree(ws, ignore_errors=True)
+    return {"wall_s": wall, "log_bytes": size, "load": os.getloadavg()}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="what", required=True)
+    s = sub.add_parser("speed")
+    s.add_argument("--frames", type=int, default=200)
+    s.add_argument("--rounds", type=int, default=3)
+    m = sub.add_parser("memory")
+    m.add_argument("--short", type=int, default=200)
+    m.add_argument("--long", type=int, default=2000)
+    sub.add_parser("quickstart")
+    r = sub.add_parser("_rss")
+    r.add_argument("frames", type=int)
+    a = p.parse_args()
+    if a.what == "speed":
+        print(json.dumps(speed(a.frames, a.rounds)["median"], indent=2))
+    elif a.what == "memory":
+        print(json.dumps(memory(a.short, a.long), indent=2))
+    elif a.what == "quickstart":
+        print(json.dumps(quickstart(), indent=2))
+    else:
+        _rss_child(a.frames)
+
+
+if __name__ == "__main__":
+    main()
