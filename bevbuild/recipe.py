@@ -33,8 +33,7 @@ class SensorConfig(Section):
     range_noise_m: float = Field(0.01, ge=0)  # std of Gaussian range noise
     dropout: float = Field(0.0, ge=0, lt=1)  # fraction of returns dropped at random
     rate_hz: float = Field(10.0, gt=0)  # sweeps per second
-    # points in the sensor frame of the sweep's pose (true) or of their own firing time (raw)
-    motion_compensated: bool = True
+    motion_compensated: bool = True  # points in the sweep pose's frame; false: firing time's
 
     @model_validator(mode="after")
     def _fov_is_ordered(self) -> SensorConfig:
