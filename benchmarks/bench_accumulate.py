@@ -168,7 +168,7 @@ def bench_memory(work: Path) -> dict:
 PAPER_WORLD = [  # (name, scenario, seed, frames): ~7,000 training, ~180 evaluation samples
     ("train-town-a", "town", 1, 1700),
     ("train-town-b", "town", 4, 1700),
-    ("train-highway", "highway", 2, 1500),
+    ("train-highway", "highway", 2, 1700),
     ("test-urban", "town", 101, 640),
     ("test-highway", "highway", 102, 200),
 ]

@@ -422,3 +422,34 @@ def test_raw_sweeps_are_deskewed_by_point_time(tmp_path):
     good = [agreement(a, b) for a, b in zip(still, deskewed, strict=True)]
     bad = [agreement(a, b) for a, b in zip(still, skewed, strict=True)]
     assert min(good) > 0.85 and np.mean(bad) < np.mean(good) - 0.25, (good, bad)
+
+
+def test_open_vocabulary_log_gives_the_dense_maps_of_its_closed_set_twin(tmp_path):
+    # The same scene twice: labels, and float16 h* per point instead of labels. The dense
+    # dataset of the second must match the counts dataset of the first, cell by cell.
+    tax = Taxonomy.load("carla")
+    kw = {"frames": 24, "step_m": 1.0, "seed": 6}
+    acc_make_log(tmp_path / "logs" / "closed", sequence="closed", **kw)
+    acc_make_log(
+        tmp_path / "logs" / "open", sequence="open", embedding_table=tax.embedding_table, **kw
+    )
+    recipe = acc_recipe_dict(filter_dynamic=False, augment={"copies": 1})
+    recipe["splits"] = {"train": ["closed"], "eval": ["open"]}
+    with pytest.raises(BevbuildError, match="mix closed-set and open-vocabulary"):
+        _run(tmp_path, recipe)
+    for split, name in (("train", "closed"), ("eval", "open")):
+        r = dict(recipe, splits={split: [name]})
+        _run(tmp_path, r)
+    counts = open_dataset(tmp_path / "bev" / "train.zarr")
+    dense = open_dataset(tmp_path / "bev" / "eval.zarr")
+    assert counts.attrs["mode"] == "counts" and dense.attrs["mode"] == "dense"
+    assert "present_emb" in dense.group and "present" not in dense.group
+    assert validate_dataset(dense.path) == []
+    originals = np.flatnonzero(np.asarray(counts.group["copy"][...]) == 0)
+    assert len(originals) == len(dense)
+    a, b = BevDataset(counts.path), BevDataset(dense.path)
+    for i, j in zip(originals, range(len(dense)), strict=True):
+        for x, y in zip(a[int(i)], b[j], strict=True):
+            np.testing.assert_array_equal(x.norm(dim=0) > 0, y.norm(dim=0) > 0)
+            cos = (x * y).sum(0)[x.norm(dim=0) > 0]
+            assert float(cos.min()) > 0.999

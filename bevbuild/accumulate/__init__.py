@@ -232,7 +232,7 @@ def accumulate(
                         "augmentation": params,
                         "grid": cfg.grid_size,
                         "resolution": cfg.resolution_m,
-                        "fine": cfg.resolution_m / cfg.fine_factor,
+                        "fine": fine_cell(cfg, mode),
                         "mount_height": odo[name]["mount_height_m"],
                         "deskew": odo[name]["deskew"],
                         "period_s": odo[name]["period_s"],
@@ -313,6 +313,12 @@ def accumulate(
 # ---- helpers -------------------------------------------------------------------------------
 
 
+def fine_cell(cfg, mode: str) -> float:
+    """The fine map's cell: resolution / fine_factor; the BEV cell itself for open-vocabulary
+    logs, whose entries each carry a D-vector."""
+    return cfg.resolution_m / (cfg.fine_factor if mode == "counts" else 1)
+
+
 def _check_length(name: str, path: Path, dist: np.ndarray, cfg) -> None:
     need = cfg.past_horizon_m + cfg.future_horizon_m
     total = float(dist[-1]) if len(dist) else 0.0
@@ -390,7 +396,7 @@ def _attrs(recipe, tax, cfg, split, seqs, method, entries, dynamic, mode) -> dic
             "future_horizon_m": cfg.future_horizon_m,
             "spacing_m": cfg.spacing_m,
             "copies": cfg.augment.copies if split == "train" else 0,
-            "fine_cell_m": cfg.resolution_m / cfg.fine_factor,
+            "fine_cell_m": fine_cell(cfg, mode),
             "mode": mode,
         },
     }
@@ -420,31 +426,34 @@ class _Bars:
 
 
 def print_tables(result: dict) -> None:
+    import sys
+
     from rich.console import Console
     from rich.table import Table
 
-    console = Console(highlight=False)
+    # piped output gets room for the whole table (a terminal keeps its own width)
+    console = Console(highlight=False, width=None if sys.stdout.isatty() else 120)
 
     def fmt(v, spec=".3f"):
         return "—" if v is None else format(v, spec)
 
-    table = Table(title="odometry")
-    for col in ("sequence", "method", "used", "frames", "path m", "ATE m", "rel. transl. %"):
-        table.add_column(col, justify="left" if col in ("sequence", "method", "used") else "right")
-    table.add_column("rel. rot. °/100 m", justify="right")
-    table.add_column("frames/s", justify="right")
+    methods = sorted({e["method"] for e in result["odometry"].values()})
+    table = Table(title=f"odometry: {', '.join(methods)} (errors against ground truth)")
+    table.add_column("sequence", no_wrap=True)
+    table.add_column("poses used", no_wrap=True)
+    for col in ("frames", "path m", "ATE m", "trans %", "rot °/100m", "fps"):
+        table.add_column(col, justify="right", no_wrap=True)
     for name, e in result["odometry"].items():
-        used = f"[red]{e['used']}[/]" if e["flagged"] else e["used"]
+        used = f"[red]{e['used']}[/] (flagged)" if e["flagged"] else e["used"]
         table.add_row(
             name,
-            e["method"],
             used,
             str(e["frames"]),
-            fmt(e["path_length_m"], ".1f"),
-            fmt(e["ate_rmse_m"]),
-            fmt(e["rel_translation_pct"]),
-            fmt(e["rel_rotation_deg_per_100m"]),
-            fmt(e["frames_per_s"], ".1f"),
+            fmt(e["path_length_m"], ".0f"),
+            fmt(e["ate_rmse_m"], ".2f"),
+            fmt(e["rel_translation_pct"], ".2f"),
+            fmt(e["rel_rotation_deg_per_100m"], ".2f"),
+            fmt(e["frames_per_s"], ".0f"),
         )
     console.print(table)
     table = Table(title=f"datasets ({result['seconds']:.1f} s)")

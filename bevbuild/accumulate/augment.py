@@ -12,7 +12,7 @@ monotone for |warp| < S / 4 (sampled: at most 0.15 S).
 
 Sampling (`AugmentConfig`): rotation uniform in [-pi, pi); translation uniform in a disc of
 `max_translation_m`; zoom = 1 + N(0, zoom_std) clipped to 1 +- 2 zoom_std; warp offsets of
-magnitude N(0.15 m, m) with m = 0.30 * S / 2, set to m beyond it, random sign.
+magnitude N(0.15 * m, m) with m = 0.30 * S / 2 the largest, set to m beyond it, random sign.
 """
 
 from __future__ import annotations
@@ -60,6 +60,39 @@ def apply_xy(x: np.ndarray, y: np.ndarray, params: np.ndarray, span_m: float):
 def apply(xy: np.ndarray, params: np.ndarray, span_m: float) -> np.ndarray:
     """(N, 2) ego-frame coordinates -> augmented coordinates (float64)."""
     return np.stack(apply_xy(xy[:, 0], xy[:, 1], params, span_m), axis=1)
+
+
+def augmented_cells(
+    x: np.ndarray, y: np.ndarray, params: np.ndarray, span_m: float, grid: int, resolution: float
+) -> np.ndarray:
+    """`bev.cell_index_xy(*apply_xy(x, y, params, span_m), grid, resolution)` for an even grid,
+    fused with in-place operations (the hot loop of augmented binning)."""
+    rot, tx, ty, zoom, wx, wy = (float(v) for v in np.asarray(params, np.float32))
+    c, s = zoom * np.cos(rot), zoom * np.sin(rot)
+    xr = x * c
+    xr -= s * y
+    xr += zoom * tx
+    yr = x * s
+    yr += c * y
+    yr += zoom * ty
+    for v, w in ((xr, wx), (yr, wy)):
+        if w:
+            t = v * (2.0 / span_m)
+            np.multiply(t, t, out=t)
+            np.subtract(1.0, t, out=t)
+            np.maximum(t, 0.0, out=t)
+            t *= w
+            v += t
+    for v in (xr, yr):  # i = H/2 - ceil(x / res)
+        v /= resolution
+        np.ceil(v, out=v)
+        np.subtract(grid // 2, v, out=v)
+    ok = (xr >= 0) & (xr < grid) & (yr >= 0) & (yr < grid)
+    xr *= grid
+    xr += yr
+    cells = xr.astype(np.int64)
+    cells[~ok] = -1
+    return cells
 
 
 def is_identity(params: np.ndarray) -> bool:

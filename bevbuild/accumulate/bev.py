@@ -226,7 +226,9 @@ def bin_counts(
     """(H, W, C) uint32 per-cell class counts of entries at flat `cells` (-1 = outside),
     added to `out` when given (np.add.at into uint32: no float64 grid per call)."""
     dump = grid * grid * num_classes  # entries outside the grid go to one extra bin
-    flat = np.where(cells >= 0, cells * num_classes + labels, dump)
+    flat = cells * num_classes
+    flat += labels
+    flat[cells < 0] = dump
     if out is None:
         out = np.zeros(dump + 1, np.uint32)
     else:

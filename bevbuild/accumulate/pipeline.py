@@ -266,17 +266,29 @@ def accumulate_task(job: dict[str, Any], report: Report | None = None) -> dict[s
     saturated = 0
     peak_entries = peak_cached = 0
 
+    def frame_map(k: int) -> FineMap:
+        delta = None
+        if job.get("deskew"):  # motion over this sweep: to the next pose (or the last)
+            a, b = (k, k + 1) if k + 1 < len(poses) else (k - 1, k)
+            delta = np.linalg.inv(poses[a]) @ poses[b] if a >= 0 else np.eye(4)
+        return _frame_map(reader[k], poses[k], job, grid, delta)
+
     def load(upto: int) -> None:
         nonlocal loaded
         for k in range(loaded + 1, upto + 1):
-            delta = None
-            if job.get("deskew"):  # motion over this sweep: to the next pose (or the last)
-                a, b = (k, k + 1) if k + 1 < len(poses) else (k - 1, k)
-                delta = np.linalg.inv(poses[a]) @ poses[b] if a >= 0 else np.eye(4)
-            cache[k] = _frame_map(reader[k], poses[k], job, grid, delta)
+            if not dense:  # (dense frames are built on demand by `get`)
+                cache[k] = frame_map(k)
             if report is not None:
                 report(1)
         loaded = max(loaded, upto)
+
+    def get(k: int) -> FineMap:
+        # Counts maps keep every frame of the window (small); open-vocabulary frames carry a
+        # D-vector per entry, so they are rebuilt from the log when needed again (memory:
+        # the two window maps only).
+        if k not in cache:
+            cache[k] = frame_map(k)
+        return cache[k]
 
     for j in range(len(present)):
         s, p, e = int(start[j]), int(present[j]), int(end[j])
@@ -285,14 +297,16 @@ def accumulate_task(job: dict[str, Any], report: Report | None = None) -> dict[s
         load(p)
         a_add = range(max(p0, s - 1) + 1, p + 1)
         a_rem = range(s0, min(s - 1, p0) + 1)
-        a_map = a_map.combined([cache[k] for k in a_add], [cache[k] for k in a_rem])
-        for k in [k for k in cache if k < s]:
+        a_map = a_map.combined([get(k) for k in a_add], [get(k) for k in a_rem])
+        for k in [k for k in cache if k < s or (dense and k not in range(p0 + 1, p + 1))]:
             del cache[k]
         load(e)
         peak_cached = max(peak_cached, len(cache))
         b_add = range(max(e0, p) + 1, e + 1)
         b_rem = range(p0 + 1, min(p, e0) + 1)
-        b_map = b_map.combined([cache[k] for k in b_add], [cache[k] for k in b_rem])
+        b_map = b_map.combined([get(k) for k in b_add], [get(k) for k in b_rem])
+        if dense:
+            cache.clear()
         s0, p0, e0 = s, p, e
         peak_entries = max(peak_entries, len(a_map) + len(b_map))
         maps_p, maps_f, sat = _bin_sample(a_map, b_map, poses[p], params[j], grid, job, dense)
@@ -373,11 +387,18 @@ def _bin_sample(a_map, b_map, pose, params, grid: Grid, job, dense: bool):
     # augmented copies move points anyway: float32 is precise enough there (1e-5 m at 100 m)
     parts32 = [(x.astype(np.float32), y.astype(np.float32), *rest) for x, y, *rest in parts]
     for c, copy in enumerate(params):
-        cells = []
-        for x, y, *_ in parts if aug.is_identity(copy) else parts32:
-            if not aug.is_identity(copy):
-                x, y = aug.apply_xy(x, y, copy, grid.span)
-            cells.append(cell_index_xy(x, y, size, grid.resolution))
+        if aug.is_identity(copy):
+            cells = [cell_index_xy(x, y, size, grid.resolution) for x, y, *_ in parts]
+        elif size % 2 == 0:
+            cells = [
+                aug.augmented_cells(x, y, copy, grid.span, size, grid.resolution)
+                for x, y, *_ in parts32
+            ]
+        else:
+            cells = [
+                cell_index_xy(*aug.apply_xy(x, y, copy, grid.span), size, grid.resolution)
+                for x, y, *_ in parts32
+            ]
         (_, _, wa, la, ea), (_, _, wb, lb, eb) = parts
         if dense:
             sa, na = bin_sums(cells[0], ea, wa, size)

@@ -32,10 +32,10 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Accumulate the logs of every split into BEV datasets WORKSPACE/bev/<split>.zarr.
 
-        Odometry per sequence (its error against ground truth in WORKSPACE/bev/odometry.json),
-        present frames every [italic]spacing[/] metres with [italic]past[/] and
-        [italic]future[/] metres of travel around them, x and x* in the ego frame of the
-        present, heading up; the [bold]train[/bold] split augmented.
+        Per sequence: odometry (its error against ground truth: WORKSPACE/bev/odometry.json),
+        a present frame every spacing_m of travel with past_horizon_m before and
+        future_horizon_m after it, x (past to present) and x* (past to future) binned in the
+        ego frame of the present, heading up. The [bold]train[/bold] split is augmented.
 
         [bold]Examples[/bold]
 

@@ -174,9 +174,11 @@ def register(app: typer.Typer) -> None:
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
-        """Draw one sample: x and x* as PCA-RGB images of the cell embeddings (as the paper's
-        figures), in class colours, and with [bold]--query[/bold] the cells sufficiently
-        similar to it (τ from WORKSPACE/thresholds.json).
+        """Draw one sample of a dataset as a PNG: x and x*, as the paper's figures show them.
+
+        PCA-RGB images of the cell embeddings, the cells in class colours, and with
+        [bold]--query[/bold] the cells sufficiently similar to it (τ from
+        WORKSPACE/thresholds.json).
 
         [bold]Examples[/bold]
 

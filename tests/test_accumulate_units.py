@@ -1,0 +1,99 @@
+"""Units of the accumulate stage: the fine world map, the augmentation transform and its
+sampling, the fused binning path, against direct computations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bevbuild.accumulate import augment as aug
+from bevbuild.accumulate.bev import FineMap, cell_index_xy, key_labels
+from bevbuild.recipe import AugmentConfig
+
+
+def _points(rng, n, spread=40.0):
+    return rng.uniform(-spread, spread, (n, 2)), rng.integers(0, 29, n)
+
+
+def test_fine_map_add_and_remove_are_exact_and_order_free():
+    rng = np.random.default_rng(0)
+    pts = [_points(rng, 3000) for _ in range(6)]
+    frames = [FineMap.from_points(xy, 0.125, label=lab) for xy, lab in pts]
+    forward = FineMap.empty(0.125).combined(frames[:4], [])
+    forward = forward.combined(frames[4:], frames[:2])  # slide: +4, +5, -0, -1
+    direct = FineMap.empty(0.125).combined(frames[2:], [])
+    for name in ("keys", "count", "sx", "sy"):
+        np.testing.assert_array_equal(getattr(forward, name), getattr(direct, name))
+    empty = direct.combined([], frames[2:])
+    assert len(empty) == 0
+
+
+def test_fine_map_centroids_are_the_points_centroids():
+    rng = np.random.default_rng(1)
+    xy, lab = _points(rng, 20000, spread=5.0)
+    m = FineMap.from_points(xy, 0.5, label=lab)
+    # independent: group by (floor(-x / 0.5), floor(-y / 0.5), label)
+    key = {}
+    for p, c in zip(xy, lab, strict=True):
+        k = (int(np.floor(-p[0] / 0.5)), int(np.floor(-p[1] / 0.5)), int(c))
+        key.setdefault(k, []).append(p)
+    assert len(key) == len(m) and m.count.sum() == len(xy)
+    cx = m.centroids()
+    labels = key_labels(m.keys)
+    for i in rng.choice(len(m), 50, replace=False):
+        x, y = cx[i]
+        k = (int(np.floor(-x / 0.5)), int(np.floor(-y / 0.5)), int(labels[i]))
+        want = np.mean(key[k], axis=0)
+        np.testing.assert_allclose(cx[i], want, atol=1e-6)
+
+
+def test_warp_fixes_the_edges_moves_the_centre_and_is_monotone():
+    span = 64.0
+    xy = np.stack([np.linspace(-32, 32, 2001), np.zeros(2001)], 1)
+    params = np.array([0, 0, 0, 1, 0.15 * span, -0.15 * span], np.float32)
+    out = aug.apply(xy, params, span)
+    assert out[0, 0] == pytest.approx(-32) and out[-1, 0] == pytest.approx(32)
+    assert out[1000, 0] == pytest.approx(0.15 * span) and out[1000, 1] == pytest.approx(
+        -0.15 * span
+    )
+    assert np.all(np.diff(out[:, 0]) > 0)
+    # outside the grid: unchanged
+    far = aug.apply(np.array([[40.0, -50.0]]), params, span)
+    np.testing.assert_allclose(far, [[40.0, -50.0]], atol=1e-9)
+
+
+def test_rotation_translation_zoom_as_documented():
+    xy = np.array([[1.0, 0.0], [0.0, 2.0]])
+    params = np.array([np.pi / 2, 3.0, -1.0, 2.0, 0, 0], np.float32)
+    out = aug.apply(xy, params, 1000.0)
+    # zoom * (R(90°) p + t): (1, 0) -> 2 * ((0, 1) + (3, -1)) = (6, 0)
+    np.testing.assert_allclose(out, [[6.0, 0.0], [2 * (-2 + 3), 2 * (0 - 1)]], atol=1e-5)
+
+
+def test_sampled_parameters_respect_the_config():
+    cfg = AugmentConfig(copies=4, max_translation_m=10.0, zoom_std=0.1)
+    params = aug.sample_augmentations(np.random.default_rng(5), 5000, cfg, 80.0)
+    assert params.dtype == np.float32 and params.shape == (5000, 6)
+    assert np.all(np.abs(params[:, 0]) <= np.pi)
+    assert np.all(np.hypot(params[:, 1], params[:, 2]) <= 10.0 + 1e-5)
+    assert params[:, 3].min() >= 0.8 - 1e-6 and params[:, 3].max() <= 1.2 + 1e-6
+    assert np.abs(params[:, 4:]).max() <= 0.15 * 80.0 + 1e-4
+    assert 0.09 < params[:, 3].std() < 0.1
+    again = aug.sample_augmentations(np.random.default_rng(5), 5000, cfg, 80.0)
+    np.testing.assert_array_equal(params, again)
+    plain = aug.sample_augmentations(
+        np.random.default_rng(5), 10, AugmentConfig(rotation=False, warp=False, zoom_std=0), 80.0
+    )
+    assert np.all(plain[:, [0, 3, 4, 5]] == [0, 1, 0, 0])
+
+
+@pytest.mark.parametrize("grid, res", [(128, 0.5), (256, 0.3125)])
+def test_fused_augmented_cells_equal_the_reference_path(grid, res):
+    rng = np.random.default_rng(grid)
+    xy = rng.uniform(-0.8 * grid * res, 0.8 * grid * res, (50000, 2)).astype(np.float32)
+    params = aug.sample_augmentations(rng, 8, AugmentConfig(), grid * res)
+    for p in params:
+        ref = cell_index_xy(*aug.apply_xy(xy[:, 0], xy[:, 1], p, grid * res), grid, res)
+        got = aug.augmented_cells(xy[:, 0], xy[:, 1], p, grid * res, grid, res)
+        np.testing.assert_array_equal(got, ref)
+        assert (got < 0).any() and (got >= 0).any()
