@@ -312,6 +312,14 @@ def test_moving_vehicles_are_seen_where_they_are_at_their_time(town_log):
 # ---- scenarios ----------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("seed", [2, 9])
+def test_other_towns_have_every_town_class_too(tmp_path, seed):
+    sensor = SensorConfig(channels=16, azimuth_steps=256)
+    counts = label_counts(tiny(tmp_path, "town", seed=seed, frames=20, sensor=sensor))
+    for name in TOWN_CLASSES:
+        assert counts.get(name, 0) > 0, name
+
+
 def test_highway_has_road_markings_guard_rails_vegetation_and_vehicles(tmp_path):
     path = tiny(
         tmp_path, "highway", seed=3, frames=30, sensor=SensorConfig(channels=16, azimuth_steps=256)

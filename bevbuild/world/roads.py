@@ -262,12 +262,12 @@ def build_town(seed: int) -> RoadLayout:
         return rows[a[1]] if a[1] == b[1] else cols[a[0]]
 
     arms: dict[tuple, dict[str, tuple]] = {}
-    for a, b in edges:
+    for a, b in sorted(edges):
         arms.setdefault(a, {})[direction(a, b)] = b
         arms.setdefault(b, {})[direction(b, a)] = a
 
     kind, ext, inters = {}, {}, []
-    for n, arm in arms.items():
+    for n, arm in sorted(arms.items()):
         dirs = frozenset(arm)
         row, col = rows[n[1]], cols[n[0]]
         hw = {"E": row["hw"], "W": row["hw"], "N": col["hw"], "S": col["hw"]}

@@ -228,6 +228,7 @@ class Traffic:
         self.ego.traffic_id = -1
         self.road.vehicles.append(self.ego)
         self._spawn_table()
+        self._traffic_in_view()
         self._populate(initial=True)
         self.pedestrians = Pedestrians(layout, np.random.default_rng([seed, 0x7C]))
         self.snapshot = self._state()
@@ -292,29 +293,50 @@ class Traffic:
             return
         cand = cand[self.rng.permutation(len(cand))]
         others = np.array([v.position for v in self.road.vehicles])
-        lo_speed, hi_speed = self.layout.traffic_speed
         for k in cand:
             if need <= 0:
                 break
-            p = self.spawn_xy[k]
-            if np.min(np.linalg.norm(others - p, axis=1)) < 14.0:
+            if np.min(np.linalg.norm(others - self.spawn_xy[k], axis=1)) < 14.0:
                 continue
-            a, b, i = self.spawn_roads[k]
+            self._spawn(int(k))
+            others = np.vstack([others, self.spawn_xy[k]])
+            need -= 1
+
+    def _spawn(self, k: int, label: int | None = None, cruise: float | None = None) -> None:
+        """A vehicle at spawn point k (a random type and cruise speed unless given)."""
+        a, b, i = self.spawn_roads[k]
+        if label is None:
             u = self.rng.random()
             if self.layout.style == "highway":
                 label = CAR if u < 0.75 else (TRUCK if u < 0.95 else BUS)
             else:
                 label = CAR if u < 0.88 else (TRUCK if u < 0.95 else BUS)
+        if cruise is None:
+            lo_speed, hi_speed = self.layout.traffic_speed
             cruise = float(self.rng.uniform(lo_speed, hi_speed)) * (0.85 if label != CAR else 1.0)
-            car = Car(
-                self.road, p.copy(), float(self.spawn_h[k]), cruise, (a, b, i), cruise,
-                [(a, b, None)], label, self,
-            )  # fmt: skip
-            car.traffic_id = self.next_id
-            self.next_id += 1
-            self.road.vehicles.append(car)
-            others = np.vstack([others, p])
-            need -= 1
+        car = Car(
+            self.road, self.spawn_xy[k].copy(), float(self.spawn_h[k]), cruise, (a, b, i), cruise,
+            [(a, b, None)], label, self,
+        )  # fmt: skip
+        car.traffic_id = self.next_id
+        self.next_id += 1
+        self.road.vehicles.append(car)
+
+    def _traffic_in_view(self) -> None:
+        """Start with cars in sight: one ahead in the ego's lane (a little faster, so it does
+        not hold the ego up) and one coming the other way, where the road has room."""
+        ego = self.ego
+        fwd = np.array([math.cos(ego.heading), math.sin(ego.heading)])
+        rel = self.spawn_xy - ego.position
+        along = rel @ fwd
+        across = rel @ np.array([-fwd[1], fwd[0]])
+        turn = np.abs((self.spawn_h - ego.heading + np.pi) % (2 * np.pi) - np.pi)
+        ahead = (along > 25) & (along < 60) & (np.abs(across) < 2.0) & (turn < 0.4)
+        oncoming = (along > 20) & (along < 70) & (np.abs(across) < 9.0) & (turn > 2.7)
+        for mask, cruise in ((ahead, self.layout.ego_speed * 1.1), (oncoming, None)):
+            cand = np.flatnonzero(mask & self.spawn_ok)
+            if len(cand):
+                self._spawn(int(cand[self.rng.integers(len(cand))]), CAR, cruise)
 
     # ---- stepping ---------------------------------------------------------------------------
 
