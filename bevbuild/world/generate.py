@@ -45,10 +45,12 @@ def generate_sequence(
     sensor: SensorConfig,
     path: str | Path,
     *,
-    taxonomy: str = "carla",
     on_frame: Callable[[int], None] | None = None,
 ) -> dict:
-    """Generate one sequence into `path` (written to a temporary folder, renamed when done)."""
+    """Generate one sequence into `path` (written to a temporary folder, renamed when done).
+
+    The world is labelled with CARLA's tags, whatever taxonomy a recipe names: the log says
+    `taxonomy = "carla"`, and the later stages map from there."""
     from ..logs import LogWriter
     from ..taxonomy import Taxonomy
     from .figure import write_topdown
@@ -60,7 +62,7 @@ def generate_sequence(
 
     started = time.perf_counter()
     path = Path(path)
-    tax = Taxonomy.load(taxonomy)
+    tax = Taxonomy.load("carla")
     duration = spec.frames / sensor.rate_hz
     layout = build_layout(spec.scenario, spec.seed, duration, sensor.max_range_m + 40.0)
     ground = Ground(spec.seed)
@@ -81,7 +83,7 @@ def generate_sequence(
         path,
         sequence=spec.name,
         source="procedural",
-        taxonomy=taxonomy,
+        taxonomy="carla",
         sensor={**sensor.model_dump(mode="json"), "model": "spinning, clockwise from behind"},
         seed=spec.seed,
         generator=generator_config(spec, sensor),
@@ -167,15 +169,15 @@ class _WriterThread:
 
 def _unit(args) -> dict:
     """One sequence in a worker process; frame progress goes to a queue when there is one."""
-    spec, sensor, path, taxonomy, queue, index = args
-    if queue is None:
-        return generate_sequence(spec, sensor, path, taxonomy=taxonomy)
+    spec, sensor, path, reports, index = args
+    if reports is None:
+        return generate_sequence(spec, sensor, path)
 
     def report(done: int) -> None:
         if done % 10 == 0 or done == spec.frames:
-            queue.put((index, done))
+            reports.put((index, done))
 
-    return generate_sequence(spec, sensor, path, taxonomy=taxonomy, on_frame=report)
+    return generate_sequence(spec, sensor, path, on_frame=report)
 
 
 def resolve_sequences(
@@ -241,14 +243,13 @@ def generate_world(
             if workers == 1 or len(specs) == 1:
                 for i, spec in enumerate(specs):
                     results[i] = generate_sequence(
-                        spec, sensor, ws.log(spec.name), taxonomy=recipe.taxonomy,
+                        spec, sensor, ws.log(spec.name),
                         on_frame=lambda done, i=i: bar.update(i, done),
                     )  # fmt: skip
             else:
-                queue = bar.start_queue()
+                reports = bar.start_queue()
                 units = [
-                    (spec, sensor, ws.log(spec.name), recipe.taxonomy, queue, i)
-                    for i, spec in enumerate(specs)
+                    (spec, sensor, ws.log(spec.name), reports, i) for i, spec in enumerate(specs)
                 ]
                 for i, summary in run_units(_unit, units, workers=workers):
                     results[i] = summary

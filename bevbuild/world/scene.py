@@ -511,7 +511,7 @@ class WorldBuilder:
         self.occ.mark(x, y)
         return inst
 
-    def street_lights(self, x, y, heading_to_road, height, rng) -> None:
+    def street_lights(self, x, y, heading_to_road, height) -> None:
         """Poles with an arm over the road and a lamp head, all `pole`."""
         x, y = np.asarray(x, float), np.asarray(y, float)
         if not len(x):
@@ -593,7 +593,7 @@ class WorldBuilder:
             v, t, _ = boxes(cx, cy, lo, hi, length + 2 * proud, width + 2 * proud, yaw)
             self.mb.add(v, t, BUILDING, inst)
 
-    def vertical_run(self, edge: Edge, d, z0, z1, label, rng, post_every=0.0, s0=None, s1=None):
+    def vertical_run(self, edge: Edge, d, z0, z1, label, post_every=0.0, s0=None, s1=None):
         """A fence, wall or rail along an edge, with posts every `post_every` metres."""
         s0 = edge.s0 if s0 is None else s0
         s1 = edge.s1 if s1 is None else s1
@@ -651,7 +651,7 @@ class WorldBuilder:
             mb.add(*wall_strip(g, e.lane, s, b, -TERRAIN_DROP - 0.02, CURB_HEIGHT), SIDEWALK)
             self._mark_lane(e.lane, s, min(a, b), max(a, b))
         for it in lay.intersections:
-            self._intersection(it, rng)
+            self._intersection(it)
         # street furniture along the sidewalks
         for e in curbs:
             if e.s1 - e.s0 < 8:
@@ -660,7 +660,7 @@ class WorldBuilder:
                 s = np.arange(e.s0 + rng.uniform(4, 16), e.s1 - 4, rng.uniform(26, 36))
                 xy, h = self.edge_points(e, s, 0.45)
                 toward_road = h - e.side * np.pi / 2
-                self.street_lights(xy[:, 0], xy[:, 1], toward_road, rng.uniform(7.0, 8.5), rng)
+                self.street_lights(xy[:, 0], xy[:, 1], toward_road, rng.uniform(7.0, 8.5))
             if rng.random() < 0.75:
                 s = np.arange(e.s0 + rng.uniform(3, 8), e.s1 - 3, rng.uniform(8, 14))
                 xy, _ = self.edge_points(e, s, sw - 0.8)
@@ -696,10 +696,10 @@ class WorldBuilder:
                         self._hedge(e, s, d)
                 elif kind < 0.75:
                     h = float(rng.uniform(0.7, 1.8))
-                    self.vertical_run(e, d, 0.0, h, WALL, rng, 0.0, e.s0 + 3, e.s1 - 3)
+                    self.vertical_run(e, d, 0.0, h, WALL, 0.0, e.s0 + 3, e.s1 - 3)
                 else:
                     h = float(rng.uniform(1.0, 1.8))
-                    self.vertical_run(e, d, 0.0, h, FENCE, rng, 2.5, e.s0 + 3, e.s1 - 3)
+                    self.vertical_run(e, d, 0.0, h, FENCE, 2.5, e.s0 + 3, e.s1 - 3)
         self.scatter_trees(2.5, rng, near=120.0)
 
     # street furniture: (label, length, width, height, distance from the curb or None for
@@ -751,7 +751,7 @@ class WorldBuilder:
         px, py = _rect_points(x, y, length, width, yaw)
         self.occ.mark(px, py)
 
-    def _intersection(self, it, rng) -> None:
+    def _intersection(self, it) -> None:
         """Corner sidewalks, sidewalks across missing arms, crossings, stop lines, lights."""
         g, mb, sw = self.ground, self.mb, self.layout.sidewalk_width
         cx, cy = it.center
@@ -851,22 +851,22 @@ class WorldBuilder:
         edges = [e for e in lay.edges if e.kind in ("shoulder", "verge")]
         for e in [e for e in lay.edges if e.kind == "median"]:
             if lay.median_wall:
-                self.vertical_run(e, 0.0, 0.0, 0.9, WALL, rng)
+                self.vertical_run(e, 0.0, 0.0, 0.9, WALL)
             else:
                 for d in (-0.7, 0.7):
-                    self.vertical_run(e, d, 0.55, 0.85, GUARD_RAIL, rng, 4.0)
+                    self.vertical_run(e, d, 0.55, 0.85, GUARD_RAIL, 4.0)
             s = self._clip_s(e.lane, e.s0, e.s1)
             if s is not None and rng.random() < 0.7:
                 ps = np.arange(s[0] + 10, s[-1], 48.0)
                 xy, h = self.edge_points(e, ps, 0.0)
                 for side in (1, -1):
-                    self.street_lights(xy[:, 0], xy[:, 1], h + side * np.pi / 2, 10.0, rng)
+                    self.street_lights(xy[:, 0], xy[:, 1], h + side * np.pi / 2, 10.0)
         for e in edges:
             length = e.s1 - e.s0
             if length < 10:
                 continue
             rail_d = 0.6 if e.kind == "shoulder" else 0.9
-            self.vertical_run(e, rail_d, 0.55, 0.85, GUARD_RAIL, rng, 4.0)
+            self.vertical_run(e, rail_d, 0.55, 0.85, GUARD_RAIL, 4.0)
             self._verge(e, rng, start=rail_d + 1.5)
         self.scatter_trees(1.5, rng, near=110.0)
 
@@ -885,11 +885,9 @@ class WorldBuilder:
                 b = min(a + 150.0, e.s1)
                 kind = rng.random()
                 if kind < 0.25:
-                    self.vertical_run(e, start + 1.0, 0.0, 3.5, WALL, rng, 0.0, a, b)
+                    self.vertical_run(e, start + 1.0, 0.0, 3.5, WALL, 0.0, a, b)
                 elif kind < 0.75:
-                    self.vertical_run(
-                        e, start + rng.uniform(8, 16), 0.0, 1.8, FENCE, rng, 3.0, a, b
-                    )
+                    self.vertical_run(e, start + rng.uniform(8, 16), 0.0, 1.8, FENCE, 3.0, a, b)
         s = np.arange(e.s0 + rng.uniform(20, 120), e.s1 - 5, rng.uniform(150, 300))
         xy, h = self.edge_points(e, s, start + 0.5)
         self.signs(xy[:, 0], xy[:, 1], h, rng, height=3.0)
@@ -914,7 +912,7 @@ class WorldBuilder:
                 continue
             s = np.arange(e.s0 + rng.uniform(0, 10), e.s1, rng.uniform(25, 40))
             xy, h = self.edge_points(e, s, 1.2)
-            self.street_lights(xy[:, 0], xy[:, 1], h - e.side * np.pi / 2, 7.5, rng)
+            self.street_lights(xy[:, 0], xy[:, 1], h - e.side * np.pi / 2, 7.5)
             self._verge(e, rng, start=2.5)
             if length > 30:
                 self.buildings_along(e, float(rng.uniform(12, 25)), rng)
