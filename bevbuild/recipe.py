@@ -56,7 +56,7 @@ class SequenceSpec(Section):
 
 
 class WorldConfig(Section):
-    sensor: SensorConfig = SensorConfig()
+    sensor: SensorConfig = SensorConfig()  # the LiDAR ([world.sensor])
     sequences: list[SequenceSpec] = []  # what generate-world builds; empty = one default
     workers: int = Field(1, ge=1)  # processes, one sequence each
 
@@ -86,13 +86,13 @@ class AccumulateConfig(Section):
     filter_dynamic: bool = True  # drop points sufficiently similar to `dynamic`
     max_rel_translation_pct: float = Field(2.0, gt=0)  # odometry error bound
     on_bad_odometry: Literal["exclude", "gt"] = "gt"  # past the bound: leave out, or use gt
-    augment: AugmentConfig = AugmentConfig()
+    augment: AugmentConfig = AugmentConfig()  # training-split augmentation ([accumulate.augment])
     workers: int = Field(1, ge=1)  # processes, one sequence each
 
 
 class ThresholdsConfig(Section):
     split: str = "train"  # dataset split the thresholds are fit on
-    queries: list[str] = PAPER_QUERIES + ["dynamic"]
+    queries: list[str] = PAPER_QUERIES + ["dynamic"]  # queries to fit: the paper's six, dynamic
     member_fraction: float = Field(0.5, gt=0, le=1)  # a cell is a member at this point share
     max_per_class: int = Field(100_000, gt=0)  # positives and negatives sampled, each
 
@@ -114,26 +114,26 @@ class TrainConfig(Section):
 
 class BenchmarkConfig(Section):
     samples: int = Field(32, gt=0)  # N, best-of-N
-    queries: list[str] = PAPER_QUERIES
+    queries: list[str] = PAPER_QUERIES  # query semantics scored (the paper's six)
     splits: list[str] | None = None  # evaluation splits to score; default every non-train split
     figures: int = Field(4, ge=0)  # qualitative examples per split
     max_samples: int | None = Field(None, gt=0)  # score this many per split, evenly spaced
 
 
 class Recipe(Section):
-    name: str = "unnamed"
-    description: str = ""
-    seed: int = 0
+    name: str = "unnamed"  # the recipe's name (shipped recipes: the file name)
+    description: str = ""  # one line on what the recipe builds
+    seed: int = 0  # seed of sampling, augmentation and training (worlds have their own)
     taxonomy: str = "carla"  # a table in taxonomy/ or a path to one
     embeddings: str | None = None  # an embeddings .npz from `taxonomy embed`; default shipped
     splits: dict[str, list[str]] = {}  # split name -> sequence ids; `train` is augmented
-    world: WorldConfig = WorldConfig()
-    import_: ImportConfig = Field(ImportConfig(), alias="import")
-    accumulate: AccumulateConfig = AccumulateConfig()
-    thresholds: ThresholdsConfig = ThresholdsConfig()
-    model: ModelSection = ModelSection()
-    train: TrainConfig = TrainConfig()
-    benchmark: BenchmarkConfig = BenchmarkConfig()
+    world: WorldConfig = WorldConfig()  # generate-world
+    import_: ImportConfig = Field(ImportConfig(), alias="import")  # import-logs
+    accumulate: AccumulateConfig = AccumulateConfig()  # accumulate
+    thresholds: ThresholdsConfig = ThresholdsConfig()  # fit-thresholds
+    model: ModelSection = ModelSection()  # which model train builds and benchmark scores
+    train: TrainConfig = TrainConfig()  # train
+    benchmark: BenchmarkConfig = BenchmarkConfig()  # benchmark
 
     model_config = ConfigDict(extra="forbid", validate_default=True, populate_by_name=True)
 

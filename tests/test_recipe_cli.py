@@ -154,3 +154,16 @@ def test_usage_error_is_a_message_not_a_traceback(capsys):
     err = capsys.readouterr().err
     assert "Missing argument" in err or "Missing parameter" in err
     assert "Traceback" not in err
+
+
+def test_recipe_docs_match_the_code():
+    # docs/recipes.md is generated from the field comments of bevbuild/recipe.py.
+    from bevbuild.recipe_docs import render
+
+    text = render()
+    assert (ROOT / "docs" / "recipes.md").read_text() == text, (
+        "regenerate: python -m bevbuild.recipe_docs > docs/recipes.md"
+    )
+    rows = [ln for ln in text.splitlines() if ln.startswith("| `")]
+    undocumented = [ln for ln in rows if ln.rstrip().endswith("|  |")]
+    assert not undocumented, undocumented
