@@ -113,15 +113,20 @@ def bench_bev(work: Path) -> dict:
     for k in (1, 2):
         town_log(work, f"bev-town-{k}", k, 250, 32, 1024)
     recipe = parse_recipe(_recipe({"train": ["bev-town-1", "bev-town-2"]}), "bench")
+    load = os.getloadavg()[0]
     result = accumulate(Workspace(work), recipe, progress=False)
     n = result["splits"]["train"]["samples"]
     seconds = result["phase_seconds"]["accumulate"]
     nbytes = result["splits"]["train"]["bytes"]
     dense = 256 * 256 * 384 * 2 * 2  # x and x*, float16, D = 384
+    cpu = sum(s["cpu_seconds"] for s in result["sequences"].values())
     return {
         "samples": n,
         "accumulate_seconds": seconds,
         "samples_per_s": n / seconds,
+        "cpu_seconds": cpu,
+        "samples_per_cpu_s": n / cpu,
+        "load_before": load,
         "bytes_per_sample": nbytes / n,
         "dense_bytes_per_sample": dense,
         "smaller_by": dense / (nbytes / n),
@@ -166,10 +171,10 @@ def bench_memory(work: Path) -> dict:
 
 
 PAPER_WORLD = [  # (name, scenario, seed, frames): ~7,000 training, ~180 evaluation samples
-    ("train-town-a", "town", 1, 1700),
-    ("train-town-b", "town", 4, 1700),
-    ("train-highway", "highway", 2, 1700),
-    ("test-urban", "town", 101, 640),
+    ("train-town-a", "town", 1, 2100),
+    ("train-town-b", "town", 4, 2100),
+    ("train-highway", "highway", 2, 2100),
+    ("test-urban", "town", 101, 700),
     ("test-highway", "highway", 102, 200),
 ]
 

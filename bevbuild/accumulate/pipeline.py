@@ -249,7 +249,7 @@ def accumulate_task(job: dict[str, Any], report: Report | None = None) -> dict[s
     from ..dataset import MapWriter
     from ..logs import LogReader
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     reader = LogReader(job["log"])
     writer = MapWriter(job["store"])
     grid = Grid(job["grid"], job["resolution"], job["fine"])
@@ -322,6 +322,7 @@ def accumulate_task(job: dict[str, Any], report: Report | None = None) -> dict[s
         "peak_map_entries": peak_entries,
         "peak_cached_frames": peak_cached,
         "seconds": time.perf_counter() - t0,
+        "cpu_seconds": time.process_time() - cpu0,
     }
 
 
