@@ -23,6 +23,7 @@ from bevbuild.model.loss import (
     cosine_similarity_map,
     gaussian_kl,
     head_cosine_map,
+    hvae_loss,
     masked_cosine_distance,
 )
 from bevbuild.model.vdvae import HVAE, FirstConv, count_parameters
@@ -215,6 +216,22 @@ def test_head_cosine_equals_explicit_projection():
         explicit = cosine_similarity_map(F.normalize(head(h), dim=1, eps=1e-6), future, table)
         fast = head_cosine_map(h, head.weight, head.bias, future, table)
         torch.testing.assert_close(fast, explicit, atol=1e-5, rtol=1e-4)
+
+
+def test_free_bits_and_kl_weight_change_the_penalty_not_the_logged_kl():
+    cos = torch.tensor([0.5, 0.3])
+    kl_prior = torch.tensor([[1.0, 8.0], [3.0, 6.0]], requires_grad=True)  # (B, K) nats
+    kl_pm = torch.tensor([[0.5, 0.5], [0.5, 0.5]])
+    plain = hvae_loss(cos, kl_prior, kl_pm, cells=10).as_floats()
+    assert plain["kl_prior"] == pytest.approx((9 + 9) / 2 / 10)
+    assert plain["loss"] == pytest.approx(0.4 + 0.9 + 0.1)
+    # Block 0's batch-mean KL (2 nats) is under 4 free nats: penalised as 4, no gradient.
+    guarded = hvae_loss(cos, kl_prior, kl_pm, cells=10, kl_weight=0.5, free_bits=4.0)
+    assert float(guarded.kl_prior.detach()) == plain["kl_prior"]
+    assert float(guarded.elbo.detach()) == plain["elbo"]
+    assert float(guarded.loss.detach()) == pytest.approx(0.4 + 0.5 * ((4 + 7) / 10 + 0.1))
+    guarded.loss.backward()
+    assert kl_prior.grad[:, 0].abs().max() == 0 and kl_prior.grad[:, 1].abs().min() > 0
 
 
 def test_gaussian_kl_is_non_negative_zero_when_equal_and_analytic():

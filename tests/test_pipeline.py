@@ -133,15 +133,15 @@ def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
     ws, _, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")
     longer = bench_model_recipe(train={"steps": 7})
-    real_update, calls = train_module.ema_update, {"n": 0}
+    real_update, calls = train_module.EMA.update, {"n": 0}
 
-    def interrupt_in_step_2(*args, **kwargs):
+    def interrupt_in_step_2(self):
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
-        return real_update(*args, **kwargs)
+        return real_update(self)
 
-    monkeypatch.setattr(train_module, "ema_update", interrupt_in_step_2)
+    monkeypatch.setattr(train_module.EMA, "update", interrupt_in_step_2)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run(ws, longer, only=LATER, progress=False)
     monkeypatch.undo()

@@ -114,6 +114,16 @@ def test_predictor_samples_from_the_trained_model(tmp_path):
         pred.sample(torch.zeros(1, 384, 16, 16), 1)
 
 
+def test_resume_with_another_config_is_refused(tmp_path):
+    ds = model_pairs(4, 16)
+    out = fit(tmp_path / "m", TINY, ds, steps=2, progress=False, seed=0)
+    with pytest.raises(BevbuildError, match="other values"):
+        fit(out, TINY.replace(zdim=8), ds, steps=4, progress=False, resume=True)
+    # When to stop is not part of what was trained: a new iteration count resumes.
+    fit(out, TINY.replace(iterations=3), ds, progress=False, resume=True)
+    assert [r["step"] for r in _log(out)] == [1, 2, 3]
+
+
 def test_corrupt_or_missing_checkpoint_is_one_line_error(tmp_path):
     ds = model_pairs(4, 16)
     out = fit(tmp_path / "m", TINY, ds, steps=2, progress=False, seed=0)

@@ -17,9 +17,7 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         model_config: Annotated[
             str | None,
-            typer.Option(
-                "--model-config", help="paper | small | tiny (default: the recipe's [model])."
-            ),
+            typer.Option("--model-config", help="paper | small | tiny (default: the recipe's)."),
         ] = None,
         steps: Annotated[
             int | None,
@@ -36,14 +34,15 @@ def register(app: typer.Typer) -> None:
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
-        """Train the reference HVAE (VDVAE with a posterior-matching encoder, paper §4) on
-        WORKSPACE/bev/train.zarr, into WORKSPACE/models/<[model] name>/.
+        """Train the reference HVAE (VDVAE with a posterior-matching encoder,
+        paper §4) on WORKSPACE/bev/train.zarr, into WORKSPACE/models/NAME/
+        (NAME: the recipe's \\[model] name).
 
-        Writes checkpoint.pt (atomically, every [train] checkpoint_every steps and at the
-        end), model.json, recipe.toml, log.jsonl (one line per step: ELBO, cosine distance,
-        both KL terms, gradient norm, skipped) and curves.png. Uses CUDA with bf16 autocast
-        when present. Without --steps/--minutes the recipe's [train] limits apply, then the
-        model config's iteration count.
+        Writes checkpoint.pt (atomically, every \\[train] checkpoint_every
+        steps and at the end), model.json, recipe.toml, log.jsonl (per step:
+        ELBO, cosine distance, both KL terms, gradient norm, skipped) and
+        curves.png. CUDA with bf16 autocast when present. Without --steps and
+        --minutes, the recipe's \\[train] limits apply, then the config's.
 
         [bold]Examples[/bold]
 

@@ -117,7 +117,9 @@ class ModelConfig:
     grad_clip: float = 130.0  # gradient-norm clip
     skip_threshold: float = 180.0  # skip the update when the gradient norm is >= this
     kl_warmup_iters: int = 0  # KL weight rises linearly from 0 to 1 over this many steps
+    free_bits: float = 0.0  # nats per block and map of prior KL left unpenalised
     iterations: int = 180_000  # steps when neither the recipe nor the CLI says
+    cpu_threads: int = 0  # torch threads when training on a CPU (0 = torch's default)
     notes: str = field(default="", compare=False)  # where the values come from
 
     def __post_init__(self):
@@ -213,6 +215,9 @@ PAPER = ModelConfig(
 )
 
 # The quickstart model: 64x64 maps (the 128 grid with [train] downsample = 2), D = 384.
+# Tuned on the quickstart's own data for `make demo` (8 minutes on 2 CPU cores, about 1000+
+# steps): batch 2 (as the paper) learns faster per second than 4 or 8, and 16 free nats per
+# block and map keep the latents in use early (see docs/model.md).
 SMALL = ModelConfig(
     name="small",
     image_size=64,
@@ -224,7 +229,7 @@ SMALL = ModelConfig(
     no_bias_above=64,
     enc_blocks="64x1,64d2,32x2,32d2,16x3,16d2,8x3,8d2,4x2,4d4,1x2",
     dec_blocks="1x1,4m1,4x2,8m4,8x3,16m8,16x3,32m16,32x2,64m32",
-    batch_size=8,
+    batch_size=2,
     lr=2e-3,
     weight_decay=0.01,
     adam_betas=(0.9, 0.9),
@@ -232,9 +237,10 @@ SMALL = ModelConfig(
     ema_rate=0.99,
     grad_clip=200.0,
     skip_threshold=2000.0,
-    kl_warmup_iters=300,
+    free_bits=16.0,
     iterations=3000,
-    notes="sized for `make demo`: a few thousand steps in 8 minutes on 2 CPU cores",
+    cpu_threads=1,  # a 2nd thread gains nothing at batch 2; it is the DataLoader's core
+    notes="sized for `make demo`: 8 minutes on 2 CPU cores",
 )
 
 # Tests: 16x16 maps, a handful of blocks, D = 384 (the shipped MiniLM embeddings).
@@ -257,6 +263,7 @@ TINY = ModelConfig(
     grad_clip=200.0,
     skip_threshold=5000.0,
     iterations=200,
+    cpu_threads=1,
     notes="for tests",
 )
 

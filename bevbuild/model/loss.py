@@ -93,7 +93,7 @@ def masked_cosine_distance(
 
 @dataclass
 class LossTerms:
-    loss: Tensor  # scalar to minimise: mean over maps of cos + w·kl_prior + kl_pm
+    loss: Tensor  # scalar to minimise: cos + kl_prior + kl_pm (see `hvae_loss` for guards)
     elbo: Tensor  # scalar: cos + kl_prior (the negative ELBO per cell, eq. 32)
     cos_distance: Tensor  # scalar
     kl_prior: Tensor  # scalar, nats per cell
@@ -109,12 +109,21 @@ def hvae_loss(
     kl_pm: Tensor,
     cells: int,
     kl_weight: float = 1.0,
+    free_bits: float = 0.0,
 ) -> LossTerms:
-    """The loss of one batch from its (B,) masked cosine distances and (B,) KL sums over all
-    latents; `cells` = H·W. `kl_weight` scales the prior KL during an optional KL warm-up
-    (1 = the paper's objective)."""
+    """The loss of one batch from its (B,) masked cosine distances and (B, K) KL sums over
+    the latents of each of the K decoder blocks; `cells` = H·W.
+
+    Two optional guards against posterior collapse (both off in the `paper` config):
+    `kl_weight` scales both KL terms during a KL warm-up, and `free_bits` (nats per block
+    and map) leaves a block's batch-mean prior KL below it unpenalised (Kingma et al. 2016).
+    The logged KL terms are always the true ones."""
     cos = cos_distance.float().mean()
-    klp = (kl_prior.float() / cells).mean()
-    klm = (kl_pm.float() / cells).mean()
-    loss = cos + kl_weight * klp + klm
+    kl_prior, kl_pm = kl_prior.float(), kl_pm.float()
+    klp = kl_prior.sum(1).mean() / cells
+    klm = kl_pm.sum(1).mean() / cells
+    penalised = klp
+    if free_bits > 0:
+        penalised = kl_prior.mean(0).clamp_min(free_bits).sum() / cells
+    loss = cos + kl_weight * (penalised + klm)
     return LossTerms(loss=loss, elbo=cos + klp, cos_distance=cos, kl_prior=klp, kl_pm=klm)

@@ -196,12 +196,21 @@ def kl_weight_at(cfg: ModelConfig, step: int) -> float:
     return min(1.0, (step + 1) / cfg.kl_warmup_iters)
 
 
-@torch.no_grad()
-def ema_update(ema: torch.nn.Module, model: torch.nn.Module, rate: float) -> None:
-    for pe, p in zip(ema.parameters(), model.parameters(), strict=True):
-        pe.lerp_(p.detach(), 1.0 - rate)
-    for be, b in zip(ema.buffers(), model.buffers(), strict=True):
-        be.copy_(b)
+class EMA:
+    """Exponential moving average of a model's parameters (buffers copied), in place."""
+
+    def __init__(self, ema: torch.nn.Module, model: torch.nn.Module, rate: float):
+        self.rate = rate
+        self.targets = list(ema.parameters())
+        self.sources = list(model.parameters())
+        self.buffers = list(zip(ema.buffers(), model.buffers(), strict=True))
+
+    @torch.no_grad()
+    def update(self) -> None:
+        # One fused call over all tensors: the per-tensor Python loop cost 10% of a step.
+        torch._foreach_lerp_(self.targets, self.sources, 1.0 - self.rate)
+        for target, source in self.buffers:
+            target.copy_(source)
 
 
 def _read_log(path: Path, upto: int) -> list[dict]:
@@ -254,7 +263,7 @@ def fit(
     ckpt = None
     if resume and ckpt_path.exists():
         ckpt = load_checkpoint(ckpt_path)
-        if ckpt["config"] != cfg.to_dict():
+        if _trained_as(ckpt["config"]) != _trained_as(cfg.to_dict()):
             raise BevbuildError(
                 f"the checkpoint is of model config {ckpt['config'].get('name')!r} with other"
                 " values; train afresh (without --resume) or pick that config",
@@ -277,7 +286,11 @@ def fit(
     model = HVAE(cfg, table).to(dev)
     ema = copy.deepcopy(model).requires_grad_(False)
     opt = torch.optim.AdamW(
-        model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.adam_betas
+        model.parameters(),
+        lr=cfg.lr,
+        weight_decay=cfg.weight_decay,
+        betas=cfg.adam_betas,
+        foreach=True,  # also on the CPU: hundreds of small tensors
     )
     state = TrainState()
     if ckpt is not None:
@@ -300,7 +313,11 @@ def fit(
     target = steps if steps is not None else math.inf
     deadline = time.monotonic() + minutes * 60 if minutes is not None else math.inf
 
+    saved_at = ckpt["step"] if ckpt is not None else -1
+
     def save() -> None:
+        nonlocal saved_at
+        saved_at = state.step
         ema_state = ema.state_dict()
         model_hash = state_hash(ema_state)
         blob = {
@@ -331,9 +348,14 @@ def fit(
         num_workers=workers,
         pin_memory=dev.type == "cuda",
         generator=torch.Generator().manual_seed(seed),  # keeps the global RNG untouched
+        worker_init_fn=_one_thread_worker if workers else None,
     )
+    threads_before = torch.get_num_threads()
+    if dev.type == "cpu" and cfg.cpu_threads > 0:
+        torch.set_num_threads(cfg.cpu_threads)
     bar, task = _progress(progress, target, state.step)
     params = [p for p in model.parameters() if p.requires_grad]
+    averager = EMA(ema, model, cfg.ema_rate)
     run_start = time.monotonic()
     t_last = run_start
     log = open(log_path, "a")  # noqa: SIM115 (closed in finally)
@@ -352,12 +374,12 @@ def fit(
                 terms = model.loss(present, future, kl_w)
             opt.zero_grad(set_to_none=True)
             terms.loss.backward()
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip))
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True))
             loss_ok = math.isfinite(float(terms.loss.detach()))
             skipped = not (loss_ok and math.isfinite(grad_norm) and grad_norm < cfg.skip_threshold)
             if not skipped:
                 opt.step()
-                ema_update(ema, model, cfg.ema_rate)
+                averager.update()
             state.step += 1
             state.skipped += int(skipped)
             now = time.monotonic()
@@ -395,13 +417,31 @@ def fit(
         raise
     finally:
         log.close()
+        torch.set_num_threads(threads_before)
         if bar is not None:
             bar.stop()
-    if state.step and (ckpt is None or state.step != ckpt["step"]):
-        save()
-    elif not ckpt_path.exists():
+    if saved_at != state.step or not ckpt_path.exists():
         save()
     return model_dir
+
+
+def _trained_as(config: dict) -> dict:
+    """The config values a resumed run must share with its checkpoint (not the defaults of
+    when to stop, the thread count or the notes)."""
+    return {k: v for k, v in config.items() if k not in ("iterations", "cpu_threads", "notes")}
+
+
+def _one_thread_worker(_worker_id: int) -> None:
+    """A DataLoader process: one torch and one BLAS thread, so that loaders and the training
+    threads do not oversubscribe the cores (oversubscribed OpenMP threads spin on each other:
+    measured 8x slower steps on a loaded 2-core machine)."""
+    torch.set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # an optional speed-up only
+        pass
 
 
 def _model_json(cfg, info, state: TrainState, model_hash: str, seed: int, dev) -> dict:

@@ -266,8 +266,16 @@ class Decoder(nn.Module):
 @dataclass
 class ForwardOutput:
     features: Tensor  # (B, width, H, W) decoder output before the 1x1 head
-    kl_prior: Tensor  # (B,) sum over blocks of KL(q_oracle || p)
-    kl_pm: Tensor  # (B,) sum over blocks of KL(q_oracle || q_pm)
+    kl_prior_blocks: Tensor  # (B, K) KL(q_oracle || p) of each decoder block
+    kl_pm_blocks: Tensor  # (B, K) KL(q_oracle || q_pm) of each decoder block
+
+    @property
+    def kl_prior(self) -> Tensor:  # (B,) summed over blocks (eq. 29)
+        return self.kl_prior_blocks.sum(1)
+
+    @property
+    def kl_pm(self) -> Tensor:  # (B,) summed over blocks (eq. 30)
+        return self.kl_pm_blocks.sum(1)
 
 
 class HVAE(nn.Module):
@@ -300,12 +308,12 @@ class HVAE(nn.Module):
         acts = self.encoder(future, self.embedding_table)
         acts_pm = self.encoder_pm(present, self.embedding_table)
         features, stats = self.decoder(future.shape[0], acts, acts_pm, "oracle")
-        kl_prior = torch.stack([s.kl_prior for s in stats]).sum(0)
-        kl_pm = torch.stack([s.kl_pm for s in stats]).sum(0)
+        kl_prior = torch.stack([s.kl_prior for s in stats], 1)
+        kl_pm = torch.stack([s.kl_pm for s in stats], 1)
         return ForwardOutput(features, kl_prior, kl_pm)
 
     def loss(self, present: Tensor, future: Tensor, kl_weight: float = 1.0) -> LossTerms:
-        """The training objective of a batch (see `loss.py`)."""
+        """The training objective of a batch (see `loss.py`); the config's free bits."""
         out = self(present, future)
         cos = head_cosine_map(
             out.features, self.decoder.out.weight, self.decoder.out.bias, future,
@@ -313,7 +321,9 @@ class HVAE(nn.Module):
         )  # fmt: skip
         dist = masked_mean(1.0 - cos, observed_mask(future))
         cells = future.shape[-2] * future.shape[-1]
-        return hvae_loss(dist, out.kl_prior, out.kl_pm, cells, kl_weight)
+        return hvae_loss(
+            dist, out.kl_prior_blocks, out.kl_pm_blocks, cells, kl_weight, self.cfg.free_bits
+        )
 
     def project(self, features: Tensor) -> Tensor:
         return self.decoder.project(features)

@@ -1,0 +1,192 @@
+"""Speed of the reference HVAE: the counts trick, train steps, batched sampling.
+
+    .venv/bin/python benchmarks/bench_model.py            # CPU sections (a few minutes)
+    .venv/bin/python benchmarks/bench_model.py --quick    # no `paper` train step
+
+Inputs are random maps of the right shape (C = 29 classes, the configs' D and grid), so the
+numbers are speed only. Sections:
+
+1. Counts trick: the encoders' first 3x3 convolution on the C-channel scaled counts with its
+   kernel composed with E (C x D), against the dense D-channel convolution: the same result
+   (max |difference| printed), D/C times fewer multiply-adds. Likewise the loss head:
+   cos(x̂, x*) from the decoder features without forming the D-channel x̂.
+2. Train step time and samples/s of `small` (its batch) and `paper` (batch 1 on a CPU).
+3. 32 conditional samples of one map in one batched forward against 32 sequential forwards.
+4. With CUDA: the `paper` step time (batch 2, bf16 autocast) and the per-sample latency of
+   batched conditional sampling, against the paper's 0.175 s per sample on an RTX 4090.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import torch
+import torch.nn.functional as F
+
+from bevbuild.model.config import get_config
+from bevbuild.model.loss import cosine_similarity_map, head_cosine_map
+from bevbuild.model.vdvae import HVAE, FirstConv, count_parameters
+
+C = 29  # CARLA classes
+
+
+def timed(fn, repeat: int = 3, warmup: int = 1, sync=None) -> float:
+    """Best wall time of `repeat` calls after `warmup` calls (seconds)."""
+    for _ in range(warmup):
+        fn()
+    best = float("inf")
+    for _ in range(repeat):
+        if sync:
+            sync()
+        t = time.perf_counter()
+        fn()
+        if sync:
+            sync()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def random_counts(b: int, h: int, table: torch.Tensor, device="cpu") -> torch.Tensor:
+    """Scaled counts (B, C, H, W) with 30% of cells unobserved, like BevDataset's counts."""
+    g = torch.Generator().manual_seed(0)
+    counts = torch.randint(0, 4, (b, C, h, h), generator=g).float()
+    counts *= (torch.rand(b, 1, h, h, generator=g) > 0.3).float()
+    norm = torch.einsum("bchw,cd->bdhw", counts, table).norm(dim=1, keepdim=True)
+    return torch.where(norm > 0, counts / norm.clamp_min(1e-12), 0.0).to(device)
+
+
+def unit_table(dim: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(1)
+    return F.normalize(torch.randn(C, dim, generator=g), dim=1)
+
+
+def counts_trick(name: str, batch: int) -> None:
+    cfg = get_config(name)
+    h, d, w = cfg.image_size, cfg.dim, cfg.widths[cfg.image_size]
+    table = unit_table(d)
+    counts = random_counts(batch, h, table)
+    dense = torch.einsum("bchw,cd->bdhw", counts, table)
+    conv = FirstConv(d, w)
+    with torch.no_grad():
+        diff = (conv(counts, table) - conv(dense)).abs().max().item()
+        t_dense = timed(lambda: conv(dense))
+        t_counts = timed(lambda: conv(counts, table))
+    print(
+        f"  {name:6s} first conv {d}->{w} at {h}x{h}, batch {batch}: dense {t_dense * 1e3:8.1f} ms,"
+        f" counts {t_counts * 1e3:7.1f} ms, x{t_dense / t_counts:5.1f} faster"
+        f" (D/C = {d / C:.1f}); max |diff| {diff:.1e}"
+    )
+    head = torch.nn.Conv2d(cfg.widths[h], d, 1)
+    feats = torch.randn(batch, cfg.widths[h], h, h, requires_grad=True)
+
+    def explicit():
+        pred = F.normalize(head(feats), dim=1, eps=1e-6)
+        cosine_similarity_map(pred, counts, table).sum().backward()
+
+    def composed():
+        head_cosine_map(feats, head.weight, head.bias, counts, table).sum().backward()
+
+    with torch.no_grad():
+        pred = F.normalize(head(feats), dim=1, eps=1e-6)
+        diff = (
+            (
+                (cosine_similarity_map(pred, counts, table))
+                - head_cosine_map(feats, head.weight, head.bias, counts, table)
+            )
+            .abs()
+            .max()
+            .item()
+        )
+    t_e, t_c = timed(explicit, repeat=2), timed(composed, repeat=2)
+    print(
+        f"  {name:6s} loss head (forward + backward): x̂ formed {t_e * 1e3:8.1f} ms, composed"
+        f" {t_c * 1e3:7.1f} ms, x{t_e / t_c:5.1f} faster; max |diff| {diff:.1e}"
+    )
+
+
+def train_step(name: str, batch: int, steps: int, device="cpu", autocast=False) -> float:
+    cfg = get_config(name)
+    table = unit_table(cfg.dim)
+    torch.manual_seed(0)
+    model = HVAE(cfg, table).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.adam_betas)
+    x = random_counts(batch, cfg.image_size, table, device)
+    sync = torch.cuda.synchronize if device == "cuda" else None
+
+    def step():
+        with torch.autocast("cuda", torch.bfloat16, enabled=autocast):
+            loss = model.loss(x, x).loss
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        opt.step()
+
+    t = timed(step, repeat=steps, warmup=1, sync=sync)
+    print(
+        f"  {name:6s} ({count_parameters(model) / 1e6:5.1f} M parameters) batch {batch}:"
+        f" {t:7.3f} s per step, {batch / t:7.2f} samples/s"
+    )
+    return t
+
+
+def sampling(name: str, n: int, device="cpu", autocast=False, sequential=True) -> None:
+    cfg = get_config(name)
+    table = unit_table(cfg.dim)
+    torch.manual_seed(0)
+    model = HVAE(cfg, table).to(device).eval()
+    x = random_counts(1, cfg.image_size, table, device)
+    sync = torch.cuda.synchronize if device == "cuda" else None
+
+    def batched():
+        with torch.inference_mode(), torch.autocast("cuda", torch.bfloat16, enabled=autocast):
+            model.sample(x, n)
+
+    def one_by_one():
+        with torch.inference_mode(), torch.autocast("cuda", torch.bfloat16, enabled=autocast):
+            for _ in range(n):
+                model.sample(x, 1)
+
+    t_b = timed(batched, repeat=2, sync=sync)
+    line = f"  {name:6s} {n} conditional samples of one map: one batch {t_b:7.3f} s"
+    line += f" ({t_b / n * 1e3:7.1f} ms per sample)"
+    if sequential:
+        t_s = timed(one_by_one, repeat=1, sync=sync)
+        line += f", {n} sequential {t_s:7.3f} s, ratio x{t_s / t_b:.2f}"
+    print(line)
+    return t_b / n
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="skip the paper train step")
+    args = parser.parse_args()
+    torch.set_flush_denormal(True)
+    print(
+        f"CPU: {platform.processor() or platform.machine()}, torch {torch.__version__},"
+        f" {torch.get_num_threads()} threads"
+    )
+    print("1. counts trick (first conv on C channels with W·Eᵀ; loss head without x̂)")
+    counts_trick("small", 8)
+    counts_trick("paper", 1)
+    print("2. train step (random counts maps, AdamW, clip)")
+    train_step("small", get_config("small").batch_size, steps=3)
+    if not args.quick:
+        train_step("paper", 1, steps=1)
+    print("3. batched against sequential conditional sampling")
+    sampling("small", 32)
+    sampling("tiny", 32)
+    if not args.quick:
+        sampling("paper", 2, sequential=False)
+    if torch.cuda.is_available():
+        print(f"4. GPU: {torch.cuda.get_device_name()} (bf16 autocast)")
+        train_step("paper", 2, steps=5, device="cuda", autocast=True)
+        per = sampling("paper", 32, device="cuda", autocast=True)
+        print(f"  paper per-sample latency {per:.3f} s against 0.175 s on an RTX 4090 (paper)")
+    else:
+        print("4. GPU: no CUDA device here; the paper-scale GPU timings were not measured")
+
+
+if __name__ == "__main__":
+    main()
