@@ -1,7 +1,8 @@
 """Speed of the reference HVAE: the counts trick, train steps, batched sampling.
 
-    .venv/bin/python benchmarks/bench_model.py            # CPU sections (a few minutes)
-    .venv/bin/python benchmarks/bench_model.py --quick    # no `paper` train step
+    .venv/bin/python benchmarks/bench_model.py               # CPU sections (a few minutes)
+    .venv/bin/python benchmarks/bench_model.py --threads 1   # one torch thread
+    .venv/bin/python benchmarks/bench_model.py --quick       # without the `paper` model
 
 Inputs are random maps of the right shape (C = 29 classes, the configs' D and grid), so the
 numbers are speed only. Sections:
@@ -19,6 +20,7 @@ numbers are speed only. Sections:
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 
@@ -106,7 +108,9 @@ def counts_trick(name: str, batch: int) -> None:
     )
 
 
-def train_step(name: str, batch: int, steps: int, device="cpu", autocast=False) -> float:
+def train_step(
+    name: str, batch: int, steps: int, device="cpu", autocast=False, warmup: int = 1
+) -> float:
     cfg = get_config(name)
     table = unit_table(cfg.dim)
     torch.manual_seed(0)
@@ -123,7 +127,7 @@ def train_step(name: str, batch: int, steps: int, device="cpu", autocast=False) 
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
         opt.step()
 
-    t = timed(step, repeat=steps, warmup=1, sync=sync)
+    t = timed(step, repeat=steps, warmup=warmup, sync=sync)
     print(
         f"  {name:6s} ({count_parameters(model) / 1e6:5.1f} M parameters) batch {batch}:"
         f" {t:7.3f} s per step, {batch / t:7.2f} samples/s"
@@ -131,7 +135,9 @@ def train_step(name: str, batch: int, steps: int, device="cpu", autocast=False) 
     return t
 
 
-def sampling(name: str, n: int, device="cpu", autocast=False, sequential=True) -> None:
+def sampling(
+    name: str, n: int, device="cpu", autocast=False, sequential=True, repeat: int = 2
+) -> float:
     cfg = get_config(name)
     table = unit_table(cfg.dim)
     torch.manual_seed(0)
@@ -148,7 +154,7 @@ def sampling(name: str, n: int, device="cpu", autocast=False, sequential=True) -
             for _ in range(n):
                 model.sample(x, 1)
 
-    t_b = timed(batched, repeat=2, sync=sync)
+    t_b = timed(batched, repeat=repeat, warmup=1 if repeat > 1 else 0, sync=sync)
     line = f"  {name:6s} {n} conditional samples of one map: one batch {t_b:7.3f} s"
     line += f" ({t_b / n * 1e3:7.1f} ms per sample)"
     if sequential:
@@ -160,25 +166,30 @@ def sampling(name: str, n: int, device="cpu", autocast=False, sequential=True) -
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="skip the paper train step")
+    parser.add_argument("--quick", action="store_true", help="skip the paper model on the CPU")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
     args = parser.parse_args()
-    torch.set_flush_denormal(True)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # as bevbuild train does
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(
-        f"CPU: {platform.processor() or platform.machine()}, torch {torch.__version__},"
-        f" {torch.get_num_threads()} threads"
+        f"CPU: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__},"
+        f" {torch.get_num_threads()} threads; load average {load}"
     )
     print("1. counts trick (first conv on C channels with W·Eᵀ; loss head without x̂)")
     counts_trick("small", 8)
-    counts_trick("paper", 1)
-    print("2. train step (random counts maps, AdamW, clip)")
-    train_step("small", get_config("small").batch_size, steps=3)
     if not args.quick:
-        train_step("paper", 1, steps=1)
+        counts_trick("paper", 1)
+    print("2. train step (random counts maps, AdamW, clip); paper: one step, no warm-up")
+    train_step("small", get_config("small").batch_size, steps=5)
+    if not args.quick:
+        train_step("paper", 1, steps=1, warmup=0)
     print("3. batched against sequential conditional sampling")
     sampling("small", 32)
     sampling("tiny", 32)
     if not args.quick:
-        sampling("paper", 2, sequential=False)
+        sampling("paper", 2, sequential=False, repeat=1)
     if torch.cuda.is_available():
         print(f"4. GPU: {torch.cuda.get_device_name()} (bf16 autocast)")
         train_step("paper", 2, steps=5, device="cuda", autocast=True)
@@ -186,6 +197,8 @@ def main() -> None:
         print(f"  paper per-sample latency {per:.3f} s against 0.175 s on an RTX 4090 (paper)")
     else:
         print("4. GPU: no CUDA device here; the paper-scale GPU timings were not measured")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"load average at the end {load}")
 
 
 if __name__ == "__main__":
