@@ -18,8 +18,6 @@ from _fixtures_model import (
 from bevbuild.cli import main
 from bevbuild.model import load_predictor
 
-pytest.importorskip("bevbuild.dataset")
-
 pytestmark = pytest.mark.usefixtures("model_one_thread")
 
 

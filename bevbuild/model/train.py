@@ -340,7 +340,8 @@ def fit(
         write_json(model_dir / "model.json", _model_json(cfg, info, state, model_hash, seed, dev))
         from .curves import plot_curves
 
-        plot_curves(log_path, model_dir / "curves.png", title=f"{cfg.name} on {info['samples']}")
+        title = f"{cfg.name} on {info['samples']} maps"
+        plot_curves(log_path, model_dir / "curves.png", title=title)
 
     loader = torch.utils.data.DataLoader(
         dataset,
