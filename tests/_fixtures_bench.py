@@ -69,66 +69,61 @@ def bench_write_dataset(
     *,
     split: str = "train",
     taxonomy=None,
+    embedding_table: np.ndarray | None = None,
     resolution_m: float = 0.5,
     mode: str = "counts",
     recipe_hash: str = "fixture",
 ) -> Path:
-    """Write a `bevbuild-bev/1` store in the documented layout (counts, or dense embeddings)."""
-    import zarr
-    from zarr.codecs import ZstdCodec
-
+    """A `bevbuild-bev/1` store of (n, H, W, C) counts, written by `bevbuild.dataset`'s writer
+    (`create_store`, `MapWriter`, `write_sample_arrays`, as `accumulate` writes it) into a
+    temporary folder renamed when complete. mode = "dense" stores normalise(counts @ E).
+    `embedding_table` defaults to the taxonomy's h* (a stand-in table is attributed to the
+    embedding model "random"). One sequence, un-augmented samples at the identity pose."""
+    from bevbuild import __version__
+    from bevbuild.atomic import atomic_dir
+    from bevbuild.dataset import IDENTITY_AUGMENTATION, MapWriter, create_store, write_sample_arrays
     from bevbuild.taxonomy import Taxonomy
 
     tax = taxonomy or Taxonomy.load("carla")
+    table = tax.embedding_table if embedding_table is None else embedding_table
+    table = np.asarray(table, np.float32)
+    own = table.shape == tax.embedding_table.shape and np.allclose(table, tax.embedding_table)
     future = present if future is None else future
-    n, h, w, c = present.shape
-    table = tax.embedding_table
-    g = zarr.open_group(str(path), mode="w")
-    if mode == "counts":
-        for name, data in (("present", present), ("future", future)):
-            a = g.create_array(
-                name, shape=data.shape, chunks=(1, h, w, c), dtype="uint16", compressors=ZstdCodec()
-            )
-            a[:] = data
-    else:
-        for name, data in (("present_emb", present), ("future_emb", future)):
-            dense = data.astype(np.float32) @ table
-            norm = np.linalg.norm(dense, axis=-1, keepdims=True)
-            dense = np.divide(dense, norm, out=np.zeros_like(dense), where=norm > 0)
-            d = dense.shape[-1]
-            a = g.create_array(
-                name,
-                shape=dense.shape,
-                chunks=(1, h, w, d),
-                dtype="float16",
-                compressors=ZstdCodec(),
-            )
-            a[:] = dense.astype(np.float16)
-    g.create_array("embedding_table", shape=table.shape, dtype="float32")[:] = table
-    g.create_array("sequence_index", shape=(n,), dtype="int32")[:] = np.zeros(n, np.int32)
-    g.create_array("frame", shape=(n,), dtype="int32")[:] = np.arange(n, dtype=np.int32)
-    g.create_array("pose", shape=(n, 4, 4), dtype="float64")[:] = np.tile(np.eye(4), (n, 1, 1))
-    aug = np.tile(np.array([0, 0, 0, 1, 0, 0], np.float32), (n, 1))
-    g.create_array("augmentation", shape=(n, 6), dtype="float32")[:] = aug
-    g.create_array("copy", shape=(n,), dtype="int16")[:] = np.zeros(n, np.int16)
-    g.attrs.update(
-        {
-            "format": "bevbuild-bev/1",
-            "mode": mode,
-            "grid_size": h,
-            "resolution_m": resolution_m,
-            "taxonomy": tax.name,
-            "class_names": tax.names,
-            "embedding_model": tax.embedding_model,
-            "dim": int(table.shape[1]),
-            "split": split,
-            "sequences": [f"{split}-seq"],
-            "recipe": {},
-            "recipe_hash": recipe_hash,
-            "version": "fixture",
+    maps = (present, future)
+    if mode == "dense":
+        maps = tuple(_unit_embeddings(m, table).astype(np.float16) for m in maps)
+    n, grid = present.shape[:2]
+    attrs = {
+        "resolution_m": resolution_m,
+        "taxonomy": tax.name,
+        "class_names": tax.names,
+        "embedding_model": tax.embedding_model if own else "random",
+        "dim": int(table.shape[1]),
+        "split": split,
+        "sequences": [f"{split}-seq"],
+        "recipe": {},
+        "recipe_hash": recipe_hash,
+        "version": __version__,
+    }
+    with atomic_dir(path) as tmp:
+        create_store(tmp, n=n, grid=grid, mode=mode, embedding_table=table, attrs=attrs)
+        MapWriter(tmp).write(0, *maps)
+        per = {
+            "sequence_index": np.zeros(n),
+            "frame": np.arange(n),
+            "pose": np.tile(np.eye(4), (n, 1, 1)),
+            "augmentation": np.tile(IDENTITY_AUGMENTATION, (n, 1)),
+            "copy": np.zeros(n),
         }
-    )
+        write_sample_arrays(tmp, per)
     return Path(path)
+
+
+def _unit_embeddings(counts: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """normalise(counts @ E) per cell, zero where unobserved."""
+    dense = counts.astype(np.float32) @ table
+    norm = np.linalg.norm(dense, axis=-1, keepdims=True)
+    return np.divide(dense, norm, out=np.zeros_like(dense), where=norm > 0)
 
 
 def bench_make_workspace(

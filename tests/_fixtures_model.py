@@ -126,42 +126,19 @@ def model_write_dataset(
     resolution_m: float = 0.5,
     recipe_hash: str = "fixture",
 ) -> Path:
-    """A `bevbuild-bev/1` counts store in the documented layout."""
-    import zarr
-    from zarr.codecs import ZstdCodec
+    """A `bevbuild-bev/1` counts store with embedding table `table` (the CARLA h* or a random
+    one of another D), written by bevbuild's dataset writer (see `bench_write_dataset`)."""
+    from _fixtures_bench import bench_write_dataset
 
-    n, h, w, c = present.shape
-    g = zarr.open_group(str(path), mode="w")
-    for name, data in (("present", present), ("future", future)):
-        a = g.create_array(
-            name, shape=data.shape, chunks=(1, h, w, c), dtype="uint16", compressors=ZstdCodec()
-        )
-        a[:] = data
-    g.create_array("embedding_table", shape=table.shape, dtype="float32")[:] = table
-    g.create_array("sequence_index", shape=(n,), dtype="int32")[:] = np.zeros(n, np.int32)
-    g.create_array("frame", shape=(n,), dtype="int32")[:] = np.arange(n, dtype=np.int32)
-    g.create_array("pose", shape=(n, 4, 4), dtype="float64")[:] = np.tile(np.eye(4), (n, 1, 1))
-    aug = np.tile(np.array([0, 0, 0, 1, 0, 0], np.float32), (n, 1))
-    g.create_array("augmentation", shape=(n, 6), dtype="float32")[:] = aug
-    g.create_array("copy", shape=(n,), dtype="int16")[:] = np.zeros(n, np.int16)
-    g.attrs.update(
-        {
-            "format": "bevbuild-bev/1",
-            "mode": "counts",
-            "grid_size": h,
-            "resolution_m": resolution_m,
-            "taxonomy": "carla",
-            "class_names": [f"class{i}" for i in range(c)],
-            "embedding_model": "all-MiniLM-L6-v2" if table.shape[1] == 384 else "random",
-            "dim": int(table.shape[1]),
-            "split": split,
-            "sequences": [f"{split}-seq"],
-            "recipe": {},
-            "recipe_hash": recipe_hash,
-            "version": "fixture",
-        }
+    return bench_write_dataset(
+        path,
+        present,
+        future,
+        split=split,
+        embedding_table=table,
+        resolution_m=resolution_m,
+        recipe_hash=recipe_hash,
     )
-    return Path(path)
 
 
 def model_recipe(**sections):
