@@ -44,6 +44,10 @@ def register(app: typer.Typer) -> None:
         curves.png. CUDA with bf16 autocast when present. Without --steps and
         --minutes, the recipe's \\[train] limits apply, then the config's.
 
+        On several GPUs (or CPU processes), start it with torchrun: DDP with
+        the config's batch size as the global batch, split over the
+        processes; rank 0 writes the files and prints.
+
         [bold]Examples[/bold]
 
           bevbuild train
@@ -51,8 +55,9 @@ def register(app: typer.Typer) -> None:
           bevbuild train --model-config tiny --steps 200
           bevbuild train --steps 5000 --resume
           bevbuild --pipeline paper train
+          torchrun --standalone --nproc_per_node 4 -m bevbuild.cli train
         """
-        from ..model.train import train
+        from ..model.train import is_main_process, train
 
         ws, recipe = resolve(ctx, workspace, pipeline)
         out_dir = train(
@@ -64,7 +69,8 @@ def register(app: typer.Typer) -> None:
             resume=resume,
             progress=not quiet,
         )
-        _summary(out_dir)
+        if is_main_process():  # under torchrun, rank 0 speaks for all
+            _summary(out_dir)
 
 
 def _summary(model_dir) -> None:

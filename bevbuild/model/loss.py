@@ -12,6 +12,7 @@ the mask, and the prediction there is free.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -110,6 +111,7 @@ def hvae_loss(
     cells: int,
     kl_weight: float = 1.0,
     free_bits: float = 0.0,
+    batch_mean: Callable[[Tensor], Tensor] | None = None,
 ) -> LossTerms:
     """The loss of one batch from its (B,) masked cosine distances and (B, K) KL sums over
     the latents of each of the K decoder blocks; `cells` = H·W.
@@ -117,13 +119,21 @@ def hvae_loss(
     Two optional guards against posterior collapse (both off in the `paper` config):
     `kl_weight` scales both KL terms during a KL warm-up, and `free_bits` (nats per block
     and map) leaves a block's batch-mean prior KL below it unpenalised (Kingma et al. 2016).
-    The logged KL terms are always the true ones."""
+    The logged KL terms are always the true ones.
+
+    Under DDP each process holds a slice of the batch and `batch_mean` averages a tensor over
+    the slices. Free bits then decide which blocks are clamped on the whole batch's mean KL,
+    so that the processes' losses (and gradients), averaged, are those of the whole batch:
+    max(m, f) is m where m ≥ f, else the constant f, and m is the mean of the slices' means."""
     cos = cos_distance.float().mean()
     kl_prior, kl_pm = kl_prior.float(), kl_pm.float()
     klp = kl_prior.sum(1).mean() / cells
     klm = kl_pm.sum(1).mean() / cells
     penalised = klp
     if free_bits > 0:
-        penalised = kl_prior.mean(0).clamp_min(free_bits).sum() / cells
+        block_kl = kl_prior.mean(0)  # (K,) this batch's (or slice's) mean KL per block
+        whole = block_kl.detach() if batch_mean is None else batch_mean(block_kl.detach())
+        # = block_kl.clamp_min(free_bits) on the whole batch, values and gradients alike.
+        penalised = torch.where(whole >= free_bits, block_kl, free_bits).sum() / cells
     loss = cos + kl_weight * (penalised + klm)
     return LossTerms(loss=loss, elbo=cos + klp, cos_distance=cos, kl_prior=klp, kl_pm=klm)

@@ -9,9 +9,15 @@ Output `WORKSPACE/models/<name>/`: `checkpoint.pt` (model, EMA, optimizer, step 
 state; written atomically), `model.json` (config, the dataset it was trained on, hashes),
 `recipe.toml`, `log.jsonl` (one line per step) and `curves.png` (the paper's Figure 4).
 
-Resuming continues exactly: the data order is a function of (seed, step) and the RNG states
-are restored, so on a CPU with a fixed seed the losses after `--resume` equal those of an
-uninterrupted run.
+Resuming continues exactly: the data order and the latents' noise are functions of (seed,
+step) and the RNG states are restored, so on a CPU with a fixed seed the losses after
+`--resume` equal those of an uninterrupted run.
+
+Under `torchrun` (RANK, WORLD_SIZE, LOCAL_RANK set) the model trains with
+DistributedDataParallel: NCCL on GPUs (cuda:LOCAL_RANK), gloo on CPUs. The config's batch size
+is the global batch; each process reads its slice of every step's batch and draws its rows of
+the batch's noise, so N processes compute the step a single process would (to float
+rounding). Rank 0 alone writes files and prints.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import copy
 import hashlib
 import json
 import math
+import os
 import random
 import time
 from collections.abc import Iterator
@@ -29,12 +36,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.distributed as dist
 
 from .. import __version__
 from ..atomic import atomic_file, write_json, write_text
 from ..errors import BevbuildError
 from .config import ModelConfig, get_config
-from .vdvae import HVAE
+from .vdvae import HVAE, BatchNoise
 
 CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
 MODEL_FORMAT = "bevbuild-model/1"
@@ -66,12 +74,20 @@ def epoch_order(n: int, seed: int, epoch: int) -> np.ndarray:
 class StepBatches(torch.utils.data.Sampler):
     """Index batches for steps `start`, `start + 1`, ... (endless). Step s takes positions
     s·B ... s·B + B - 1 of the concatenated epoch orders, so the batch of any step is known
-    without replaying the ones before it."""
+    without replaying the ones before it.
 
-    def __init__(self, n: int, batch_size: int, seed: int, start: int = 0):
+    With `shards` > 1 (DDP) this is shard `shard`'s part of each step's batch of B: its
+    B / shards consecutive rows, so the shards together read exactly the batch of B."""
+
+    def __init__(
+        self, n: int, batch_size: int, seed: int, start: int = 0, shard: int = 0, shards: int = 1
+    ):
+        if batch_size % shards:
+            raise ValueError(f"batch size {batch_size} is not a multiple of {shards} shards")
         self.n, self.batch_size, self.seed, self.start = n, batch_size, seed, start
+        self.shard, self.shards = shard, shards
 
-    def batch(self, step: int) -> list[int]:
+    def global_batch(self, step: int) -> list[int]:
         out, pos = [], step * self.batch_size
         while len(out) < self.batch_size:
             epoch, offset = divmod(pos, self.n)
@@ -80,6 +96,10 @@ class StepBatches(torch.utils.data.Sampler):
             out += order[offset : offset + take].tolist()
             pos += take
         return out
+
+    def batch(self, step: int) -> list[int]:
+        size = self.batch_size // self.shards
+        return self.global_batch(step)[self.shard * size : (self.shard + 1) * size]
 
     def __iter__(self) -> Iterator[list[int]]:
         step = self.start
@@ -119,6 +139,131 @@ def check_dataset(cfg: ModelConfig, dataset, path: Path | str, downsample: int) 
         raise BevbuildError(
             f"dataset grid is {grid}x{grid} (downsample {downsample}) but model config"
             f" {cfg.name!r} reads {cfg.image_size}x{cfg.image_size}{hint}",
+            path,
+        )
+
+
+# ---- processes (torchrun) ---------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Processes:
+    """This process's place among the training processes: one for a plain `bevbuild train`,
+    WORLD_SIZE under torchrun."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        """Rank 0: the one process that writes files and prints."""
+        return self.rank == 0
+
+    @property
+    def distributed(self) -> bool:
+        return self.world > 1
+
+
+def launched_processes() -> Processes:
+    """From torchrun's environment (RANK, WORLD_SIZE, LOCAL_RANK); one process without it."""
+    names = ("RANK", "WORLD_SIZE", "LOCAL_RANK")
+    try:
+        rank, world, local = (int(os.environ.get(k, d)) for k, d in zip(names, "010", strict=True))
+    except ValueError:
+        values = ", ".join(f"{k}={os.environ.get(k)!r}" for k in names)
+        raise BevbuildError(f"bad torchrun environment ({values})") from None
+    if world < 1 or not 0 <= rank < world or local < 0:
+        raise BevbuildError(f"bad torchrun environment (RANK={rank}, WORLD_SIZE={world})")
+    return Processes(rank, world, local)
+
+
+def is_main_process() -> bool:
+    """Rank 0 under torchrun, and always without it: whether to print and write."""
+    return launched_processes().main
+
+
+def _process_device(procs: Processes, device: str) -> torch.device:
+    """The device of this process: cuda:LOCAL_RANK under torchrun on GPUs."""
+    dev = pick_device(device)
+    if not procs.distributed or dev.type != "cuda" or device not in ("auto", "cuda"):
+        return dev
+    if procs.local_rank >= torch.cuda.device_count():
+        raise BevbuildError(
+            f"LOCAL_RANK {procs.local_rank} but this node has {torch.cuda.device_count()}"
+            " GPUs; start at most that many processes per node (--nproc_per_node)"
+        )
+    torch.cuda.set_device(procs.local_rank)
+    return torch.device("cuda", procs.local_rank)
+
+
+@contextlib.contextmanager
+def _process_group(procs: Processes, dev: torch.device) -> Iterator[None]:
+    """The process group of a torchrun launch (NCCL on GPUs, gloo on CPUs), destroyed after;
+    nothing for a single process or when the caller has one already."""
+    if not procs.distributed or dist.is_initialized():
+        yield
+        return
+    if dev.type == "cuda":
+        dist.init_process_group("nccl", device_id=dev)
+    else:
+        dist.init_process_group("gloo")
+    try:
+        yield
+    finally:
+        dist.destroy_process_group()
+
+
+class _Objective(torch.nn.Module):
+    """The training loss as a module's forward: DDP synchronises what its forward runs."""
+
+    def __init__(self, model: HVAE):
+        super().__init__()
+        self.model = model
+
+    def forward(self, present, future, kl_weight, noise, batch_mean):
+        return self.model.loss(present, future, kl_weight, noise, batch_mean)
+
+
+def _mean_over_processes(t: torch.Tensor) -> torch.Tensor:
+    t = t.clone()
+    dist.all_reduce(t)
+    return t / dist.get_world_size()
+
+
+def _step_seed(seed: int, step: int) -> int:
+    """The seed of a step's latent noise (the same in every process and after a resume)."""
+    return int(np.random.SeedSequence([seed, step, 0x2015E]).generate_state(1, np.uint64)[0])
+
+
+def _agree(procs: Processes, dev, terms, grad_norm: float, stop: bool):
+    """What every process must agree on after a step, in one collective: the loss terms of
+    the whole batch (the mean of the processes' slice means), and rank 0's gradient norm and
+    stop decision (the norms are equal anyway: DDP all-reduced the gradients)."""
+    if not procs.distributed:
+        return terms.as_floats(), grad_norm, stop
+    values = torch.stack([v.detach().double() for v in vars(terms).values()]) / procs.world
+    mine = [grad_norm, float(stop)] if procs.main else [0.0, 0.0]
+    packed = torch.cat([values.to(dev), torch.tensor(mine, dtype=torch.float64, device=dev)])
+    dist.all_reduce(packed)
+    out = packed.tolist()
+    return dict(zip(vars(terms), out[:-2], strict=True)), out[-2], out[-1] > 0
+
+
+def _same_start(procs: Processes, step: int, path: Path) -> None:
+    """Every process must resume from the same step (one checkpoint, on a shared disk)."""
+    if not procs.distributed:
+        return
+    steps = torch.tensor([step], dtype=torch.int64)
+    if dist.get_backend() == "nccl":
+        steps = steps.cuda()
+    gathered = [torch.zeros_like(steps) for _ in range(procs.world)]
+    dist.all_gather(gathered, steps)
+    seen = [int(t) for t in gathered]
+    if len(set(seen)) > 1:
+        raise BevbuildError(
+            f"the processes would start at different steps {seen}: every node must see the"
+            " same model directory (a shared filesystem)",
             path,
         )
 
@@ -244,12 +389,49 @@ def fit(
 ) -> Path:
     """Train `cfg` on `dataset` (BevDataset's interface) into `model_dir`. `steps` is the
     total step count to reach (a resumed run continues towards it); `minutes` bounds this
-    run's wall time. Neither: the config's `iterations`."""
-    model_dir = Path(model_dir)
-    model_dir.mkdir(parents=True, exist_ok=True)
+    run's wall time. Neither: the config's `iterations`.
+
+    Under torchrun every process calls this: it joins the process group (or uses the
+    caller's), trains its slice of each global batch of `cfg.batch_size` under DDP, and rank
+    0 alone writes `model_dir`."""
+    procs = launched_processes()
+    if cfg.batch_size % procs.world:
+        raise BevbuildError(
+            f"the batch size {cfg.batch_size} is the global batch and must be a multiple of"
+            f" the {procs.world} processes (WORLD_SIZE); set [train] batch_size"
+        )
+    dev = _process_device(procs, device)
+    with _process_group(procs, dev):
+        return _fit(
+            Path(model_dir), cfg, dataset, procs, dev, seed=seed, steps=steps, minutes=minutes,
+            resume=resume, progress=progress, workers=workers, checkpoint_every=checkpoint_every,
+            log_every=log_every, dataset_info=dataset_info, recipe=recipe,
+        )  # fmt: skip
+
+
+def _fit(
+    model_dir: Path,
+    cfg: ModelConfig,
+    dataset,
+    procs: Processes,
+    dev: torch.device,
+    *,
+    seed: int,
+    steps: int | None,
+    minutes: float | None,
+    resume: bool,
+    progress: bool,
+    workers: int,
+    checkpoint_every: int,
+    log_every: int,
+    dataset_info: dict | None,
+    recipe,
+) -> Path:
+    main = procs.main
+    if main:
+        model_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = model_dir / "checkpoint.pt"
     log_path = model_dir / "log.jsonl"
-    dev = pick_device(device)
     table = dataset.embedding_table if dataset.mode == "counts" else None
     info = {
         "dim": int(dataset.dim),
@@ -276,6 +458,8 @@ def fit(
                     f" dataset has {info[key]!r}; train afresh (without --resume)",
                     ckpt_path,
                 )
+    # Every process has read the checkpoint before rank 0 writes anything below.
+    _same_start(procs, ckpt["step"] if ckpt is not None else 0, ckpt_path)
 
     # Tiny gradients and Adam moments go subnormal on the CPU, and subnormal arithmetic is
     # 10x slower there (measured: 11.9 s vs 1.0 s per `small` step). Flush them to zero.
@@ -299,13 +483,14 @@ def fit(
         opt.load_state_dict(ckpt["optimizer"])
         state = TrainState(ckpt["step"], ckpt["skipped"], ckpt["elapsed_s"], ckpt.get("last", {}))
         _set_rng_state(ckpt["rng"])
-        records = _read_log(log_path, state.step)
-        write_text(log_path, "".join(json.dumps(r) + "\n" for r in records))
-    else:
+        if main:
+            records = _read_log(log_path, state.step)
+            write_text(log_path, "".join(json.dumps(r) + "\n" for r in records))
+    elif main:
         for name in ("checkpoint.pt", "log.jsonl", "curves.png", "model.json"):
             (model_dir / name).unlink(missing_ok=True)
         log_path.touch()
-    if recipe is not None:
+    if recipe is not None and main:
         recipe.write_resolved(model_dir)
 
     if steps is None and minutes is None:
@@ -318,6 +503,8 @@ def fit(
     def save() -> None:
         nonlocal saved_at
         saved_at = state.step
+        if not main:
+            return
         ema_state = ema.state_dict()
         model_hash = state_hash(ema_state)
         blob = {
@@ -333,36 +520,55 @@ def fit(
             "optimizer": opt.state_dict(),
             "rng": _rng_state(),
             "seed": seed,
+            "processes": procs.world,
             "model_hash": model_hash,
         }
         with atomic_file(ckpt_path, "wb") as f:
             torch.save(blob, f)
-        write_json(model_dir / "model.json", _model_json(cfg, info, state, model_hash, seed, dev))
+        write_json(
+            model_dir / "model.json", _model_json(cfg, info, state, model_hash, seed, dev, procs)
+        )
         from .curves import plot_curves
 
         title = f"{cfg.name} on {info['samples']} maps"
         plot_curves(log_path, model_dir / "curves.png", title=title)
 
+    sampler = StepBatches(len(dataset), cfg.batch_size, seed, state.step, procs.rank, procs.world)
     loader = torch.utils.data.DataLoader(
         dataset,
-        batch_sampler=StepBatches(len(dataset), cfg.batch_size, seed, state.step),
+        batch_sampler=sampler,
         num_workers=workers,
         pin_memory=dev.type == "cuda",
         generator=torch.Generator().manual_seed(seed),  # keeps the global RNG untouched
         worker_init_fn=_one_thread_worker if workers else None,
     )
+    # The latents' noise: the whole batch's from a generator seeded by (seed, step), of
+    # which this process keeps its rows (see BatchNoise).
+    noise_gen = torch.Generator(device=dev)
+    rows_from = procs.rank * (cfg.batch_size // procs.world)
+    objective: torch.nn.Module = _Objective(model)
+    batch_mean = None
+    if procs.distributed:
+        objective = torch.nn.parallel.DistributedDataParallel(
+            objective,
+            device_ids=[dev.index] if dev.type == "cuda" else None,
+            forward_sync_buffers=False,  # the only buffer is the constant embedding table
+        )
+        batch_mean = _mean_over_processes
     threads_before = torch.get_num_threads()
     if dev.type == "cpu" and cfg.cpu_threads > 0:
         torch.set_num_threads(cfg.cpu_threads)
-    bar, task = _progress(progress, target, state.step)
+    bar, task = _progress(progress and main, target, state.step)
     params = [p for p in model.parameters() if p.requires_grad]
     averager = EMA(ema, model, cfg.ema_rate)
     run_start = time.monotonic()
     t_last = run_start
-    log = open(log_path, "a")  # noqa: SIM115 (closed in finally)
+    stop = False
+    # Rank 0 keeps the log; the other processes write nowhere.
+    log = open(log_path if main else os.devnull, "a")  # noqa: SIM115 (closed in finally)
     try:
         batches = iter(loader)
-        while state.step < target and time.monotonic() < deadline:
+        while state.step < target and not stop:
             present, future = next(batches)
             present = present.to(dev, non_blocking=True)
             future = future.to(dev, non_blocking=True)
@@ -370,13 +576,20 @@ def fit(
             for group in opt.param_groups:
                 group["lr"] = lr
             kl_w = kl_weight_at(cfg, state.step)
+            noise_gen.manual_seed(_step_seed(seed, state.step))
+            noise = BatchNoise(noise_gen, cfg.batch_size, rows_from)
             model.train()
             with autocast(dev):
-                terms = model.loss(present, future, kl_w)
+                terms = objective(present, future, kl_w, noise, batch_mean)
             opt.zero_grad(set_to_none=True)
-            terms.loss.backward()
+            terms.loss.backward()  # under DDP: the gradients averaged over the processes
             grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True))
-            loss_ok = math.isfinite(float(terms.loss.detach()))
+            # The whole batch's loss terms; rank 0's gradient norm and time-budget decision,
+            # so that every process skips, and stops, at the same step.
+            values, grad_norm, stop = _agree(
+                procs, dev, terms, grad_norm, time.monotonic() >= deadline
+            )
+            loss_ok = math.isfinite(values["loss"])
             skipped = not (loss_ok and math.isfinite(grad_norm) and grad_norm < cfg.skip_threshold)
             if not skipped:
                 opt.step()
@@ -388,7 +601,7 @@ def fit(
             t_last = now
             record = {
                 "step": state.step,
-                **{k: round(v, 7) for k, v in terms.as_floats().items()},
+                **{k: round(v, 7) for k, v in values.items()},
                 "grad_norm": round(grad_norm, 5) if math.isfinite(grad_norm) else None,
                 "skipped": skipped,
                 "skip_rate": round(state.skipped / state.step, 5),
@@ -421,8 +634,10 @@ def fit(
         torch.set_num_threads(threads_before)
         if bar is not None:
             bar.stop()
-    if saved_at != state.step or not ckpt_path.exists():
+    if saved_at != state.step or not ckpt_path.exists():  # (a no-op but on rank 0)
         save()
+    if procs.distributed:  # every process returns once rank 0's files are complete
+        dist.barrier(device_ids=[dev.index] if dev.type == "cuda" else None)
     return model_dir
 
 
@@ -445,7 +660,9 @@ def _one_thread_worker(_worker_id: int) -> None:
         pass
 
 
-def _model_json(cfg, info, state: TrainState, model_hash: str, seed: int, dev) -> dict:
+def _model_json(
+    cfg, info, state: TrainState, model_hash: str, seed: int, dev, procs: Processes
+) -> dict:
     return {
         "format": MODEL_FORMAT,
         "config": cfg.to_dict(),
@@ -458,6 +675,7 @@ def _model_json(cfg, info, state: TrainState, model_hash: str, seed: int, dev) -
         "model_hash": model_hash,
         "seed": seed,
         "device": dev.type,
+        "processes": procs.world,
         "version": __version__,
     }
 

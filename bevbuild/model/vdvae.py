@@ -12,11 +12,16 @@ Inputs come dense, (B, D, H, W), or as scaled class counts, (B, C, H, W) with
 `einsum("bchw,cd->bdhw", counts, E)` the dense map. The encoders' first convolution is linear
 in its input, so on counts it runs with its kernel composed with E: the same result, D/C times
 cheaper (see `FirstConv`).
+
+Training draws the oracle latents' noise from a `BatchNoise` when given one: the noise of the
+whole (global) batch from a generator, of which a process keeps its own rows, so a batch split
+over DDP processes gets the noise it would get in a single process.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -33,6 +38,29 @@ from .loss import (
     masked_mean,
     observed_mask,
 )
+
+
+class BatchNoise:
+    """Standard-normal noise for rows `start ... start + b - 1` of a batch of `batch` maps.
+
+    Each call draws the noise of the whole batch from `generator` and keeps the caller's `b`
+    rows (b = the first dimension of `like`), so processes that each hold a slice of the batch
+    together get exactly the noise one process holding all of it would."""
+
+    def __init__(self, generator: torch.Generator, batch: int, start: int = 0):
+        self.generator, self.batch, self.start = generator, batch, start
+
+    def __call__(self, like: Tensor) -> Tensor:
+        full = torch.randn(
+            (self.batch, *like.shape[1:]),
+            generator=self.generator,
+            dtype=like.dtype,
+            device=like.device,
+        )
+        return full[self.start : self.start + like.shape[0]]
+
+
+Noise = Callable[[Tensor], Tensor]  # standard-normal noise shaped like its argument
 
 
 def _conv(cin: int, cout: int, k: int, scale: float = 1.0, zero: bool = False) -> nn.Conv2d:
@@ -177,9 +205,11 @@ class DecoderBlock(nn.Module):
         act_pm: Tensor | None,
         source: str,
         temperature: float,
+        noise: Noise | None = None,
     ) -> tuple[Tensor, BlockStats]:
         """`source`: which distribution z is drawn from: "oracle" (training), "pm"
-        (conditional sampling) or "prior" (unconditional, at `temperature`)."""
+        (conditional sampling) or "prior" (unconditional, at `temperature`). `noise` draws
+        the oracle latents' noise (default: torch's global RNG)."""
         p = self.prior(x)
         zd = self.zdim
         p_mu, p_logsig, x_prior = p[:, :zd], p[:, zd : 2 * zd], p[:, 2 * zd :]
@@ -187,7 +217,8 @@ class DecoderBlock(nn.Module):
         kl_prior = kl_pm = None
         if source == "oracle":
             q_mu, q_logsig = self._split(self.posterior(torch.cat([x, act], 1)))
-            z = q_mu + torch.exp(q_logsig) * torch.randn_like(q_mu)
+            eps = noise(q_mu) if noise is not None else torch.randn_like(q_mu)
+            z = q_mu + torch.exp(q_logsig) * eps
             kl_prior = gaussian_kl(q_mu, q_logsig, p_mu, p_logsig).flatten(1).sum(1)
             if act_pm is not None:
                 m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([x, act_pm], 1)))
@@ -238,6 +269,7 @@ class Decoder(nn.Module):
         acts_pm: dict[int, Tensor] | None,
         source: str,
         temperature: float = 1.0,
+        noise: Noise | None = None,
     ) -> tuple[Tensor, list[BlockStats]]:
         like = next(self.parameters())
         states: dict[int, Tensor] = {}
@@ -253,7 +285,7 @@ class Decoder(nn.Module):
                 x = x + F.interpolate(up, scale_factor=block.res // block.mixin, mode="nearest")
             act = acts[block.res] if acts is not None else None
             act_pm = acts_pm[block.res] if acts_pm is not None else None
-            x, s = block(x, act, act_pm, source, temperature)
+            x, s = block(x, act, act_pm, source, temperature, noise)
             states[block.res] = x
             stats.append(s)
         return states[self.image_size] * self.gain + self.bias, stats
@@ -303,18 +335,29 @@ class HVAE(nn.Module):
         et = self.embedding_table
         return self.cfg.dim if et is None else et.shape[0]
 
-    def forward(self, present: Tensor, future: Tensor) -> ForwardOutput:
+    def forward(self, present: Tensor, future: Tensor, noise: Noise | None = None) -> ForwardOutput:
         """Training pass: z from the oracle posterior of x*, with both KL terms."""
         acts = self.encoder(future, self.embedding_table)
         acts_pm = self.encoder_pm(present, self.embedding_table)
-        features, stats = self.decoder(future.shape[0], acts, acts_pm, "oracle")
+        features, stats = self.decoder(future.shape[0], acts, acts_pm, "oracle", noise=noise)
         kl_prior = torch.stack([s.kl_prior for s in stats], 1)
         kl_pm = torch.stack([s.kl_pm for s in stats], 1)
         return ForwardOutput(features, kl_prior, kl_pm)
 
-    def loss(self, present: Tensor, future: Tensor, kl_weight: float = 1.0) -> LossTerms:
-        """The training objective of a batch (see `loss.py`); the config's free bits."""
-        out = self(present, future)
+    def loss(
+        self,
+        present: Tensor,
+        future: Tensor,
+        kl_weight: float = 1.0,
+        noise: Noise | None = None,
+        batch_mean: Callable[[Tensor], Tensor] | None = None,
+    ) -> LossTerms:
+        """The training objective of a batch (see `loss.py`); the config's free bits.
+
+        Under DDP this process holds a slice of the batch: `noise` gives it its rows of the
+        batch's latent noise and `batch_mean` averages a tensor over the processes' slices
+        (for free bits, which act on the whole batch's mean KL; see `hvae_loss`)."""
+        out = self(present, future, noise)
         cos = head_cosine_map(
             out.features, self.decoder.out.weight, self.decoder.out.bias, future,
             self.embedding_table,
@@ -322,8 +365,9 @@ class HVAE(nn.Module):
         dist = masked_mean(1.0 - cos, observed_mask(future))
         cells = future.shape[-2] * future.shape[-1]
         return hvae_loss(
-            dist, out.kl_prior_blocks, out.kl_pm_blocks, cells, kl_weight, self.cfg.free_bits
-        )
+            dist, out.kl_prior_blocks, out.kl_pm_blocks, cells, kl_weight, self.cfg.free_bits,
+            batch_mean=batch_mean,
+        )  # fmt: skip
 
     def project(self, features: Tensor) -> Tensor:
         return self.decoder.project(features)
