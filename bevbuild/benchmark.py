@@ -29,6 +29,7 @@ from .metrics import BestOfNIoU, MeanCosine, best_of_n_values, intersection_unio
 MODEL_METHOD = "hvae"
 BASELINES = ("present", "nearest")
 MAP_BUDGET_BYTES = 256 * 2**20  # drawn maps held at once (float32)
+LATENCY_MAPS = 2  # samples whose full-map sampling is timed per split
 
 
 # ---- inputs ---------------------------------------------------------------------------------
@@ -55,6 +56,54 @@ def _query_similarity(maps: torch.Tensor, q_emb: torch.Tensor) -> torch.Tensor:
     """(B, n, D, H, W) maps, (Q, D) queries -> (B, n, Q, H, W) cosines (maps are unit)."""
     b, n, d, h, w = maps.shape
     return torch.matmul(q_emb, maps.reshape(b, n, d, h * w)).reshape(b, n, -1, h, w)
+
+
+@dataclass
+class HeadDraws:
+    """n draws held as decoder features and the model's 1x1 head: x̂ = normalise(W h + b).
+
+    Everything the benchmark computes of a draw is linear in x̂ up to its norm, so it is
+    scored in the head's `width` channels: q·x̂ = ((qW)·h + q·b) / |y| and
+    |y|² = hᵀ(WᵀW)h + 2(Wᵀb)·h + b·b (as the training loss, `model.loss.head_cosine_map`).
+    The (n, D, H, W) maps are never formed; `maps` forms them for figures."""
+
+    features: torch.Tensor  # (1, n, width, H, W)
+    weight: torch.Tensor  # (D, width)
+    bias: torch.Tensor  # (D,)
+
+    def maps(self, count: int | None = None) -> torch.Tensor:
+        """(1, count, D, H, W) unit maps of the first `count` draws (all by default)."""
+        from .model.loss import NORM_EPS
+
+        h = self.features[0, :count].float()
+        y = torch.nn.functional.conv2d(h, self.weight[:, :, None, None].float(), self.bias)
+        return torch.nn.functional.normalize(y, dim=1, eps=NORM_EPS)[None]
+
+    def scores(self, q_emb: torch.Tensor, xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(1, n, Q, H, W) cosines to the queries and (1, n, H, W) cosines to x* (1, D, H, W)."""
+        from .model.loss import NORM_EPS
+
+        conv = torch.nn.functional.conv2d
+        h = self.features[0].float()  # (n, width, H, W)
+        w, b = self.weight.float(), self.bias.float()
+        sq = (h * conv(h, (w.t() @ w)[:, :, None, None], 2.0 * (w.t() @ b))).sum(1) + b @ b
+        inv = sq.clamp_min(NORM_EPS**2).rsqrt()  # (n, H, W)
+        sims = conv(h, (q_emb @ w)[:, :, None, None], q_emb @ b) * inv[:, None]
+        target = conv(xs, w.t()[:, :, None, None])  # Wᵀx*: (1, width, H, W)
+        cos = ((h * target).sum(1) + torch.einsum("d,bdhw->bhw", b, xs)) * inv
+        return sims[None], cos[None]
+
+
+def _scores(draws, q_emb: torch.Tensor, xs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A method's draws (maps (1, n, D, H, W) or HeadDraws) -> query cosines and cos to x*."""
+    if isinstance(draws, HeadDraws):
+        return draws.scores(q_emb, xs)
+    # (draws * x*).sum over D: einsum is 100x slower here
+    return _query_similarity(draws, q_emb), (draws * xs[:, None]).sum(dim=2)
+
+
+def _first_draw(draws) -> torch.Tensor:
+    return (draws.maps(1) if isinstance(draws, HeadDraws) else draws)[0, 0].cpu()
 
 
 def file_hash(path: Path) -> str:
@@ -127,9 +176,9 @@ def _inputs(ws, recipe, queries: list[str]) -> Inputs:
 
 # ---- scoring --------------------------------------------------------------------------------
 
-# A method maps (model input (1, Cin, H, W), x dense (1, D, H, W), n) to n draws
-# (1, n, D, H, W) of unit (or zero) embedding maps.
-Method = Callable[[torch.Tensor, torch.Tensor, int], torch.Tensor]
+# A method maps (model input (1, Cin, H, W), x dense (1, D, H, W), n) to n draws:
+# (1, n, D, H, W) unit (or zero) embedding maps, or HeadDraws.
+Method = Callable[[torch.Tensor, torch.Tensor, int], "torch.Tensor | HeadDraws"]
 
 
 def baseline_methods() -> dict[str, Method]:
@@ -241,17 +290,17 @@ def score_split(
                         torch.cuda.synchronize()
                     score.seconds += time.perf_counter() - t0
                     score.maps += k
-                sims = _query_similarity(draws, q_emb) > tau[None, None, :, None, None]
-                cos = (draws * xs[:, None]).sum(dim=2)  # (1, k, H, W); einsum is 100x slower
+                sim, cos = _scores(draws, q_emb, xs)  # (1, k, Q, H, W), (1, k, H, W)
+                sims = sim > tau[None, None, :, None, None]
                 for mask, m in masks.items():
                     inter, union = intersection_union(sims, target, m)
                     inters.append((mask, inter))
                     unions.append((mask, union))
                     score.cosine[mask].update(cos, m)
                 if example is not None and drawn == 0:
-                    example[name] = draws[0, 0].cpu()
+                    example[name] = _first_draw(draws)
                 drawn += k
-                del draws, sims, cos
+                del draws, sim, sims, cos
             for mask in masks:
                 inter = torch.cat([t for m, t in inters if m == mask], dim=1)
                 union = torch.cat([t for m, t in unions if m == mask], dim=1)
@@ -293,7 +342,7 @@ def benchmark(
     predictor = load_predictor(model_dir, device=device)
     dev = _predictor_device(predictor)
     methods: dict[str, tuple[Method, bool]] = {
-        MODEL_METHOD: (lambda inp, _x, n: predictor.sample(inp, n), False)
+        MODEL_METHOD: (lambda inp, _x, n: HeadDraws(*predictor.sample_features(inp, n)), False)
     }
     methods.update({k: (m, True) for k, m in baseline_methods().items()})
 
@@ -335,6 +384,9 @@ def benchmark(
                 progress_bar=bar,
                 description=f"benchmark {split}",
             )
+            summary[MODEL_METHOD]["seconds_per_sample"] = sampling_latency(
+                predictor, pairs, indices[:LATENCY_MAPS], samples, dev
+            )
             attrs = dict(getattr(pairs, "attrs", {}))
             results["splits"][split] = {
                 "samples": len(indices),
@@ -352,6 +404,23 @@ def benchmark(
         unconditional = predictor.unconditional(8, 0.8).cpu()
     write_report(ws.report(name), recipe, results, inputs, figures, table, unconditional)
     return results
+
+
+def sampling_latency(predictor, pairs, indices: list[int], n: int, device) -> float | None:
+    """Seconds per map of `predictor.sample` (whole D-channel maps, as a user draws them),
+    n draws of each of the given samples in one batched call; None without samples."""
+    seconds, maps = 0.0, 0
+    for i in indices:
+        present = pairs[i][0][None].to(device)
+        if predictor.input_mode != "counts":
+            present = _dense(present, _table(pairs), getattr(pairs, "mode", "dense"))
+        t0 = time.perf_counter()
+        predictor.sample(present, n)
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+        seconds += time.perf_counter() - t0
+        maps += n
+    return round(seconds / maps, 6) if maps else None
 
 
 def evenly_spaced(n: int, limit: int | None) -> list[int]:

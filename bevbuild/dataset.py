@@ -301,6 +301,7 @@ def _make_torch_dataset():
             self.downsample = int(downsample)
             self.attrs = store.attrs
             self._table = store.embedding_table.astype(np.float32)
+            self._gram = self._table @ self._table.T
             self.embedding_table = torch.from_numpy(self._table.copy())
             self.dim = int(self._table.shape[1])
             self.num_classes = int(self._table.shape[0])
@@ -327,12 +328,15 @@ def _make_torch_dataset():
             return tuple(downsample_sum(m.astype(np.float32), self.downsample) for m in raw)
 
         def _convert(self, m: np.ndarray) -> np.ndarray:
-            emb = m @ self._table if self.attrs.get("mode") == "counts" else m
-            norm = np.linalg.norm(emb, axis=-1, keepdims=True)
-            if self.mode == "dense":
-                out = np.divide(emb, norm, out=np.zeros_like(emb), where=norm > 0)
-            else:
+            if self.mode == "counts":
+                # |counts @ E| from the C x C Gram matrix: the D-dim map is never formed.
+                sq = np.einsum("hwc,hwc->hw", m @ self._gram, m)[..., None]
+                norm = np.sqrt(np.maximum(sq, 0.0))
                 out = np.divide(m, norm, out=np.zeros_like(m), where=norm > 0)
+            else:
+                emb = m @ self._table if self.attrs.get("mode") == "counts" else m
+                norm = np.linalg.norm(emb, axis=-1, keepdims=True)
+                out = np.divide(emb, norm, out=np.zeros_like(emb), where=norm > 0)
             return np.ascontiguousarray(out.transpose(2, 0, 1))
 
         def __getitem__(self, i: int):

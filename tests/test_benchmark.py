@@ -337,3 +337,27 @@ def test_a_dataset_the_model_cannot_read_is_an_error(bench_trained, tmp_path):
     bench_write_dataset(ws.dataset("urban"), present, future, split="urban")
     with pytest.raises(Exception, match="dataset grid is 32 after downsampling, the model's 16"):
         bm.benchmark(ws, recipe, progress=False)
+
+
+def test_head_draws_score_as_the_maps_they_project_to():
+    """Scoring in the head's width channels equals scoring the projected D-channel maps."""
+    g = torch.Generator().manual_seed(0)
+    d, width, n, q, hw = 48, 8, 5, 3, 12
+    draws = bm.HeadDraws(
+        torch.randn(1, n, width, hw, hw, generator=g),
+        torch.randn(d, width, generator=g),
+        torch.randn(d, generator=g),
+    )
+    q_emb = torch.nn.functional.normalize(torch.randn(q, d, generator=g), dim=1)
+    xs = torch.nn.functional.normalize(torch.randn(1, d, hw, hw, generator=g), dim=1)
+    xs[..., :3] = 0  # unobserved cells of x*
+    maps = draws.maps()
+    assert maps.shape == (1, n, d, hw, hw)
+    assert torch.allclose(maps.norm(dim=2), torch.ones(1, n, hw, hw), atol=1e-5)
+    sims, cos = draws.scores(q_emb, xs)
+    want_sims = torch.einsum("bndhw,qd->bnqhw", maps, q_emb)
+    want_cos = (maps * xs[:, None]).sum(2)
+    assert sims.shape == want_sims.shape and cos.shape == want_cos.shape
+    assert torch.allclose(sims, want_sims, atol=1e-5)
+    assert torch.allclose(cos, want_cos, atol=1e-5)
+    assert torch.allclose(draws.maps(2), maps[:, :2], atol=1e-6)

@@ -81,6 +81,17 @@ class Predictor:
         return out.float().to(present.device)
 
     @torch.inference_mode()
+    def sample_features(self, present: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+        """`sample` before its 1x1 head: features h (B, n, width, H, W) and the head's
+        weight W (D, width) and bias b (D,), so that the draws are normalise(W h + b).
+        Scores that are linear in the draws can then skip the D-channel maps."""
+        self._check(present)
+        with autocast(self.device):
+            h = self.model.sample_features(present.to(self.device, torch.float32), n)
+        head = self.model.decoder.out
+        return h.float().to(present.device), head.weight.flatten(1), head.bias
+
+    @torch.inference_mode()
     def unconditional(self, n: int, temperature: float = 0.8) -> Tensor:
         """(n, D, H, W) float32 unit maps drawn from the prior (on the CPU)."""
         with autocast(self.device):

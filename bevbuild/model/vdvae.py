@@ -380,12 +380,18 @@ class HVAE(nn.Module):
     def sample(self, present: Tensor, n: int = 1) -> Tensor:
         """(B, n, D, H, W): n draws per map from the posterior-matching encoder, in one
         batched decoder pass (the encoder runs once per map)."""
+        features = self.sample_features(present, n)
+        pred = self.project(features.flatten(0, 1))
+        return pred.view(*features.shape[:2], *pred.shape[1:])
+
+    def sample_features(self, present: Tensor, n: int = 1) -> Tensor:
+        """(B, n, width, H, W): the decoder features of `sample`'s draws, before the 1x1
+        head (x̂ = normalise(W h + b) with W, b = self.decoder.out)."""
         b = present.shape[0]
         acts_pm = self.encoder_pm(present, self.embedding_table)
         acts_pm = {r: a.repeat_interleave(n, dim=0) for r, a in acts_pm.items()}
         features, _ = self.decoder(b * n, None, acts_pm, "pm")
-        pred = self.project(features)
-        return pred.view(b, n, *pred.shape[1:])
+        return features.view(b, n, *features.shape[1:])
 
     def unconditional(self, n: int, temperature: float = 0.8) -> Tensor:
         """(n, D, H, W) drawn from the prior, latents scaled by `temperature`."""
