@@ -233,13 +233,15 @@ def table(res: dict) -> str:
                 size, ratio = f"{n} x {n}", (n / n0) ** 2
                 unit = f"{c / (n * n) * 1e9:.0f} ns/cell"
                 step = (
-                    f"{(c - t[prev]['cpu']) / (n * n - prev * prev) * 1e9:.0f} ns/cell" if k else ""
+                    f"{(c - t[prev]['cpu']) / (n * n - prev * prev) * 1e9:.0f} ns/cell"
+                    if k
+                    else "—"
                 )
                 wall, cpu = f"{w * 1e3:.1f} ms", f"{c * 1e3:.1f} ms"
             else:
                 size, ratio = f"{n} frames", n / n0
                 unit = f"{c / n * 1e3:.1f} ms/frame"
-                step = f"{(c - t[prev]['cpu']) / (n - prev) * 1e3:.1f} ms/frame" if k else ""
+                step = f"{(c - t[prev]['cpu']) / (n - prev) * 1e3:.1f} ms/frame" if k else "—"
                 wall, cpu = f"{w:.1f} s", f"{c:.1f} s"
                 if stage == "accumulate":
                     size += f" ({res['samples'][n]} samples)"
