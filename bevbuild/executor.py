@@ -1,61 +1,163 @@
 """Run independent units of work (one sequence each) locally or on a Ray cluster.
 
-`local` runs in this process when workers == 1, else in a process pool of `workers`; `ray` runs
-each unit as a Ray task (a local Ray of `workers` CPUs, or the cluster at `ray_address`). The
-function and its arguments must be picklable (a module-level function). Results come back as
-units complete, tagged with their index, so callers can report progress and write each unit's
-output completely before moving on.
+`local` runs in this process when workers == 1, else in a spawn process pool of `workers`;
+`ray` runs each unit as a Ray task of one CPU (a local Ray of `workers` CPUs, or the cluster
+at `ray_address`, whose workers must have bevbuild installed and see the same paths). The
+function and its arguments must be picklable: a module-level function of bevbuild (Ray
+workers import it by module path). Results come back as units complete, tagged with their
+index, so callers can keep each unit's result as it comes.
+
+A unit that fails does not stop the others: every unit runs, the results of those that
+succeed come back, then the first failure is raised. An interrupt (or a caller that stops
+iterating) cancels the units not yet started. `session` keeps one Ray connection over
+several `run_units` calls (a stage's phases); `progress_channel` is how units report
+progress to this process.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import socket
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Any, Literal
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any, Literal, get_args
 
 from .errors import BevbuildError
 
 Executor = Literal["local", "ray"]
+EXECUTORS: tuple[str, ...] = get_args(Executor)
+PROBE_TIMEOUT_S = 5.0  # how long to try a Ray address before calling it unreachable
+
+
+def check_executor(executor: str, where: str = "--executor") -> None:
+    if executor not in EXECUTORS:
+        raise BevbuildError(f"unknown executor {executor!r} ({', '.join(EXECUTORS)})", where)
+
+
+def in_process(executor: str, workers: int, units: int) -> bool:
+    """Whether `run_units` runs the units in this process (local, one worker or one unit)."""
+    return executor == "local" and (workers <= 1 or units <= 1)
 
 
 def run_units(
     fn: Callable[..., Any],
     units: Sequence[Any],
     *,
-    executor: Executor = "local",
+    executor: str = "local",
     workers: int = 1,
     ray_address: str | None = None,
+    names: Sequence[str] | None = None,
 ) -> Iterator[tuple[int, Any]]:
-    """Yield (index, fn(unit)) for every unit, in completion order."""
-    if executor == "local":
-        yield from _local(fn, units, workers)
-    elif executor == "ray":
-        yield from _ray(fn, units, workers, ray_address)
+    """Yield (index, fn(unit)) for every unit, in completion order. `names` (one per unit)
+    go into the message when a worker dies."""
+    check_executor(executor)
+    names = list(names) if names is not None else [f"unit {i}" for i in range(len(units))]
+    if in_process(executor, workers, len(units)):
+        yield from _in_process(fn, units)
+    elif executor == "local":
+        yield from _pool(fn, units, workers, names)
     else:
-        raise BevbuildError(f"unknown executor {executor!r} (local, ray)")
+        yield from _ray(fn, units, workers, ray_address, names)
 
 
-def _local(fn, units, workers) -> Iterator[tuple[int, Any]]:
-    if workers <= 1 or len(units) <= 1:
-        for i, unit in enumerate(units):
-            yield i, fn(unit)
-        return
+def _in_process(fn, units) -> Iterator[tuple[int, Any]]:
+    failure = None
+    for i, unit in enumerate(units):
+        try:
+            result = fn(unit)
+        except Exception as exc:  # the others still run; KeyboardInterrupt stops everything
+            failure = failure or exc
+            continue
+        yield i, result
+    if failure is not None:
+        raise failure
+
+
+def _pool(fn, units, workers, names) -> Iterator[tuple[int, Any]]:
     # spawn: the parent may hold threads (progress bars, torch) that fork would copy badly.
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx) as pool:
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx)
+    failure = None
+    try:
         pending = {pool.submit(fn, unit): i for i, unit in enumerate(units)}
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in done:
-                yield pending.pop(fut), fut.result()
+                i = pending.pop(fut)
+                try:
+                    result = fut.result()
+                except BrokenProcessPool:
+                    raise BevbuildError(
+                        f"a worker process died while running {names[i]} (out of memory?)"
+                    ) from None
+                except Exception as exc:
+                    failure = failure or exc
+                    continue
+                yield i, result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+    if failure is not None:
+        raise failure
 
 
-def _ray(fn, units, workers, address) -> Iterator[tuple[int, Any]]:
+def _ray(fn, units, workers, address, names) -> Iterator[tuple[int, Any]]:
+    with _ray_session(workers, address) as ray:
+        task = ray.remote(num_cpus=1)(fn)
+        refs = {task.remote(unit): i for i, unit in enumerate(units)}
+        failure = None
+        try:
+            while refs:
+                done, _ = ray.wait(list(refs), num_returns=1)
+                for ref in done:
+                    i = refs.pop(ref)
+                    try:
+                        result = ray.get(ref)
+                    except ray.exceptions.RayTaskError as exc:  # the unit raised: its error
+                        failure = failure or _cause(exc)
+                        continue
+                    except ray.exceptions.RayError as exc:  # worker or node lost, retries spent
+                        failure = failure or BevbuildError(
+                            f"Ray could not run {names[i]}: {type(exc).__name__}",
+                            address or "ray",
+                        )
+                        continue
+                    yield i, result
+        finally:
+            for ref in refs:  # stopped early: what has not run will not
+                ray.cancel(ref)
+        if failure is not None:
+            raise failure
+
+
+def _cause(exc) -> BaseException:
+    """The exception a Ray task raised, without Ray's wrapper (whose message is a traceback)."""
+    cause = getattr(exc, "cause", None)
+    return cause if isinstance(cause, BaseException) else exc
+
+
+@contextlib.contextmanager
+def session(executor: str, workers: int = 1, ray_address: str | None = None) -> Iterator[None]:
+    """Start (or reach) Ray once for every `run_units` inside the block; nothing for local.
+    A missing Ray or an unreachable address is a BevbuildError before any work starts."""
+    check_executor(executor)
+    if executor != "ray":
+        yield
+        return
+    with _ray_session(workers, ray_address):
+        yield
+
+
+@contextlib.contextmanager
+def _ray_session(workers: int, address: str | None):
     try:
         import ray
     except ImportError:
         raise BevbuildError("the ray executor needs Ray: pip install 'bevbuild[ray]'") from None
+    if address:
+        _probe(address)
     started = False
     if not ray.is_initialized():
         kwargs: dict[str, Any] = {
@@ -70,15 +172,72 @@ def _ray(fn, units, workers, address) -> Iterator[tuple[int, Any]]:
         try:
             ray.init(**kwargs)
         except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise BevbuildError(f"cannot start or reach Ray: {exc}", address or "ray") from None
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise BevbuildError(f"cannot start or reach Ray: {first}", address or "ray") from None
         started = True
     try:
-        task = ray.remote(num_cpus=1)(fn)
-        refs = {task.remote(unit): i for i, unit in enumerate(units)}
-        while refs:
-            done, _ = ray.wait(list(refs), num_returns=1)
-            for ref in done:
-                yield refs.pop(ref), ray.get(ref)
+        yield ray
     finally:
         if started:
             ray.shutdown()
+
+
+def _probe(address: str) -> None:
+    """Fail fast on an address nothing answers at (ray.init retries for minutes)."""
+    target = address.removeprefix("ray://")
+    if target in ("auto", "local"):
+        return
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        raise BevbuildError(
+            "expected HOST:PORT, ray://HOST:PORT or auto as the Ray address", address
+        )
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=PROBE_TIMEOUT_S).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise BevbuildError(f"cannot reach a Ray cluster here: {reason}", address) from None
+
+
+# ---- progress from units -------------------------------------------------------------------
+
+
+class _Direct:
+    """In-process units report straight to the callback."""
+
+    def __init__(self, callback: Callable[..., None]):
+        self.callback = callback
+
+    def put(self, item: tuple) -> None:
+        self.callback(*item)
+
+
+@contextlib.contextmanager
+def progress_channel(
+    callback: Callable[..., None] | None, *, executor: str, workers: int, units: int
+) -> Iterator[Any]:
+    """Something a unit can `put((key, n))` on so that `callback(key, n)` runs in this process:
+    the callback itself for in-process units, a Manager queue drained by a thread for a local
+    pool; None for Ray tasks (a remote worker cannot reach this process: count completed
+    units instead) or without a callback."""
+    if callback is None or executor != "local":
+        yield None
+        return
+    if in_process(executor, workers, units):
+        yield _Direct(callback)
+        return
+    manager = multiprocessing.get_context("spawn").Manager()
+    queue = manager.Queue()
+
+    def drain() -> None:
+        while (item := queue.get()) is not None:
+            callback(*item)
+
+    thread = threading.Thread(target=drain, name="progress", daemon=True)
+    thread.start()
+    try:
+        yield queue
+    finally:
+        queue.put(None)
+        thread.join(timeout=5)
+        manager.shutdown()

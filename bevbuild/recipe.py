@@ -15,7 +15,12 @@ from typing import Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from .errors import BevbuildError
+from .executor import Executor
 from .resources import pipelines_dir
+
+# How a stage runs, not what it makes: left out of the section hashes, so a dataset built on
+# Ray is up to date for `bevbuild run` where the same one built locally is.
+RUN_ONLY = {"world": ("executor", "ray_address"), "accumulate": ("executor", "ray_address")}
 
 PAPER_QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
 
@@ -58,7 +63,9 @@ class SequenceSpec(Section):
 class WorldConfig(Section):
     sensor: SensorConfig = SensorConfig()  # the LiDAR ([world.sensor])
     sequences: list[SequenceSpec] = []  # what generate-world builds; empty = one default
-    workers: int = Field(1, ge=1)  # processes, one sequence each
+    workers: int = Field(1, ge=1)  # processes, one sequence each (ray: a local Ray's CPUs)
+    executor: Executor = "local"  # local: a process pool of `workers`; ray: a Ray task each
+    ray_address: str | None = None  # ray: a running cluster (HOST:PORT); unset: a local Ray
 
 
 class ImportConfig(Section):
@@ -87,7 +94,9 @@ class AccumulateConfig(Section):
     max_rel_translation_pct: float = Field(2.0, gt=0)  # odometry error bound
     on_bad_odometry: Literal["exclude", "gt"] = "gt"  # past the bound: leave out, or use gt
     augment: AugmentConfig = AugmentConfig()  # training-split augmentation ([accumulate.augment])
-    workers: int = Field(1, ge=1)  # processes, one sequence each
+    workers: int = Field(1, ge=1)  # processes, one sequence each (ray: a local Ray's CPUs)
+    executor: Executor = "local"  # local: a process pool of `workers`; ray: a Ray task each
+    ray_address: str | None = None  # ray: a running cluster (HOST:PORT); unset: a local Ray
 
 
 class ThresholdsConfig(Section):
@@ -163,6 +172,9 @@ class Recipe(Section):
     def section_hash(self, *sections: str) -> str:
         """A short hash of the named sections (all of the recipe when none are named)."""
         data = self.dump()
+        for section, keys in RUN_ONLY.items():
+            for key in keys:
+                data.get(section, {}).pop(key, None)
         picked = {k: data.get(k) for k in sections} if sections else data
         blob = json.dumps(picked, sort_keys=True, separators=(",", ":")).encode()
         return hashlib.sha256(blob).hexdigest()[:16]

@@ -1,4 +1,5 @@
-"""The executors give the same results as a plain loop, locally and on a local Ray."""
+"""The executors give the same results as a plain loop, locally and on a local Ray; a failing
+unit does not stop the others; progress reaches this process from a pool."""
 
 from __future__ import annotations
 
@@ -10,6 +11,19 @@ from bevbuild.executor import run_units
 
 def _square(x: int) -> int:
     return x * x
+
+
+def _square_unless_two(x: int) -> int:
+    if x == 2:
+        raise ValueError("two")
+    return x * x
+
+
+def _report_twice(unit) -> str:
+    channel, key = unit
+    channel.put((key, 1))
+    channel.put((key, 2))
+    return key
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -31,3 +45,49 @@ def test_ray_matches_loop():
 def test_unknown_executor():
     with pytest.raises(BevbuildError, match="unknown executor"):
         list(run_units(_square, [1], executor="dask"))
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_failing_unit_does_not_stop_the_others(workers):
+    got = {}
+    with pytest.raises(ValueError, match="two"):
+        for i, result in run_units(_square_unless_two, [1, 2, 3], workers=workers):
+            got[i] = result
+    assert got == {0: 1, 2: 9}
+
+
+def test_on_ray_a_failing_unit_raises_its_own_one_line_error_after_the_others():
+    ray = pytest.importorskip("ray")
+    from bevbuild.recipe import load_recipe
+
+    got = {}
+    with pytest.raises(BevbuildError) as info:
+        names = ["quickstart", "no-such-recipe", "quickstart"]
+        for i, recipe in run_units(load_recipe, names, executor="ray", workers=2):
+            got[i] = recipe.name
+    assert got == {0: "quickstart", 2: "quickstart"}
+    assert type(info.value) is BevbuildError  # not Ray's wrapper, whose text is a traceback
+    assert str(info.value).startswith("no-such-recipe: ") and "\n" not in str(info.value)
+    assert not ray.is_initialized()
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:1", "no-port", "ray://127.0.0.1:1"])
+def test_an_unreachable_ray_address_fails_fast(address):
+    pytest.importorskip("ray")
+    with pytest.raises(BevbuildError) as info:
+        list(run_units(_square, [1], executor="ray", ray_address=address))
+    assert str(info.value).startswith(f"{address}: ") and "\n" not in str(info.value)
+
+
+def test_pool_units_report_progress_to_this_process():
+    from bevbuild.executor import progress_channel
+
+    seen = []
+    with progress_channel(
+        lambda key, n: seen.append((key, n)), executor="local", workers=2, units=2
+    ) as channel:
+        got = dict(run_units(_report_twice, [(channel, "a"), (channel, "b")], workers=2))
+    assert got == {0: "a", 1: "b"}
+    assert sorted(seen) == [("a", 1), ("a", 2), ("b", 1), ("b", 2)]
+    with progress_channel(print, executor="ray", workers=2, units=2) as channel:
+        assert channel is None  # a remote task cannot reach this process

@@ -21,7 +21,6 @@ import math
 import os
 import time
 import zlib
-from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -50,17 +49,29 @@ def accumulate(
     *,
     poses: str | None = None,
     splits: list[str] | None = None,
+    workers: int | None = None,
+    executor: str | None = None,
+    ray_address: str | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
     """Build `ws.dataset(split)` for every split (or those named) and write `ws.odometry`.
 
+    Each phase is one unit of work per sequence, run by `executor` (default the recipe's:
+    local, `workers` processes; or ray). What a cut-off run finished is kept under
+    `WORKSPACE/bev/.partial/` (pipeline.Partial) until its splits are complete, and a rerun
+    does only the rest.
+
     Returns {"splits": {split: {"path", "samples", "sequences", "bytes"}}, "sequences":
     {sequence: {"samples", "saturated_cells", "peak_map_entries", "peak_cached_frames",
-    "seconds"}}, "odometry": {sequence: entry}, "excluded": [sequences], "phase_seconds":
+    "seconds"}}, "odometry": {sequence: entry}, "excluded": [sequences], "resumed":
+    {"odometry", "accumulate": [sequences an earlier run had finished]}, "phase_seconds":
     {"odometry", "accumulate"}, "seconds"}.
     """
-    from ..atomic import atomic_dir, clean_stale, write_json
+    import zarr
+
+    from ..atomic import clean_stale, write_json
     from ..dataset import create_store, write_sample_arrays
+    from ..executor import check_executor, session
     from ..logs import LogReader
     from ..taxonomy import Taxonomy
     from . import pipeline
@@ -129,78 +140,100 @@ def accumulate(
     names = list(dict.fromkeys(name for _, name in order))
 
     bar = _Bars(progress)
-    workers = max(1, cfg.workers)
-    threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else 0
+    workers = int(workers or cfg.workers)
+    if workers < 1:
+        raise BevbuildError("workers must be at least 1", "--workers")
+    executor = executor or cfg.executor
+    check_executor(executor)
+    ray_address = ray_address or cfg.ray_address
+    run = {"workers": workers, "executor": executor, "ray_address": ray_address}
+    if executor == "ray":
+        threads = 1  # a Ray task holds one CPU
+    else:
+        threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else 0
+    partial = pipeline.Partial(ws.bev)
+    ws_abs = Path(ws.root).absolute()  # paths for the tasks: a Ray worker runs elsewhere
 
-    # ---- phase 1: odometry and label histograms ----
-    jobs = [
-        {
-            "name": name,
-            "log": str(ws.log(name)),
-            "method": method,
-            "threads": threads,
-            "deskew": cfg.deskew,
-            "num_classes": len(tax),
-            "taxonomy": recipe.taxonomy,
-            "embeddings": recipe.embeddings,
-            "filter_dynamic": cfg.filter_dynamic,
-            "max_per_class": recipe.thresholds.max_per_class,
-            "seed": recipe.seed,
-        }
-        for name in names
-    ]
-    phases: dict[str, float] = {}
-    t_phase = time.perf_counter()
-    with bar.phase(f"odometry ({method})", {n: metas[n]["frames"] for n in names}) as cb:
-        odo = {r["name"]: r for r in pipeline.run_tasks(pipeline.odometry_task, jobs, workers, cb)}
-    phases["odometry"] = time.perf_counter() - t_phase
+    with session(executor, workers, ray_address):  # one Ray for both phases
+        # ---- phase 1: odometry and label histograms ----
+        jobs = [
+            {
+                "name": name,
+                "log": str(ws_abs / "logs" / name),
+                "method": method,
+                "threads": threads,
+                "deskew": cfg.deskew,
+                "num_classes": len(tax),
+                "taxonomy": recipe.taxonomy,
+                "embeddings": recipe.embeddings,
+                "filter_dynamic": cfg.filter_dynamic,
+                "max_per_class": recipe.thresholds.max_per_class,
+                "seed": recipe.seed,
+            }
+            for name in names
+        ]
+        phases: dict[str, float] = {}
+        t_phase = time.perf_counter()
+        odo, todo = partial.odometry(jobs)
+        resumed = {"odometry": sorted(odo), "accumulate": []}
+        frames = {j["name"]: metas[j["name"]]["frames"] for j in todo}
+        with bar.phase(f"odometry ({method})", frames) as cb:
+            for i, r in pipeline.run_tasks(
+                pipeline.odometry_task, todo, on_progress=cb, frames=frames, **run
+            ):
+                partial.save_odometry(todo[i], r)  # kept until the splits are complete
+                odo[r["name"]] = r
+        phases["odometry"] = time.perf_counter() - t_phase
 
-    entries: dict[str, dict] = {}
-    used_poses: dict[str, np.ndarray] = {}
-    excluded: list[str] = []
-    for name in names:
-        r = odo[name]
-        entry, used = _odometry_entry(r, method, cfg)
-        entries[name] = entry
-        if used is None:
-            excluded.append(name)
-        else:
-            used_poses[name] = used
+        entries: dict[str, dict] = {}
+        used_poses: dict[str, np.ndarray] = {}
+        excluded: list[str] = []
+        for name in names:
+            r = odo[name]
+            entry, used = _odometry_entry(r, method, cfg)
+            entries[name] = entry
+            if used is None:
+                excluded.append(name)
+            else:
+                used_poses[name] = used
 
-    # ---- samples, filters and augmentation per sequence ----
-    span = cfg.grid_size * cfg.resolution_m
-    windows, dynamic = {}, {}
-    for name in names:
-        if name in excluded:
-            continue
-        dist = travelled(used_poses[name])
-        _check_length(name, ws.log(name), dist, cfg)
-        try:
-            windows[name] = select_windows(
-                dist, cfg.past_horizon_m, cfg.future_horizon_m, cfg.spacing_m
+        # ---- samples, filters and augmentation per sequence ----
+        span = cfg.grid_size * cfg.resolution_m
+        windows, dynamic = {}, {}
+        for name in names:
+            if name in excluded:
+                continue
+            dist = travelled(used_poses[name])
+            _check_length(name, ws.log(name), dist, cfg)
+            try:
+                windows[name] = select_windows(
+                    dist, cfg.past_horizon_m, cfg.future_horizon_m, cfg.spacing_m
+                )
+            except TooShort as exc:
+                raise BevbuildError(
+                    f"sequence {name!r}: no frame has both horizons ({exc})"
+                ) from None
+            dynamic[name] = odo[name]["dynamic"] or pipeline.fit_dynamic(
+                tax,
+                None,
+                enabled=cfg.filter_dynamic,
+                max_per_class=recipe.thresholds.max_per_class,
+                seed=recipe.seed,
             )
-        except TooShort as exc:
-            raise BevbuildError(f"sequence {name!r}: no frame has both horizons ({exc})") from None
-        dynamic[name] = odo[name]["dynamic"] or pipeline.fit_dynamic(
-            tax,
-            None,
-            enabled=cfg.filter_dynamic,
-            max_per_class=recipe.thresholds.max_per_class,
-            seed=recipe.seed,
-        )
 
-    lookup = tax.index_of(np.arange(int(tax.ids.max()) + 2))
-    dataset_bytes: dict[str, int] = {}
-    summary: dict[str, dict] = {}
-    saturated: dict[str, int] = {}
-    with ExitStack() as stack:
+        lookup = tax.index_of(np.arange(int(tax.ids.max()) + 2))
+        dataset_bytes: dict[str, int] = {}
+        summary: dict[str, dict] = {}
+        saturated: dict[str, int] = {}
         clean_stale(ws.bev)
         phase2: list[dict] = []
-        stores: dict[str, tuple[Path, dict]] = {}
+        stores: dict[str, tuple[Path, str]] = {}  # split -> (store being built, its key)
+        done: dict[str, dict[str, dict]] = {}  # split -> {sequence: result} already in it
         for split in split_names:
             seqs = list(recipe.splits[split])
             copies = 1 + (cfg.augment.copies if split == "train" else 0)
-            tmp = stack.enter_context(atomic_dir(ws.dataset(split)))
+            tmp = partial.store(split)
+            jobs_of_split: list[dict] = []
             offset = 0
             per: dict[str, list] = {k: [] for k in ("sequence_index", "frame", "pose")}
             per["augmentation"], per["copy"] = [], []
@@ -219,10 +252,10 @@ def accumulate(
                 per["pose"].append(np.repeat(used_poses[name][w.present], copies, axis=0))
                 per["augmentation"].append(params.reshape(n, 6))
                 per["copy"].append(np.tile(np.arange(copies), len(w)))
-                phase2.append(
+                jobs_of_split.append(
                     {
                         "name": name,
-                        "log": str(ws.log(name)),
+                        "log": str(ws_abs / "logs" / name),
                         "store": str(tmp),
                         "offset": offset,
                         "poses": used_poses[name],
@@ -251,16 +284,33 @@ def accumulate(
                 arrays["pose"] = np.zeros((0, 4, 4))
                 arrays["augmentation"] = np.zeros((0, 6))
             attrs = _attrs(recipe, tax, cfg, split, seqs, method, entries, dynamic, mode)
-            create_store(
-                tmp,
-                n=offset,
-                grid=cfg.grid_size,
-                mode=mode,
-                embedding_table=tax.embedding_table,
-                attrs=attrs,
-            )
-            write_sample_arrays(tmp, arrays)
-            stores[split] = (tmp, attrs)
+            layout = {
+                "n": offset,
+                "grid": cfg.grid_size,
+                "mode": mode,
+                "embedding_table": tax.embedding_table,
+                "arrays": arrays,
+            }
+            key = partial.layout_key(layout, jobs_of_split)
+            kept = partial.resume(split, key)
+            if kept is None:
+                create_store(
+                    tmp,
+                    n=offset,
+                    grid=cfg.grid_size,
+                    mode=mode,
+                    embedding_table=tax.embedding_table,
+                    attrs=attrs,
+                )
+                write_sample_arrays(tmp, arrays)
+                partial.begin(split, key)
+                kept = {}
+            else:
+                zarr.open_group(str(tmp), mode="r+").attrs.update(attrs)
+            done[split] = kept
+            resumed["accumulate"] += [j["name"] for j in jobs_of_split if j["name"] in kept]
+            phase2 += [j for j in jobs_of_split if j["name"] not in kept]
+            stores[split] = (tmp, key)
             summary[split] = {
                 "path": str(ws.dataset(split)),
                 "samples": offset,
@@ -270,22 +320,29 @@ def accumulate(
         frames = {j["name"]: metas[j["name"]]["frames"] for j in phase2}
         t_phase = time.perf_counter()
         with bar.phase("accumulate", frames) as cb:
-            results = pipeline.run_tasks(pipeline.accumulate_task, phase2, workers, cb)
+            for i, res in pipeline.run_tasks(
+                pipeline.accumulate_task, phase2, on_progress=cb, frames=frames, **run
+            ):
+                # the task has written every row of its sequence: now it is in the split
+                split = next(s for s, (p, _) in stores.items() if str(p) == phase2[i]["store"])
+                done[split][res["name"]] = {k: v for k, v in res.items() if k != "name"}
+                partial.add(split, stores[split][1], done[split])
         phases["accumulate"] = time.perf_counter() - t_phase
         per_sequence = {}
-        for job, res in zip(phase2, results, strict=True):
-            split = next(s for s, (p, _) in stores.items() if str(p) == job["store"])
-            saturated[split] = saturated.get(split, 0) + res["saturated_cells"]
-            per_sequence[job["name"]] = {k: v for k, v in res.items() if k != "name"}
-        import zarr
-
         for split, (tmp, _) in stores.items():
+            for name in recipe.splits[split]:  # in split order, resumed ones included
+                if name in done[split]:
+                    res = done[split][name]
+                    per_sequence[name] = res
+                    saturated[split] = saturated.get(split, 0) + res["saturated_cells"]
             group = zarr.open_group(str(tmp), mode="r+")
             group.attrs["saturated_cells"] = saturated.get(split, 0)
             dataset_bytes[split] = sum(
                 f.stat().st_size for f in Path(tmp).rglob("*") if f.is_file()
             )
             summary[split]["bytes"] = dataset_bytes[split]
+        for split in stores:  # every sequence is in: the split replaces the old one
+            partial.publish(split, ws.dataset(split))
 
     # ---- odometry report and the resolved recipe ----
     merged = {}
@@ -297,11 +354,13 @@ def accumulate(
     merged.update(entries)
     write_json(ws.odometry, merged)
     recipe.write_resolved(ws.bev)
+    partial.finish(names)
     result = {
         "splits": summary,
         "sequences": per_sequence,
         "odometry": entries,
         "excluded": excluded,
+        "resumed": resumed,
         "phase_seconds": phases,
         "seconds": time.perf_counter() - t_start,
     }
@@ -468,3 +527,9 @@ def print_tables(result: dict) -> None:
             s["path"],
         )
     console.print(table)
+    resumed = result.get("resumed") or {}
+    if resumed.get("odometry") or resumed.get("accumulate"):
+        console.print(
+            f"kept from the run that was cut off: odometry of {len(resumed['odometry'])}, "
+            f"accumulation of {len(resumed['accumulate'])} sequence(s)"
+        )

@@ -7,15 +7,21 @@ x = bin(A) and x* = bin(A) + bin(B) (every cell observed in x is observed in x*)
 samples the frames that entered or left each window are added or subtracted, so memory is
 bounded by the window and the cost of a sample by the window's area.
 
-Tasks are plain functions of picklable dicts, run in-process or in a spawn process pool.
+Tasks are plain functions of picklable dicts, one sequence each, run by bevbuild.executor
+(in-process, a spawn process pool, or Ray tasks). `Partial` keeps what a run finished until
+its splits are complete, so a rerun after an interruption does only what is missing.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import os
+import pickle
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,7 +39,6 @@ from .bev import (
 from .odometry import deskew_points, estimate_poses, relative_to_first, trajectory_errors
 
 Report = Callable[[int], None]
-_QUEUE = None  # progress queue of a worker process
 
 
 # ---- sensor facts a log may or may not state ------------------------------------------------
@@ -192,6 +197,8 @@ def fit_dynamic(
     against membership of `dynamic`, on the log's points (their classes' h*); on the taxonomy's
     classes, one sample each, where the log lacks members or non-members (or has no labels).
     """
+    from threadpoolctl import threadpool_limits
+
     from ..thresholds import fit_logistic_threshold
 
     num = len(tax)
@@ -202,21 +209,24 @@ def fit_dynamic(
         return out
     sims = tax.embedding_table @ tax.query_embedding("dynamic")
     limit = max_per_class
-    if histogram is not None and histogram[member].sum() and histogram[~member].sum():
-        rng = np.random.default_rng(seed)
-        counts = np.zeros(num, np.int64)
-        for side in (member, ~member):
-            h = np.where(side, histogram, 0)
-            if h.sum() > limit:  # the same draw as sampling points without replacement
-                h = rng.multivariate_hypergeometric(h, limit)
-            counts += h
-        fit = fit_logistic_threshold(
-            np.repeat(sims, counts), np.repeat(member, counts), max_per_class=limit, seed=seed
-        )
-        out["fit_on"] = "points"
-    else:
-        fit = fit_logistic_threshold(sims, member, max_per_class=limit, seed=seed)
-        out["fit_on"] = "classes"
+    # one BLAS thread: the fit's sums then add up in one order, so τ is the same to the last
+    # bit whichever process (a pool worker, a Ray task, this one) fits it
+    with threadpool_limits(limits=1, user_api="blas"):
+        if histogram is not None and histogram[member].sum() and histogram[~member].sum():
+            rng = np.random.default_rng(seed)
+            counts = np.zeros(num, np.int64)
+            for side in (member, ~member):
+                h = np.where(side, histogram, 0)
+                if h.sum() > limit:  # the same draw as sampling points without replacement
+                    h = rng.multivariate_hypergeometric(h, limit)
+                counts += h
+            fit = fit_logistic_threshold(
+                np.repeat(sims, counts), np.repeat(member, counts), max_per_class=limit, seed=seed
+            )
+            out["fit_on"] = "points"
+        else:
+            fit = fit_logistic_threshold(sims, member, max_per_class=limit, seed=seed)
+            out["fit_on"] = "classes"
     out.update({k: float(getattr(fit, k)) for k in ("tau", "w", "b", "balanced_accuracy")})
     out["keep"] = ~(sims > fit.tau)
     out["dropped_classes"] = [
@@ -424,77 +434,214 @@ def _unit(sums: np.ndarray, n: np.ndarray) -> np.ndarray:
 # ---- running tasks -------------------------------------------------------------------------
 
 
-def _init_worker(queue) -> None:
-    global _QUEUE
-    _QUEUE = queue
-
-
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
-def _call(fn_name: str, job: dict) -> dict:
-    fn = globals()[fn_name]
+def _call(unit) -> dict:
+    """One task wherever it runs: (task function, job, progress channel or None)."""
+    fn, job, channel = unit
     key = job["name"]
 
     def report(n: int) -> None:
-        _QUEUE.put((key, n))
+        channel.put((key, n))
 
-    return fn(job, report if _QUEUE is not None else None)
+    return fn(job, report if channel is not None else None)
 
 
 def run_tasks(
     fn: Callable[[dict, Report | None], dict],
     jobs: list[dict],
-    workers: int,
+    *,
+    workers: int = 1,
+    executor: str = "local",
+    ray_address: str | None = None,
     on_progress: Callable[[str, int], None] | None = None,
-) -> list[dict]:
-    """fn(job) for every job, in a spawn process pool of `workers` (in-process for 1);
-    results in job order. `on_progress(name, frames)` as frames are done."""
-    if workers <= 1 or len(jobs) <= 1:
-        results = []
-        for job in jobs:
-            name = job["name"]
-            cb = (lambda n, name=name: on_progress(name, n)) if on_progress else None
-            results.append(fn(job, cb))
-        return results
+    frames: dict[str, int] | None = None,
+) -> Iterator[tuple[int, dict]]:
+    """Yield (index, fn(job)) for every job as it completes (bevbuild.executor.run_units):
+    in-process for 1 worker, a spawn process pool of `workers`, or a Ray task each.
+    `on_progress(name, n)` as frames are done; Ray tasks cannot report, so a job's
+    `frames[name]` count when it completes."""
+    from ..executor import in_process, progress_channel, run_units
 
-    import multiprocessing as mp
-
-    ctx = mp.get_context("spawn")
-    progress_queue = ctx.Queue()
+    pool = executor == "local" and not in_process(executor, workers, len(jobs))
     # one BLAS thread per worker process (spawned children read this environment at start):
-    # `workers` processes already use the cores
+    # `workers` processes already use the cores. (Ray sets it for its tasks.)
     saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    os.environ.update({k: "1" for k in _THREAD_VARS})
+    if pool:
+        os.environ.update({k: "1" for k in _THREAD_VARS})
     try:
-        return _run_pool(fn, jobs, workers, on_progress, ctx, progress_queue)
+        with progress_channel(
+            on_progress, executor=executor, workers=workers, units=len(jobs)
+        ) as channel:
+            units = [(fn, job, channel) for job in jobs]
+            for i, result in run_units(
+                _call,
+                units,
+                executor=executor,
+                workers=workers,
+                ray_address=ray_address,
+                names=[f"sequence {job['name']!r}" for job in jobs],
+            ):
+                if channel is None and on_progress is not None and frames:
+                    on_progress(jobs[i]["name"], frames.get(jobs[i]["name"], 0))
+                yield i, result
     finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+        if pool:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
 
 
-def _run_pool(fn, jobs, workers, on_progress, ctx, progress_queue) -> list[dict]:
-    import queue as queue_mod
-    from concurrent.futures import ProcessPoolExecutor, wait
+# ---- resuming an interrupted run -----------------------------------------------------------
 
-    with ProcessPoolExecutor(
-        max_workers=min(workers, len(jobs)),
-        mp_context=ctx,
-        initializer=_init_worker,
-        initargs=(progress_queue,),
-    ) as pool:
-        futures = [pool.submit(_call, fn.__name__, job) for job in jobs]
-        pending = set(futures)
-        while pending:
-            _, pending = wait(pending, timeout=0.2)
-            while True:
+
+def digest(obj: Any) -> str:
+    """A short hash of nested dicts, lists, numpy arrays and scalars: what a job is made of."""
+    h = hashlib.sha256()
+
+    def feed(o: Any) -> None:
+        if isinstance(o, dict):
+            h.update(b"{")
+            for k in sorted(o):
+                h.update(repr(k).encode() + b":")
+                feed(o[k])
+            h.update(b"}")
+        elif isinstance(o, list | tuple):
+            h.update(b"[")
+            for v in o:
+                feed(v)
+            h.update(b"]")
+        elif isinstance(o, np.ndarray):
+            a = np.ascontiguousarray(o)
+            h.update(f"<{a.dtype.str}{a.shape}>".encode())
+            h.update(a.tobytes())
+        else:
+            h.update(repr(o).encode() + b",")
+
+    feed(obj)
+    return h.hexdigest()[:16]
+
+
+def _log_identity(job: dict) -> dict:
+    """The job without where it writes or how many threads it uses, plus the identity of
+    its log (sizes and mtimes of its files) and of the software."""
+    from .. import __version__
+    from ..pipeline import fingerprint
+
+    kept = {k: v for k, v in job.items() if k not in ("store", "threads")}
+    return {"job": kept, "log": fingerprint(Path(job["log"])), "version": __version__}
+
+
+class Partial:
+    """`WORKSPACE/bev/.partial/`: what a run of accumulate finished before it was cut off, kept
+    until its splits are complete, so a rerun does only what is missing.
+
+    - `odometry/<sequence>.pkl`: the phase-1 result of a sequence, with the digest of its job
+      and log;
+    - `<split>.zarr`: the split's store while it is built (the final layout; renamed into
+      place when every sequence is in) and `<split>.json`: the digest of its layout and the
+      results of the sequences whose rows are completely written.
+
+    A digest that differs (another recipe, another log, another version) starts that part
+    afresh; `finish` removes what a complete run used.
+    """
+
+    def __init__(self, bev: str | Path):
+        self.root = Path(bev).absolute() / ".partial"
+
+    # -- phase 1 --
+
+    def _odometry_path(self, name: str) -> Path:
+        return self.root / "odometry" / f"{name}.pkl"
+
+    def odometry(self, jobs: list[dict]) -> tuple[dict[str, dict], list[dict]]:
+        """({name: result} of the jobs an earlier run finished, the jobs still to run)."""
+        done, todo = {}, []
+        for job in jobs:
+            path = self._odometry_path(job["name"])
+            saved = None
+            if path.is_file():
                 try:
-                    name, n = progress_queue.get_nowait()
-                except queue_mod.Empty:
-                    break
-                if on_progress is not None:
-                    on_progress(name, n)
-        return [f.result() for f in futures]
+                    saved = pickle.loads(path.read_bytes())
+                except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+                    saved = None
+            if isinstance(saved, dict) and saved.get("key") == digest(_log_identity(job)):
+                done[job["name"]] = saved["result"]
+            else:
+                todo.append(job)
+        return done, todo
+
+    def save_odometry(self, job: dict, result: dict) -> None:
+        from ..atomic import atomic_file
+
+        blob = {"key": digest(_log_identity(job)), "result": result}
+        with atomic_file(self._odometry_path(job["name"]), "wb") as f:
+            pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL)
+
+    # -- phase 2 --
+
+    def store(self, split: str) -> Path:
+        return self.root / f"{split}.zarr"
+
+    def _manifest(self, split: str) -> Path:
+        return self.root / f"{split}.json"
+
+    @staticmethod
+    def layout_key(layout: dict, jobs: list[dict]) -> str:
+        """The digest of a split's store (its shape, per-sample arrays) and of its jobs."""
+        return digest({"layout": layout, "jobs": [_log_identity(j) for j in jobs]})
+
+    def resume(self, split: str, key: str) -> dict[str, dict] | None:
+        """{sequence: result} of the sequences already in the split's store if it was begun
+        with this key; else None, with any other store of the split removed."""
+        import json
+
+        from ..atomic import remove
+
+        try:
+            state = json.loads(self._manifest(split).read_text())
+        except (OSError, ValueError):
+            state = None
+        if isinstance(state, dict) and state.get("key") == key and self.store(split).is_dir():
+            return dict(state.get("done", {}))
+        remove(self._manifest(split))
+        remove(self.store(split))
+        return None
+
+    def begin(self, split: str, key: str) -> None:
+        """Record that the split's store is created (call once it is, arrays and all)."""
+        self._write(split, key, {})
+
+    def add(self, split: str, key: str, done: dict[str, dict]) -> None:
+        """Record the sequences whose rows are completely written."""
+        self._write(split, key, done)
+
+    def _write(self, split: str, key: str, done: dict) -> None:
+        from ..atomic import write_json
+
+        write_json(self._manifest(split), {"key": key, "done": done})
+
+    def publish(self, split: str, dest: str | Path) -> None:
+        """Move the complete store to `dest` (replacing what is there), forget its manifest."""
+        from ..atomic import remove
+
+        dest = Path(dest)
+        old = None
+        if dest.exists():
+            old = dest.with_name(f".{dest.name}.tmp-old-{os.getpid()}")  # clean_stale's pattern
+            dest.rename(old)
+        self.store(split).rename(dest)
+        if old is not None:
+            remove(old)
+        remove(self._manifest(split))
+
+    def finish(self, sequences: list[str]) -> None:
+        """Drop the odometry of `sequences` (their splits are complete) and empty folders."""
+        for name in sequences:
+            self._odometry_path(name).unlink(missing_ok=True)
+        for d in (self.root / "odometry", self.root):
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only when empty: another split's partial work stays

@@ -27,6 +27,31 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option("--splits", help="Comma-separated splits to build (default: all)."),
         ] = None,
+        workers: Annotated[
+            int | None,
+            typer.Option(
+                "--workers",
+                min=1,
+                help="Processes, one sequence each (ray: a local Ray's CPUs). Default: the "
+                "recipe's.",
+            ),
+        ] = None,
+        executor: Annotated[
+            str | None,
+            typer.Option(
+                "--executor",
+                help="local (a process pool of --workers) or ray (a Ray task per sequence)."
+                " Default: the recipe's.",
+            ),
+        ] = None,
+        ray_address: Annotated[
+            str | None,
+            typer.Option(
+                "--ray-address",
+                help="A running Ray cluster, HOST:PORT (implies --executor ray); the workers "
+                "need bevbuild and this workspace at the same path.",
+            ),
+        ] = None,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
@@ -36,6 +61,8 @@ def register(app: typer.Typer) -> None:
         a present frame every spacing_m of travel with past_horizon_m before and
         future_horizon_m after it, x (past to present) and x* (past to future) binned in the
         ego frame of the present, heading up. The [bold]train[/bold] split is augmented.
+        A run that is cut off keeps what it finished (WORKSPACE/bev/.partial/) until its
+        splits are complete: run it again and it does only the rest.
 
         [bold]Examples[/bold]
 
@@ -43,11 +70,23 @@ def register(app: typer.Typer) -> None:
           bevbuild accumulate --poses gt
           bevbuild accumulate --splits urban,highway
           bevbuild -p paper accumulate --poses open3d
+          bevbuild accumulate --executor ray --ray-address 10.0.0.1:6379
         """
         from ..accumulate import accumulate as run
 
         ws, recipe = resolve(ctx, workspace, pipeline)
         names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
-        result = run(ws, recipe, poses=poses, splits=names, progress=True)
+        if ray_address is not None and executor is None:
+            executor = "ray"
+        result = run(
+            ws,
+            recipe,
+            poses=poses,
+            splits=names,
+            workers=workers,
+            executor=executor,
+            ray_address=ray_address,
+            progress=True,
+        )
         total = sum(s["samples"] for s in result["splits"].values())
         typer.echo(f"{ws.bev}: {total} samples in {len(result['splits'])} split(s)")

@@ -40,8 +40,31 @@ def register(app: typer.Typer) -> None:
             typer.Option("--seed", help="Seed of the first new sequence; the next ones count up."),
         ] = None,
         workers: Annotated[
-            int | None, typer.Option("--workers", min=1, help="Processes, one sequence each.")
+            int | None,
+            typer.Option(
+                "--workers", min=1, help="Processes, one sequence each (ray: a local Ray's CPUs)."
+            ),
         ] = None,
+        executor: Annotated[
+            str | None,
+            typer.Option(
+                "--executor",
+                help="local (a process pool of --workers) or ray (a Ray task per sequence)."
+                " Default: the recipe's.",
+            ),
+        ] = None,
+        ray_address: Annotated[
+            str | None,
+            typer.Option(
+                "--ray-address",
+                help="A running Ray cluster, HOST:PORT (implies --executor ray); the workers "
+                "need bevbuild and this workspace at the same path.",
+            ),
+        ] = None,
+        force: Annotated[
+            bool,
+            typer.Option("--force", help="Regenerate sequences whose log is already complete."),
+        ] = False,
         quiet: Annotated[
             bool, typer.Option("--quiet", "-q", help="No progress bar or table.")
         ] = False,
@@ -56,7 +79,9 @@ def register(app: typer.Typer) -> None:
         ray-cast spinning LiDAR (the recipe's \\[world.sensor]) records a sweep per step at
         10 Hz with the ground-truth pose. Without options the recipe's \\[[world.sequences]]
         are built; same seed, same bytes. A top-down map of each world with the ego path is
-        written to logs/<sequence>/topdown.png. Details: docs/world.md.
+        written to logs/<sequence>/topdown.png. A sequence whose log is already complete
+        (same spec, same sensor) is kept, so a rerun after an interruption builds only what is
+        missing. Details: docs/world.md.
 
         [bold]Examples[/bold]
 
@@ -64,6 +89,7 @@ def register(app: typer.Typer) -> None:
           bevbuild generate-world --sequences 2 --frames 100
           bevbuild generate-world --scenario highway --seed 7 --frames 600
           bevbuild generate-world --scenario town --sequences 4 --seed 10 --workers 2
+          bevbuild generate-world --executor ray --ray-address 10.0.0.1:6379
           bevbuild validate workspace/logs/town-010
         """
         from ..errors import BevbuildError
@@ -95,4 +121,15 @@ def register(app: typer.Typer) -> None:
                 specs = specs[:sequences]
         if frames is not None:
             specs = [s.model_copy(update={"frames": frames}) for s in specs]
-        run(ws, recipe, sequences=specs, workers=workers, progress=not quiet)
+        if ray_address is not None and executor is None:
+            executor = "ray"
+        run(
+            ws,
+            recipe,
+            sequences=specs,
+            workers=workers,
+            executor=executor,
+            ray_address=ray_address,
+            force=force,
+            progress=not quiet,
+        )

@@ -168,7 +168,7 @@ class _WriterThread:
 
 
 def _unit(args) -> dict:
-    """One sequence in a worker process; frame progress goes to a queue when there is one."""
+    """One sequence wherever it runs; frame progress goes to `reports` when there is one."""
     spec, sensor, path, reports, index = args
     if reports is None:
         return generate_sequence(spec, sensor, path)
@@ -178,6 +178,37 @@ def _unit(args) -> dict:
             reports.put((index, done))
 
     return generate_sequence(spec, sensor, path, on_frame=report)
+
+
+def complete_log(path: Path, spec: SequenceSpec, sensor: SensorConfig) -> dict | None:
+    """The summary of the log at `path` if it is complete and what `spec` and `sensor` would
+    generate (its generator config is theirs), else None."""
+    import json
+
+    if not all((path / f).is_file() for f in ("meta.json", "frames.parquet", "points.parquet")):
+        return None
+    if not (path / FIGURE_NAME).is_file():  # written after the log: its absence is a cut-off
+        return None
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    want = json.loads(json.dumps(generator_config(spec, sensor)))
+    world = meta.get("world") or {}
+    if meta.get("sequence") != spec.name or meta.get("generator") != want:
+        return None
+    return {
+        "sequence": spec.name,
+        "scenario": spec.scenario,
+        "seed": spec.seed,
+        "frames": int(meta.get("n_frames", spec.frames)),
+        "points": int(meta.get("n_points", 0)),
+        "distance_m": float(world.get("distance_m", 0.0)),
+        "labels": dict(world.get("label_points", {})),
+        "seconds": 0.0,
+        "path": str(path),
+        "kept": True,
+    }
 
 
 def resolve_sequences(
@@ -222,60 +253,79 @@ def generate_world(
     *,
     sequences: Sequence[SequenceSpec | str] | None = None,
     workers: int | None = None,
+    executor: str | None = None,
+    ray_address: str | None = None,
+    force: bool = False,
     progress: bool = True,
 ) -> list[dict]:
     """Write WORKSPACE/logs/<name>/ for each sequence (default: the recipe's); one summary
-    dict per sequence, in the order given. Runs `workers` processes, one sequence each."""
+    dict per sequence, in the order given. One unit of work per sequence, run by `executor`
+    (default the recipe's: local, `workers` processes; or ray). A sequence whose log is
+    already complete and current (`complete_log`) is kept (summary `kept`), unless `force`,
+    so a rerun after an interruption generates only what is missing."""
     from ..atomic import clean_stale
-    from ..executor import run_units
+    from ..executor import check_executor, session
 
+    cfg = recipe.world
     specs = resolve_sequences(recipe, sequences)
-    workers = int(workers or recipe.world.workers)
+    workers = int(workers or cfg.workers)
     if workers < 1:
         raise BevbuildError("workers must be at least 1", "--workers")
-    sensor = recipe.world.sensor
-    _check_writable(ws.logs)
-    clean_stale(ws.logs)
-    results: list[dict | None] = [None] * len(specs)
-    bar = _Progress(specs, progress)
-    try:
-        with bar:
-            if workers == 1 or len(specs) == 1:
-                for i, spec in enumerate(specs):
-                    results[i] = generate_sequence(
-                        spec, sensor, ws.log(spec.name),
-                        on_frame=lambda done, i=i: bar.update(i, done),
-                    )  # fmt: skip
-            else:
-                reports = bar.start_queue()
-                units = [
-                    (spec, sensor, ws.log(spec.name), reports, i) for i, spec in enumerate(specs)
-                ]
-                for i, summary in run_units(_unit, units, workers=workers):
-                    results[i] = summary
-                    bar.update(i, specs[i].frames)
-    except OSError as exc:
-        raise BevbuildError(f"cannot write the logs: {exc}", ws.logs) from None
-    finally:
-        bar.stop_queue()
+    executor = executor or cfg.executor
+    check_executor(executor)
+    ray_address = ray_address or cfg.ray_address
+    sensor = cfg.sensor
+    with session(executor, workers, ray_address):  # Ray reached before anything is written
+        _check_writable(ws.logs)
         clean_stale(ws.logs)
+        results: list[dict | None] = [None] * len(specs)
+        if not force:
+            for i, spec in enumerate(specs):
+                results[i] = complete_log(ws.log(spec.name), spec, sensor)
+        todo = [i for i, r in enumerate(results) if r is None]
+        try:
+            run = {"executor": executor, "workers": workers, "ray_address": ray_address}
+            _generate(ws, specs, sensor, todo, results, run, progress)
+        except OSError as exc:
+            raise BevbuildError(f"cannot write the logs: {exc}", ws.logs) from None
+        finally:
+            clean_stale(ws.logs)
     recipe.write_resolved(ws.logs)
     if progress:
         print_summary(results)
     return results  # type: ignore[return-value]
 
 
+def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> None:
+    """Generate the sequences `todo` (indices into specs) by `run_units(**run)`, filling in
+    their `results` as they complete."""
+    from ..executor import progress_channel, run_units
+
+    bar = _Progress(specs, progress)
+    with bar:
+        for i, r in enumerate(results):
+            if r is not None:
+                bar.update(i, specs[i].frames)
+        callback = bar.update if bar.enabled else None
+        with progress_channel(
+            callback, executor=run["executor"], workers=run["workers"], units=len(todo)
+        ) as reports:
+            # absolute paths: a Ray worker does not run in this directory
+            units = [(specs[i], sensor, ws.log(specs[i].name).absolute(), reports, i) for i in todo]
+            names = [f"sequence {specs[i].name!r}" for i in todo]
+            for k, summary in run_units(_unit, units, names=names, **run):
+                results[todo[k]] = summary
+                bar.update(todo[k], specs[todo[k]].frames)
+
+
 class _Progress:
-    """A rich progress bar per sequence, fed in-process or from worker processes' queue."""
+    """A rich progress bar per sequence (or nothing), updated with frames done."""
 
     def __init__(self, specs: list[SequenceSpec], enabled: bool):
         self.specs = specs
         self.enabled = enabled
         self.bar = None
         self.tasks: list = []
-        self._manager = None
-        self._thread = None
-        self._queue = None
 
     def __enter__(self):
         if self.enabled:
@@ -296,34 +346,10 @@ class _Progress:
         if self.bar is not None and (done % 5 == 0 or done == self.specs[i].frames):
             self.bar.update(self.tasks[i], completed=done)
 
-    def start_queue(self):
-        if self.bar is None:
-            return None
-        import multiprocessing
-
-        self._manager = multiprocessing.get_context("spawn").Manager()
-        self._queue = self._manager.Queue()
-        self._thread = threading.Thread(target=self._drain, daemon=True)
-        self._thread.start()
-        return self._queue
-
-    def _drain(self) -> None:
-        while True:
-            item = self._queue.get()
-            if item is None:
-                return
-            self.update(*item)
-
-    def stop_queue(self) -> None:
-        if self._queue is not None:
-            self._queue.put(None)
-            self._thread.join(timeout=5)
-            self._manager.shutdown()
-            self._queue = None
-
 
 def print_summary(results: list[dict]) -> None:
-    """The closing table: frames, points, distance, label histogram and seconds per sequence."""
+    """The closing table: frames, points, distance, label histogram and seconds per sequence
+    ("kept": a complete log from an earlier run)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -342,6 +368,6 @@ def print_summary(results: list[dict]) -> None:
             hist += f" +{len(top) - 6}"
         table.add_row(
             r["sequence"], r["scenario"], str(r["frames"]), f"{r['points']:,}",
-            f"{r['distance_m']:.0f}", hist, f"{r['seconds']:.1f}",
+            f"{r['distance_m']:.0f}", hist, "kept" if r.get("kept") else f"{r['seconds']:.1f}",
         )  # fmt: skip
     Console(highlight=False).print(table)
