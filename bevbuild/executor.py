@@ -171,7 +171,8 @@ def _ray_session(workers: int, address: str | None):
             kwargs["num_cpus"] = max(1, workers)
         try:
             ray.init(**kwargs)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
+        except (ConnectionError, RuntimeError, ValueError, ray.exceptions.RayError) as exc:
+            # (a cluster with token authentication and no token here: AuthenticationError)
             first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
             raise BevbuildError(f"cannot start or reach Ray: {first}", address or "ray") from None
         started = True

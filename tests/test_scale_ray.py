@@ -4,12 +4,12 @@ leaves no corrupt dataset, and a rerun does only the sequences that are missing.
 
 from __future__ import annotations
 
-import shutil
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomli_w
 
 from bevbuild.accumulate import accumulate, accumulate_hash, pipeline
 from bevbuild.cli import main
@@ -48,6 +48,12 @@ NAMES = [n for n, *_ in SEQUENCES]
 
 def recipe():
     return parse_recipe(RECIPE, "scale-ray")
+
+
+def write_recipe(directory: Path) -> Path:
+    path = directory / "scale-ray.toml"
+    path.write_text(tomli_w.dumps(RECIPE))
+    return path
 
 
 @pytest.fixture(autouse=True)
@@ -110,10 +116,7 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
         yield from real(fn, units, *args)
 
     monkeypatch.setattr(executor, "_ray", spy)
-    path = tmp_path / "r.toml"
-    import tomli_w
-
-    path.write_text(tomli_w.dumps(RECIPE))
+    path = write_recipe(tmp_path)
     ws = tmp_path / "ws"
     common = ["-w", str(ws), "-p", str(path)]
     args = ["generate-world", "--executor", "ray", "--workers", "2", "-q"]
@@ -143,10 +146,7 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
 @pytest.mark.parametrize("stage", ["generate-world", "accumulate"])
 def test_an_unreachable_ray_address_is_a_one_line_error(reference, tmp_path, capsys, stage):
     pytest.importorskip("ray")
-    path = tmp_path / "r.toml"
-    import tomli_w
-
-    path.write_text(tomli_w.dumps(RECIPE))
+    path = write_recipe(tmp_path)
     ws = tmp_path / "ws"
     if stage == "accumulate":
         ws.mkdir()
@@ -265,4 +265,3 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
     accumulate(ws, recipe(), progress=False)
     assert calls == {"odometry": NAMES, "accumulate": NAMES}  # (the seed is in both phases)
     assert_same_datasets(reference, ws.root)
-    shutil.rmtree(ws.bev)
