@@ -167,8 +167,8 @@ def _ray_session(workers: int, address: str | None):
         }
         if address:
             kwargs["address"] = address
-        else:
-            kwargs["num_cpus"] = max(1, workers)
+        else:  # a new local Ray, even where `ray start` runs a cluster on this machine
+            kwargs.update(address="local", num_cpus=max(1, workers))
         try:
             ray.init(**kwargs)
         except (ConnectionError, RuntimeError, ValueError, ray.exceptions.RayError) as exc:
