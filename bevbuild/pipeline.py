@@ -7,7 +7,10 @@ them. A fingerprint is a hash of the relative path, size and modification time o
 under a path (cheap at paper scale: no data is read). So a rerun after an interruption
 resumes at the stage that did not finish; changing a recipe section reruns its stage and,
 since that rewrites their inputs, every stage after it. An interrupted `train` continues from
-its last checkpoint when the recipe and the training data are unchanged.
+its last checkpoint when the recipe and the training data are unchanged. Within a stage that
+reruns, work is kept per sequence: generate-world keeps each complete log of the same spec and
+sensor, and accumulate the finished sequences of an interrupted run (`bev/.partial/`);
+`--force` reruns every stage and regenerates the logs.
 """
 
 from __future__ import annotations
@@ -78,7 +81,8 @@ def _rel(ws, path: Path) -> str:
 def _world(ws, recipe, resume, progress):
     from .world import generate_world
 
-    return generate_world(ws, recipe, progress=progress)
+    # Without --force a complete log of the same spec and sensor is kept (docs/cluster.md).
+    return generate_world(ws, recipe, force=not resume, progress=progress)
 
 
 def _accumulate(ws, recipe, resume, progress):
@@ -248,7 +252,7 @@ def run(
             continue
         before = stage.state(ws, recipe)
         started = stamps_dir(ws) / f"{stage.name}.started.json"
-        resume = False
+        resume = not force  # keep complete per-sequence work (logs, a model's checkpoint)
         if stage.name == "train":
             # Continue an interrupted training run of the same recipe on the same data.
             prev = _read(started)
@@ -261,7 +265,8 @@ def run(
             )
         _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})
         (stamps_dir(ws) / f"{stage.name}.json").unlink(missing_ok=True)
-        verb = "resuming" if resume else "running"
+        resumed = resume and stage.name == "train"
+        verb = "resuming" if resumed else "running"
         log(f"[bold]{stage.name}[/]: {verb} `bevbuild {stage.command}`")
         t0 = time.perf_counter()
         stage.run(ws, recipe, resume, progress)
@@ -278,5 +283,5 @@ def run(
         )
         started.unlink(missing_ok=True)
         log(f"{stage.name}: done in {seconds:.1f} s")
-        results.append(StageResult(stage.name, "ran", seconds, resume))
+        results.append(StageResult(stage.name, "ran", seconds, resumed))
     return results

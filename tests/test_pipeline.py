@@ -217,3 +217,20 @@ def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(t
     assert main(args) == 0
     assert "stages run: thresholds, benchmark" in capsys.readouterr().out
     assert json.loads(report.read_text())["hashes"]["thresholds"] != first["hashes"]["thresholds"]
+    # A changed sequence regenerates that sequence's log only; --force regenerates them all.
+    logs = tmp_path / "ws" / "logs"
+
+    def stamps():
+        return {s: (logs / s / "points.parquet").stat().st_mtime_ns for s in ("t-a", "t-e")}
+
+    before = stamps()
+    sequences = [dict(TINY_WORLD["world"]["sequences"][0]), {**TINY_WORLD["world"]["sequences"][1]}]
+    sequences[1]["frames"] = 40
+    changed["world"] = {**TINY_WORLD["world"], "sequences": sequences}
+    recipe.write_text(tomli_w.dumps(changed))
+    assert main([*args, "--until", "world"]) == 0
+    after = stamps()
+    assert after["t-a"] == before["t-a"] and after["t-e"] != before["t-e"]
+    assert main([*args, "--until", "world", "--force"]) == 0
+    forced = stamps()
+    assert forced["t-a"] != after["t-a"] and forced["t-e"] != after["t-e"]

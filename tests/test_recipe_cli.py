@@ -167,3 +167,19 @@ def test_recipe_docs_match_the_code():
     rows = [ln for ln in text.splitlines() if ln.startswith("| `")]
     undocumented = [ln for ln in rows if ln.rstrip().endswith("|  |")]
     assert not undocumented, undocumented
+
+
+@pytest.mark.parametrize(
+    "command, literal",
+    [
+        ("generate-world", "[[world.sequences]]"),
+        ("generate-world", "[world.sensor]"),
+        ("import-logs", "[import] unknown_labels"),
+        ("train", "[model] name"),
+    ],
+)
+def test_help_shows_recipe_sections_literally(capsys, command, literal):
+    """Recipe sections in help texts are not eaten as rich markup."""
+    assert main([command, "--help"]) == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert literal in out

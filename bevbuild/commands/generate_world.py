@@ -77,7 +77,7 @@ def register(app: typer.Typer) -> None:
         and exit scenarios, a procedural [bold]town[/bold] and a procedural
         [bold]highway[/bold]); the 3D world around them carries CARLA's semantic tags; a
         ray-cast spinning LiDAR (the recipe's \\[world.sensor]) records a sweep per step at
-        10 Hz with the ground-truth pose. Without options the recipe's \\[[world.sequences]]
+        10 Hz with the ground-truth pose. Without options the recipe's \\[\\[world.sequences]]
         are built; same seed, same bytes. A top-down map of each world with the ego path is
         written to logs/<sequence>/topdown.png. A sequence whose log is already complete
         (same spec, same sensor) is kept, so a rerun after an interruption builds only what is
