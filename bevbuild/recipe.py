@@ -114,7 +114,7 @@ class ModelSection(Section):
 class TrainConfig(Section):
     steps: int | None = Field(None, gt=0)  # total steps to reach (neither: the config's)
     minutes: float | None = Field(None, gt=0)  # or stop after this much wall time of a run
-    batch_size: int | None = Field(None, gt=0)  # maps per step; default the model config's
+    batch_size: int | None = Field(None, gt=0)  # maps a step, all processes (unset: config's)
     workers: int = Field(0, ge=0)  # DataLoader workers
     downsample: int = Field(1, ge=1)  # train on maps pooled by this factor
     log_every: int = Field(10, gt=0)  # steps between progress-bar updates

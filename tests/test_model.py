@@ -351,3 +351,64 @@ def test_tiny_overfits_four_maps():
     assert before[0] > 0.5 and before[1] > 0.5
     assert after[0] < 0.25 * before[0]
     assert after[1] < 0.25 * before[1]
+
+
+# ---- class balance (`class_balance`) -----------------------------------------------------------
+
+
+def test_class_frequencies_and_weights_by_hand():
+    from bevbuild.model.loss import balanced_class_weights, cell_class_weights, class_frequencies
+
+    counts = torch.zeros(1, 3, 2, 2)
+    counts[0, 0, 0, 0] = 3  # a cell of class 0
+    counts[0, 1, 0, 1] = 1  # a cell of class 1
+    counts[0, 0, 1, 0] = counts[0, 2, 1, 0] = 1  # half class 0, half class 2; (1, 1) unobserved
+    freq = class_frequencies(counts)
+    torch.testing.assert_close(freq, torch.tensor([1.5, 1.0, 0.5]) / 3)
+    w = balanced_class_weights(freq, 1.0)  # ∝ 1/freq, mean cell weight 1
+    torch.testing.assert_close(w, torch.tensor([2 / 3, 1.0, 2.0]))
+    torch.testing.assert_close(
+        cell_class_weights(counts * 7.0, w), torch.tensor([[[2 / 3, 1.0], [4 / 3, 0.0]]])
+    )
+    capped = balanced_class_weights(torch.tensor([0.98, 0.02 - 1e-6, 1e-6]), 1.0, max_ratio=10)
+    assert capped.max() / capped.min() == pytest.approx(10.0)
+
+
+def test_class_balanced_loss_is_the_weighted_mean_of_the_cosine_distance():
+    cfg = TINY.replace(class_balance=0.5)
+    torch.manual_seed(0)
+    ds, present, future = _batch()
+    model = HVAE(cfg, ds.embedding_table)
+    weights = torch.rand(ds.num_classes) + 0.1
+    model.class_weights.copy_(weights)
+    torch.manual_seed(5)
+    terms = model.loss(present, future)
+    torch.manual_seed(5)
+    out = model(present, future)
+    pred = model.project(out.features)  # (B, D, H, W) unit
+    # Independently: dense target cells, cosine, and each cell's weight from its raw shares.
+    table = ds.embedding_table
+    dense = torch.einsum("bchw,cd->bdhw", future, table)
+    cos = (pred * F.normalize(dense, dim=1)).sum(1)
+    share = future / future.sum(1, keepdim=True).clamp_min(1e-12)
+    cell_w = torch.einsum("bchw,c->bhw", share, weights)
+    seen = future.sum(1) > 0
+    want = torch.stack(
+        [((1 - cos[b]) * cell_w[b])[seen[b]].sum() / cell_w[b][seen[b]].sum() for b in range(2)]
+    )
+    torch.testing.assert_close(terms.cos_distance, want.mean(), atol=1e-5, rtol=1e-5)
+    # Equal weights give the paper's unweighted mean.
+    model.class_weights.fill_(1.0)
+    torch.manual_seed(5)
+    plain = HVAE(TINY, ds.embedding_table)
+    plain.load_state_dict({k: v for k, v in model.state_dict().items() if k != "class_weights"})
+    torch.manual_seed(5)
+    a = model.loss(present, future).cos_distance
+    torch.manual_seed(5)
+    b = plain.loss(present, future).cos_distance
+    torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
+
+
+def test_class_balance_needs_counts_maps():
+    with pytest.raises(ValueError, match="counts dataset"):
+        HVAE(TINY.replace(class_balance=0.5))

@@ -135,3 +135,33 @@ def test_corrupt_or_missing_checkpoint_is_one_line_error(tmp_path):
         fit(out, TINY, ds, steps=4, progress=False, resume=True)
     with pytest.raises(BevbuildError, match="no trained model"):
         load_predictor(tmp_path / "nothing")
+
+
+def test_class_balance_weights_come_from_the_dataset_and_travel_with_the_model(tmp_path):
+    """`class_balance` = p: the weights are freq^-p of the training x*'s observed cells (each
+    cell split over its classes by point share), mean cell weight 1; the checkpoint and the
+    predictor carry them, and a resume keeps them."""
+    import numpy as np
+
+    ds = model_pairs(6, 16, seed=3)
+    cfg = TINY.replace(class_balance=0.5)
+    out = fit(tmp_path / "m", cfg, ds, steps=2, progress=False, seed=0)
+    freq = np.zeros(ds.num_classes)
+    for i in range(len(ds)):
+        f = ds[i][1].numpy()  # (C, H, W) scaled counts
+        total = f.sum(0)
+        seen = total > 0
+        freq += (f[:, seen] / total[seen]).sum(1) / seen.sum()
+    freq /= len(ds)
+    present = freq > 0
+    want = np.where(present, np.maximum(freq, 1e-12) ** -0.5, 0.0)
+    want[~present] = want[present].max()
+    want = np.minimum(want, want[present].min() * 100.0)
+    want /= (freq * want).sum()
+    got = torch.load(out / "checkpoint.pt", weights_only=True)["ema"]["class_weights"]
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-4)
+    assert (freq * got.numpy()).sum() == pytest.approx(1.0, rel=1e-4)
+    assert torch.equal(load_predictor(out, "cpu").model.class_weights, got)
+    fit(out, cfg, ds, steps=3, progress=False, seed=0, resume=True)
+    again = torch.load(out / "checkpoint.pt", weights_only=True)["model"]["class_weights"]
+    assert torch.equal(again, got)

@@ -108,7 +108,7 @@ class ModelConfig:
     enc_blocks: str = ""  # encoder block string (both encoders)
     dec_blocks: str = ""  # decoder block string
     # --- optimisation ---
-    batch_size: int = 2  # maps per step
+    batch_size: int = 2  # maps per step (global: over all torchrun processes)
     lr: float = 1.5e-4  # AdamW learning rate after warm-up
     weight_decay: float = 0.01  # AdamW decoupled weight decay
     adam_betas: tuple[float, float] = (0.9, 0.9)
@@ -118,6 +118,7 @@ class ModelConfig:
     skip_threshold: float = 180.0  # skip the update when the gradient norm is >= this
     kl_warmup_iters: int = 0  # KL weight rises linearly from 0 to 1 over this many steps
     free_bits: float = 0.0  # nats per block and map of prior KL left unpenalised
+    class_balance: float = 0.0  # cosine term's cells weighted by class frequency^-this (0: paper)
     iterations: int = 180_000  # steps when neither the recipe nor the CLI says
     cpu_threads: int = 0  # torch threads when training on a CPU (0 = torch's default)
     notes: str = field(default="", compare=False)  # where the values come from
@@ -238,6 +239,7 @@ SMALL = ModelConfig(
     grad_clip=5.0,  # logged norms: 3.0 at the first steps, median 0.05, then below 0.9
     skip_threshold=50.0,  # catches explosions only; a lower one could stall training
     free_bits=16.0,
+    class_balance=1.0,  # else vegetation and road marking are never drawn (docs/model.md)
     iterations=3000,
     cpu_threads=1,  # a 2nd thread gains nothing at batch 2; it is the DataLoader's core
     notes="sized for `make demo`: 8 minutes on 2 CPU cores",

@@ -78,10 +78,47 @@ def head_cosine_map(
     return num * sq_norm.clamp_min(NORM_EPS**2).rsqrt()
 
 
-def masked_mean(values: Tensor, mask: Tensor) -> Tensor:
-    """(B,) mean of (B, H, W) values over the mask; 0 where a map has no masked cell."""
+def masked_mean(values: Tensor, mask: Tensor, weights: Tensor | None = None) -> Tensor:
+    """(B,) mean of (B, H, W) values over the mask, weighted per cell by `weights`
+    (B, H, W) when given; 0 where a map has no masked cell."""
     mask = mask.float()
+    if weights is not None:
+        mask = mask * weights.float()
+        return (values * mask).flatten(1).sum(1) / mask.flatten(1).sum(1).clamp_min(1e-12)
     return (values * mask).flatten(1).sum(1) / mask.flatten(1).sum(1).clamp_min(1.0)
+
+
+def class_frequencies(maps) -> Tensor:
+    """(C,) share of observed cells per class over (B, C, H, W) count maps (scaled or not):
+    each observed cell counts once, split over its classes by their share of its points."""
+    maps = maps.float()
+    total = maps.sum(1, keepdim=True)
+    share = torch.where(total > 0, maps / total.clamp_min(1e-12), 0.0)
+    freq = share.sum(dim=(0, 2, 3))
+    return freq / freq.sum().clamp_min(1e-12)
+
+
+def balanced_class_weights(freq: Tensor, power: float, max_ratio: float = 100.0) -> Tensor:
+    """(C,) weights freq^-power, capped at `max_ratio` times the smallest, scaled so that the
+    mean weight of a cell (weights averaged by `freq`) is 1. Absent classes get the cap."""
+    freq = freq.float()
+    present = freq > 0
+    w = torch.ones_like(freq)
+    if present.any():
+        w = torch.where(present, freq.clamp_min(1e-12) ** -power, 0.0)
+        w = torch.where(present, w, w[present].max())
+        w = w.clamp_max(w[present].min() * max_ratio)
+        w = w / (freq * w).sum().clamp_min(1e-12)
+    return w
+
+
+def cell_class_weights(counts: Tensor, class_weights: Tensor) -> Tensor:
+    """(B, H, W) weight of each cell of (B, C, H, W) count maps: its classes' weights
+    averaged by their share of its points (0 for unobserved cells)."""
+    counts = counts.float()
+    total = counts.sum(1)
+    weighted = torch.einsum("bchw,c->bhw", counts, class_weights.float())
+    return torch.where(total > 0, weighted / total.clamp_min(1e-12), 0.0)
 
 
 def masked_cosine_distance(

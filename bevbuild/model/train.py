@@ -120,6 +120,22 @@ def open_training_dataset(path: Path, downsample: int):
     return BevDataset(path, downsample=downsample, mode=mode)
 
 
+CLASS_FREQUENCY_SAMPLES = 256  # evenly spaced x* maps the class frequencies are counted on
+
+
+def dataset_class_weights(dataset, power: float) -> torch.Tensor:
+    """(C,) `class_balance` weights from the class frequencies of the observed cells of x*
+    over up to CLASS_FREQUENCY_SAMPLES evenly spaced training samples."""
+    from .loss import balanced_class_weights, class_frequencies
+
+    if dataset.mode != "counts":
+        raise BevbuildError("class_balance needs a counts dataset (class labels per cell)")
+    n = len(dataset)
+    picks = np.unique(np.linspace(0, n - 1, min(n, CLASS_FREQUENCY_SAMPLES)).round().astype(int))
+    freq = sum(class_frequencies(dataset[int(i)][1][None]) for i in picks) / len(picks)
+    return balanced_class_weights(freq, power)
+
+
 def check_dataset(cfg: ModelConfig, dataset, path: Path | str, downsample: int) -> None:
     """One-line errors for a dataset the config cannot train on."""
     if len(dataset) == 0:
@@ -468,6 +484,8 @@ def _fit(
     np.random.seed(seed % 2**32)  # noqa: NPY002 (for any code using the global RNG)
     random.seed(seed)
     model = HVAE(cfg, table).to(dev)
+    if model.class_weights is not None and ckpt is None:  # a resume restores them
+        model.class_weights.copy_(dataset_class_weights(dataset, cfg.class_balance))
     ema = copy.deepcopy(model).requires_grad_(False)
     opt = torch.optim.AdamW(
         model.parameters(),

@@ -32,6 +32,7 @@ from .config import DecoderLayer, ModelConfig
 from .loss import (
     NORM_EPS,
     LossTerms,
+    cell_class_weights,
     gaussian_kl,
     head_cosine_map,
     hvae_loss,
@@ -325,6 +326,14 @@ class HVAE(nn.Module):
             if embedding_table.ndim != 2 or embedding_table.shape[1] != cfg.dim:
                 raise ValueError(f"embedding table {tuple(embedding_table.shape)} is not (C, D)")
         self.register_buffer("embedding_table", embedding_table, persistent=True)
+        # Per-class weights of the cosine term (`class_balance`); set by training from the
+        # dataset's class frequencies and carried in the checkpoint.
+        weights = None
+        if cfg.class_balance > 0:
+            if embedding_table is None:
+                raise ValueError("class_balance needs a counts dataset (class labels per cell)")
+            weights = torch.ones(embedding_table.shape[0])
+        self.register_buffer("class_weights", weights, persistent=True)
 
     @property
     def input_mode(self) -> str:
@@ -362,7 +371,11 @@ class HVAE(nn.Module):
             out.features, self.decoder.out.weight, self.decoder.out.bias, future,
             self.embedding_table,
         )  # fmt: skip
-        dist = masked_mean(1.0 - cos, observed_mask(future))
+        mask = observed_mask(future)
+        if self.class_weights is not None:
+            dist = masked_mean(1.0 - cos, mask, cell_class_weights(future, self.class_weights))
+        else:
+            dist = masked_mean(1.0 - cos, mask)
         cells = future.shape[-2] * future.shape[-1]
         return hvae_loss(
             dist, out.kl_prior_blocks, out.kl_pm_blocks, cells, kl_weight, self.cfg.free_bits,
