@@ -37,6 +37,19 @@ def check_executor(executor: str, where: str = "--executor") -> None:
         raise BevbuildError(f"unknown executor {executor!r} ({', '.join(EXECUTORS)})", where)
 
 
+def resolve_settings(
+    cfg, workers: int | None, executor: str | None, ray_address: str | None
+) -> tuple[int, str, str | None]:
+    """(workers, executor, ray_address): the command line's where given, else the recipe
+    section's (`cfg.workers`, `cfg.executor`, `cfg.ray_address`); checked."""
+    workers = int(workers or cfg.workers)
+    if workers < 1:
+        raise BevbuildError("workers must be at least 1", "--workers")
+    executor = executor or cfg.executor
+    check_executor(executor)
+    return workers, executor, ray_address or cfg.ray_address
+
+
 def in_process(executor: str, workers: int, units: int) -> bool:
     """Whether `run_units` runs the units in this process (local, one worker or one unit)."""
     return executor == "local" and (workers <= 1 or units <= 1)

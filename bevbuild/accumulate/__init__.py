@@ -71,7 +71,7 @@ def accumulate(
 
     from ..atomic import clean_stale, write_json
     from ..dataset import create_store, write_sample_arrays
-    from ..executor import check_executor, session
+    from ..executor import resolve_settings, session
     from ..logs import LogReader
     from ..taxonomy import Taxonomy
     from . import pipeline
@@ -140,12 +140,7 @@ def accumulate(
     names = list(dict.fromkeys(name for _, name in order))
 
     bar = _Bars(progress)
-    workers = int(workers or cfg.workers)
-    if workers < 1:
-        raise BevbuildError("workers must be at least 1", "--workers")
-    executor = executor or cfg.executor
-    check_executor(executor)
-    ray_address = ray_address or cfg.ray_address
+    workers, executor, ray_address = resolve_settings(cfg, workers, executor, ray_address)
     run = {"workers": workers, "executor": executor, "ray_address": ray_address}
     if executor == "ray":
         threads = 1  # a Ray task holds one CPU

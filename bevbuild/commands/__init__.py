@@ -30,6 +30,23 @@ WorkspaceOpt = Annotated[
 PipelineOpt = Annotated[
     str | None, typer.Option("--pipeline", "-p", help="Recipe (overrides the global one).")
 ]
+# The executor of the stages whose unit of work is a sequence (docs/cluster.md).
+ExecutorOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--executor",
+        help="local (a process pool of --workers) or ray (a Ray task per sequence)."
+        " Default: the recipe's.",
+    ),
+]
+RayAddressOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--ray-address",
+        help="A running Ray cluster, HOST:PORT (implies --executor ray); the workers "
+        "need bevbuild and this workspace at the same path.",
+    ),
+]
 
 
 def resolve(

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from . import PipelineOpt, WorkspaceOpt, resolve
+from . import ExecutorOpt, PipelineOpt, RayAddressOpt, WorkspaceOpt, resolve
 
 ORDER = 20
 
@@ -36,22 +36,8 @@ def register(app: typer.Typer) -> None:
                 "recipe's.",
             ),
         ] = None,
-        executor: Annotated[
-            str | None,
-            typer.Option(
-                "--executor",
-                help="local (a process pool of --workers) or ray (a Ray task per sequence)."
-                " Default: the recipe's.",
-            ),
-        ] = None,
-        ray_address: Annotated[
-            str | None,
-            typer.Option(
-                "--ray-address",
-                help="A running Ray cluster, HOST:PORT (implies --executor ray); the workers "
-                "need bevbuild and this workspace at the same path.",
-            ),
-        ] = None,
+        executor: ExecutorOpt = None,
+        ray_address: RayAddressOpt = None,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:

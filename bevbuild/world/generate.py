@@ -264,16 +264,11 @@ def generate_world(
     already complete and current (`complete_log`) is kept (summary `kept`), unless `force`,
     so a rerun after an interruption generates only what is missing."""
     from ..atomic import clean_stale
-    from ..executor import check_executor, session
+    from ..executor import resolve_settings, session
 
     cfg = recipe.world
     specs = resolve_sequences(recipe, sequences)
-    workers = int(workers or cfg.workers)
-    if workers < 1:
-        raise BevbuildError("workers must be at least 1", "--workers")
-    executor = executor or cfg.executor
-    check_executor(executor)
-    ray_address = ray_address or cfg.ray_address
+    workers, executor, ray_address = resolve_settings(cfg, workers, executor, ray_address)
     sensor = cfg.sensor
     with session(executor, workers, ray_address):  # Ray reached before anything is written
         _check_writable(ws.logs)
