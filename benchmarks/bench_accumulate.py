@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -199,20 +200,12 @@ def bench_paper(work: Path) -> dict:
                 for n, s, seed, f in PAPER_WORLD
             ],
         },
-        "accumulate": {
-            "poses": "open3d",
-            "grid_size": 256,
-            "resolution_m": 0.3125,
-            "past_horizon_m": 20.0,
-            "future_horizon_m": 40.0,
-            "spacing_m": 5.0,
-            "workers": 2,
-            "augment": {"copies": 4},
-        },
+        "accumulate": _recipe({}, poses="open3d")["accumulate"],
     }
     import tomli_w
 
-    ws.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(ws, ignore_errors=True)  # a rerun would keep complete logs: time afresh
+    ws.mkdir(parents=True)
     path = work / "paper.toml"
     path.write_text(tomli_w.dumps(recipe))
     bevbuild = [sys.executable, "-m", "bevbuild.cli", "-w", str(ws), "-p", str(path)]

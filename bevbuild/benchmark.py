@@ -409,13 +409,15 @@ def benchmark(
 def sampling_latency(predictor, pairs, indices: list[int], n: int, device) -> float | None:
     """Seconds per map of `predictor.sample` (whole D-channel maps, as a user draws them),
     n draws of each of the given samples in one batched call; None without samples."""
+    model_input = _model_input(predictor, pairs)  # what score_split feeds the model
+    table = _table(pairs)
+    table = table.to(device) if table is not None else None
     seconds, maps = 0.0, 0
     for i in indices:
         present = pairs[i][0][None].to(device)
-        if predictor.input_mode != "counts":
-            present = _dense(present, _table(pairs), getattr(pairs, "mode", "dense"))
+        inp = model_input(present, _dense(present, table, getattr(pairs, "mode", "dense")))
         t0 = time.perf_counter()
-        predictor.sample(present, n)
+        predictor.sample(inp, n)
         if torch.device(device).type == "cuda":
             torch.cuda.synchronize()
         seconds += time.perf_counter() - t0

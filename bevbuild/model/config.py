@@ -219,7 +219,7 @@ PAPER = ModelConfig(
 # Tuned on the quickstart's own data for `make demo` (8 minutes on 2 CPU cores, about 1000+
 # steps): batch 2 (as the paper) learns faster per second than 4 or 8, and 16 free nats per
 # block and map keep the latents in use early (see docs/model.md).
-SMALL = ModelConfig(
+SMALL = PAPER.replace(  # what differs from `paper`
     name="small",
     image_size=64,
     dim=384,
@@ -230,10 +230,7 @@ SMALL = ModelConfig(
     no_bias_above=64,
     enc_blocks="64x1,64d2,32x2,32d2,16x3,16d2,8x3,8d2,4x2,4d4,1x2",
     dec_blocks="1x1,4m1,4x2,8m4,8x3,16m8,16x3,32m16,32x2,64m32",
-    batch_size=2,
     lr=2e-3,
-    weight_decay=0.01,
-    adam_betas=(0.9, 0.9),
     warmup_iters=50,
     ema_rate=0.99,
     grad_clip=5.0,  # logged norms: 3.0 at the first steps, median 0.05, then below 0.9
@@ -246,11 +243,12 @@ SMALL = ModelConfig(
 )
 
 # Tests: 16x16 maps, a handful of blocks, D = 384 (the shipped MiniLM embeddings).
-TINY = ModelConfig(
+TINY = PAPER.replace(  # what differs from `paper`
     name="tiny",
     image_size=16,
     dim=384,
     width=16,
+    custom_width="",
     zdim=4,
     bottleneck_multiple=0.5,
     no_bias_above=16,
@@ -259,7 +257,6 @@ TINY = ModelConfig(
     batch_size=4,
     lr=3e-3,
     weight_decay=0.0,
-    adam_betas=(0.9, 0.9),
     warmup_iters=5,
     ema_rate=0.9,
     grad_clip=20.0,
