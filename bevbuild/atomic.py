@@ -35,11 +35,18 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    replace_dir(tmp, path)
+
+
+def replace_dir(src: str | Path, path: str | Path) -> None:
+    """Put the complete directory `src` at `path` (a sibling), replacing what is there: the
+    old one is renamed aside first and removed only once `src` is in place."""
+    src, path = Path(src), Path(path)
     old = None
-    if path.exists():
+    if path.exists() or path.is_symlink():
         old = _tmp_sibling(path)
         path.rename(old)
-    tmp.rename(path)
+    src.rename(path)
     if old is not None:
         remove(old)
 

@@ -99,14 +99,31 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # standalone mode always ends here, success included
         if exc.code is None:
             return 0
-        return exc.code if isinstance(exc.code, int) else 1
+        code = exc.code if isinstance(exc.code, int) else 1
+        if code == INTERRUPTED:  # typer turns Ctrl-C into Exit(130) before we see it
+            print(INTERRUPTED_MESSAGE, file=sys.stderr)
+        return code
     except BevbuildError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+        print(INTERRUPTED_MESSAGE, file=sys.stderr)
+        return INTERRUPTED
     return 0
+
+
+INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
+INTERRUPTED_MESSAGE = "interrupted; rerun to resume"
+
+
+def one_line(message: str) -> str:
+    """An error message as the one line the CLI promises: a multi-line reason (a torch
+    state-dict report, say) is cut to its first line with the count of what was left out."""
+    lines = [line.strip() for line in message.strip().splitlines() if line.strip()]
+    text = lines[0] if lines else message
+    if len(lines) > 1:
+        text += f" (… {len(lines) - 1} more lines)"
+    return text
 
 
 if __name__ == "__main__":

@@ -255,12 +255,13 @@ def run(
         resume = not force  # keep complete per-sequence work (logs, a model's checkpoint)
         if stage.name == "train":
             # Continue an interrupted training run of the same recipe on the same data.
+            from .model.checkpoint import resumable
+
             prev = _read(started)
-            checkpoint = ws.model(recipe.model.name) / "checkpoint.pt"
             resume = (
                 not force
                 and prev is not None
-                and checkpoint.is_file()
+                and resumable(ws.model(recipe.model.name)) is not None
                 and all(prev.get(k) == before[k] for k in ("sections", "inputs"))
             )
         _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})

@@ -19,6 +19,7 @@ from _fixtures_bench import (
 from bevbuild import pipeline
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
+from bevbuild.model.checkpoint import staging_dir
 
 
 def _statuses(results):
@@ -141,12 +142,16 @@ def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
             raise KeyboardInterrupt
         return real_update(self)
 
+    old_step = json.loads((ws.model("tiny") / "model.json").read_text())["step"]
     monkeypatch.setattr(train_module.EMA, "update", interrupt_in_step_2)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run(ws, longer, only=LATER, progress=False)
     monkeypatch.undo()
-    # Ctrl-C in step 2: the checkpoint holds the completed step, and no stamp was written.
-    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 1
+    # Ctrl-C in step 2: the staged checkpoint holds the completed step, the old model is
+    # untouched, and no stamp was written.
+    staged = staging_dir(ws.model("tiny"))
+    assert json.loads((staged / "model.json").read_text())["step"] == 1
+    assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == old_step
     assert not (pipeline.stamps_dir(ws) / "train.json").exists()
     results = pipeline.run(ws, longer, only=LATER, progress=False)
     assert _statuses(results) == {"thresholds": "skipped", "train": "ran", "benchmark": "ran"}

@@ -7,7 +7,9 @@ typical gradient norm stalls training for good). CUDA when present, with bf16 au
 
 Output `WORKSPACE/models/<name>/`: `checkpoint.pt` (model, EMA, optimizer, step and every RNG
 state; written atomically), `model.json` (config, the dataset it was trained on, hashes),
-`recipe.toml`, `log.jsonl` (one line per step) and `curves.png` (the paper's Figure 4).
+`recipe.toml`, `log.jsonl` (one line per step) and `curves.png` (the paper's Figure 4). A run
+writes them into `models/.<name>.partial/` and renames that over `models/<name>/` when it has
+finished (model/checkpoint.py), so an old model stays usable until a new one is complete.
 
 Resuming continues exactly: the data order and the latents' noise are functions of (seed,
 step) and the RNG states are restored, so on a CPU with a fixed seed the losses after
@@ -39,12 +41,13 @@ import torch
 import torch.distributed as dist
 
 from .. import __version__
-from ..atomic import atomic_file, write_json, write_text
+from ..atomic import atomic_file, remove, replace_dir, write_json, write_text
 from ..errors import BevbuildError
+from .checkpoint import CHECKPOINT_FORMAT, load_checkpoint, load_weights, resumable, staging_dir
 from .config import ModelConfig, get_config
 from .vdvae import HVAE, BatchNoise
 
-CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
+__all__ = ["CHECKPOINT_FORMAT", "load_checkpoint", "fit", "train"]  # re-exported for callers
 MODEL_FORMAT = "bevbuild-model/1"
 LOG_KEYS = ("loss", "elbo", "cos_distance", "kl_prior", "kl_pm")
 
@@ -320,21 +323,6 @@ def state_hash(state: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()[:16]
 
 
-def load_checkpoint(path: Path) -> dict:
-    """The checkpoint dict; a one-line BevbuildError when it is missing or corrupt."""
-    path = Path(path)
-    if not path.is_file():
-        raise BevbuildError("no checkpoint; train a model first (`bevbuild train`)", path)
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # zip, pickle and torch errors all mean the same to a user
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise BevbuildError(f"corrupt checkpoint ({reason[:120]})", path) from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
-        raise BevbuildError(f"not a {CHECKPOINT_FORMAT} checkpoint", path)
-    return ckpt
-
-
 # ---- training ---------------------------------------------------------------------------------
 
 
@@ -444,10 +432,20 @@ def _fit(
     recipe,
 ) -> Path:
     main = procs.main
+    # Everything is written into the staging folder, which replaces model_dir at the end
+    # (model/checkpoint.py): until then the old model stays whole.
+    work = staging_dir(model_dir)
+    source = resumable(model_dir) if resume else None
+    if resume and source is None:
+        raise BevbuildError(
+            "no checkpoint to resume from; train without --resume to start afresh", model_dir
+        )
     if main:
-        model_dir.mkdir(parents=True, exist_ok=True)
-    ckpt_path = model_dir / "checkpoint.pt"
-    log_path = model_dir / "log.jsonl"
+        if source is None or source.parent != work:
+            remove(work)  # a fresh run, or one going on from the finished model
+        work.mkdir(parents=True, exist_ok=True)
+    ckpt_path = work / "checkpoint.pt"
+    log_path = work / "log.jsonl"
     table = dataset.embedding_table if dataset.mode == "counts" else None
     info = {
         "dim": int(dataset.dim),
@@ -459,23 +457,23 @@ def _fit(
     }
 
     ckpt = None
-    if resume and ckpt_path.exists():
-        ckpt = load_checkpoint(ckpt_path)
+    if source is not None:
+        ckpt = load_checkpoint(source)
         if _trained_as(ckpt["config"]) != _trained_as(cfg.to_dict()):
             raise BevbuildError(
                 f"the checkpoint is of model config {ckpt['config'].get('name')!r} with other"
                 " values; train afresh (without --resume) or pick that config",
-                ckpt_path,
+                source,
             )
         for key in ("dim", "grid_size", "input_mode"):
             if ckpt["dataset"].get(key) != info[key]:
                 raise BevbuildError(
                     f"the checkpoint was trained on {key} {ckpt['dataset'].get(key)!r}, the"
                     f" dataset has {info[key]!r}; train afresh (without --resume)",
-                    ckpt_path,
+                    source,
                 )
     # Every process has read the checkpoint before rank 0 writes anything below.
-    _same_start(procs, ckpt["step"] if ckpt is not None else 0, ckpt_path)
+    _same_start(procs, ckpt["step"] if ckpt is not None else 0, source or ckpt_path)
 
     # Tiny gradients and Adam moments go subnormal on the CPU, and subnormal arithmetic is
     # 10x slower there (measured: 11.9 s vs 1.0 s per `small` step). Flush them to zero.
@@ -496,20 +494,22 @@ def _fit(
     )
     state = TrainState()
     if ckpt is not None:
-        model.load_state_dict(ckpt["model"])
-        ema.load_state_dict(ckpt["ema"])
-        opt.load_state_dict(ckpt["optimizer"])
+        load_weights(model, ckpt["model"], source, "checkpoint's weights")
+        load_weights(ema, ckpt["ema"], source, "checkpoint's EMA weights")
+        try:
+            opt.load_state_dict(ckpt["optimizer"])
+            _set_rng_state(ckpt["rng"])
+        except (ValueError, KeyError, TypeError, RuntimeError) as exc:
+            reason = f"damaged checkpoint: optimizer or RNG state ({exc})"
+            raise BevbuildError(reason, source) from None
         state = TrainState(ckpt["step"], ckpt["skipped"], ckpt["elapsed_s"], ckpt.get("last", {}))
-        _set_rng_state(ckpt["rng"])
         if main:
-            records = _read_log(log_path, state.step)
+            records = _read_log(source.parent / "log.jsonl", state.step)
             write_text(log_path, "".join(json.dumps(r) + "\n" for r in records))
     elif main:
-        for name in ("checkpoint.pt", "log.jsonl", "curves.png", "model.json"):
-            (model_dir / name).unlink(missing_ok=True)
         log_path.touch()
     if recipe is not None and main:
-        recipe.write_resolved(model_dir)
+        recipe.write_resolved(work)
 
     if steps is None and minutes is None:
         steps = cfg.iterations
@@ -543,13 +543,11 @@ def _fit(
         }
         with atomic_file(ckpt_path, "wb") as f:
             torch.save(blob, f)
-        write_json(
-            model_dir / "model.json", _model_json(cfg, info, state, model_hash, seed, dev, procs)
-        )
+        write_json(work / "model.json", _model_json(cfg, info, state, model_hash, seed, dev, procs))
         from .curves import plot_curves
 
         title = f"{cfg.name} on {info['samples']} maps"
-        plot_curves(log_path, model_dir / "curves.png", title=title)
+        plot_curves(log_path, work / "curves.png", title=title)
 
     sampler = StepBatches(len(dataset), cfg.batch_size, seed, state.step, procs.rank, procs.world)
     loader = torch.utils.data.DataLoader(
@@ -654,6 +652,8 @@ def _fit(
             bar.stop()
     if saved_at != state.step or not ckpt_path.exists():  # (a no-op but on rank 0)
         save()
+    if main:  # complete: the new model replaces the old one in one rename
+        replace_dir(work, model_dir)
     if procs.distributed:  # every process returns once rank 0's files are complete
         dist.barrier(device_ids=[dev.index] if dev.type == "cuda" else None)
     return model_dir

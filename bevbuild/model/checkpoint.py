@@ -1,0 +1,93 @@
+"""Checkpoints of `bevbuild train`: reading one safely, fitting its weights into a model in
+one line of error, and the staging folder a run trains into.
+
+A run never writes into the model folder it may replace: it trains into the hidden sibling
+`models/.<name>.partial/` (checkpoints, log, model.json) and renames that over
+`models/<name>/` only when it has finished. So a crash or Ctrl-C before the end leaves the
+old model whole and usable, and the partial run's checkpoint is where `--resume` goes on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from ..errors import BevbuildError
+
+CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
+# What every checkpoint holds, and the type of each (a damaged one names what it lacks).
+REQUIRED = {
+    "config": dict,
+    "dataset": dict,
+    "model": dict,
+    "ema": dict,
+    "optimizer": dict,
+    "rng": dict,
+    "step": int,
+    "skipped": int,
+    "elapsed_s": float | int,
+    "model_hash": str,
+}
+
+
+def load_checkpoint(path: Path) -> dict:
+    """The checkpoint dict; a one-line BevbuildError when it is missing, corrupt, or lacks a
+    key. Weights only: a checkpoint cannot carry code (`weights_only=True`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise BevbuildError("no checkpoint; train a model first (`bevbuild train`)", path)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # zip, pickle and torch errors all mean the same to a user
+        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise BevbuildError(f"corrupt checkpoint ({reason[:120]})", path) from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise BevbuildError(f"not a {CHECKPOINT_FORMAT} checkpoint", path)
+    for key, kind in REQUIRED.items():
+        if key not in ckpt:
+            raise BevbuildError(f"damaged checkpoint: no {key!r}", path)
+        if not isinstance(ckpt[key], kind):
+            raise BevbuildError(
+                f"damaged checkpoint: {key!r} is a {type(ckpt[key]).__name__}", path
+            )
+    return ckpt
+
+
+def load_weights(module: torch.nn.Module, state: dict, path: Path, what: str) -> None:
+    """`module.load_state_dict(state)`, its failure told in one line: how many tensors are
+    missing, unexpected or of another shape, and the first of them (torch lists them all)."""
+    try:
+        module.load_state_dict(state)
+        return
+    except (RuntimeError, TypeError, KeyError):
+        pass
+    want = module.state_dict()
+    missing = [k for k in want if k not in state]
+    unexpected = [k for k in state if k not in want]
+    reshaped = [
+        k
+        for k in want
+        if k in state
+        and (not isinstance(state[k], torch.Tensor) or state[k].shape != want[k].shape)
+    ]
+    parts = []
+    for label, keys in (("missing", missing), ("unexpected", unexpected), ("reshaped", reshaped)):
+        if keys:
+            parts.append(f"{len(keys)} {label} (first {keys[0]!r})")
+    detail = ", ".join(parts) or "tensors of another type"
+    raise BevbuildError(f"the {what} do not fit the model's config: {detail}", path)
+
+
+def staging_dir(model_dir: Path) -> Path:
+    """The hidden sibling a run trains into before it replaces `model_dir`."""
+    model_dir = Path(model_dir)
+    return model_dir.with_name(f".{model_dir.name}.partial")
+
+
+def resumable(model_dir: Path) -> Path | None:
+    """The checkpoint a resume continues from: an unfinished run's, else the model's own."""
+    for path in (staging_dir(model_dir) / "checkpoint.pt", Path(model_dir) / "checkpoint.pt"):
+        if path.is_file():
+            return path
+    return None

@@ -1,0 +1,172 @@
+"""Training never loses a model: a fresh run that crashes or is interrupted leaves the old
+one whole; damaged checkpoints and a resume with nothing to resume are one-line errors;
+Ctrl-C says how to go on (issue 18, items 1, 8, 9)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+
+import pytest
+import torch
+from _fixtures_model import ModelPairs, model_pairs, model_recipe, model_scene_counts, model_table
+
+from bevbuild.cli import main
+from bevbuild.errors import BevbuildError
+from bevbuild.model import load_predictor
+from bevbuild.model.checkpoint import staging_dir
+from bevbuild.model.config import TINY
+from bevbuild.model.train import fit
+
+pytestmark = pytest.mark.usefixtures("model_one_thread")
+
+
+def _digest(model_dir):
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(model_dir.iterdir())
+        if p.is_file()
+    }
+
+
+class _TallerFutureAt(ModelPairs):
+    """A dataset whose sample `bad` has an x* of another height: the batch that holds it
+    cannot be stacked, so training crashes at that step (as on a damaged dataset)."""
+
+    def __init__(self, bad: int, n: int = 4, grid: int = 16):
+        p, f = model_scene_counts(n, grid)
+        super().__init__(p, f, model_table())
+        self.bad = bad
+
+    def __getitem__(self, i):
+        present, future = super().__getitem__(i)
+        if i == self.bad:
+            future = torch.cat([future, future[:, :1]], dim=1)
+        return present, future
+
+
+def test_a_fresh_run_that_crashes_before_its_first_checkpoint_keeps_the_old_model(tmp_path):
+    out = fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=2, progress=False, seed=0)
+    before = _digest(out)
+    crashing = _TallerFutureAt(bad=3)  # batch size 2: the second step reads sample 3 or not
+    with pytest.raises(RuntimeError):
+        fit(out, TINY, crashing, steps=50, progress=False, seed=0, checkpoint_every=100)
+    assert _digest(out) == before  # the old model, byte for byte
+    assert load_predictor(out, "cpu").step == 2
+
+
+class _CtrlCAtRead(ModelPairs):
+    """Ctrl-C while the loader reads the `at`-th sample (between two steps)."""
+
+    def __init__(self, at: int, n: int = 4, grid: int = 16):
+        p, f = model_scene_counts(n, grid, seed=1)
+        super().__init__(p, f, model_table())
+        self.at, self.reads = at, 0
+
+    def __getitem__(self, i):
+        self.reads += 1
+        if self.reads == self.at:
+            raise KeyboardInterrupt
+        return super().__getitem__(i)
+
+
+def test_ctrl_c_in_a_fresh_run_leaves_the_old_model_and_the_rerun_resumes(tmp_path):
+    ds = model_pairs(4, 16, seed=1)
+    out = fit(tmp_path / "m", TINY, ds, steps=2, progress=False, seed=0)
+    before = _digest(out)
+    interrupted = _CtrlCAtRead(at=2 * TINY.batch_size + 1)  # in the third step's batch
+    with pytest.raises(KeyboardInterrupt):
+        fit(out, TINY, interrupted, steps=6, progress=False, seed=5, checkpoint_every=100)
+    assert _digest(out) == before  # the partial checkpoint did not overwrite the old model
+    staged = staging_dir(out)
+    assert json.loads((staged / "model.json").read_text())["step"] == 2
+    # The rerun goes on from the interrupted run, not from the old model, and equals an
+    # uninterrupted run of the same seed.
+    fit(out, TINY, ds, steps=6, progress=False, seed=5, checkpoint_every=100, resume=True)
+    assert not staged.exists()
+    whole = fit(tmp_path / "whole", TINY, ds, steps=6, progress=False, seed=5)
+    a = torch.load(out / "checkpoint.pt", weights_only=True)
+    b = torch.load(whole / "checkpoint.pt", weights_only=True)
+    assert a["step"] == 6 and a["model_hash"] == b["model_hash"]
+    assert [json.loads(x)["step"] for x in (out / "log.jsonl").read_text().splitlines()] == [
+        1, 2, 3, 4, 5, 6
+    ]  # fmt: skip
+
+
+def test_resume_without_a_checkpoint_is_refused(tmp_path):
+    with pytest.raises(BevbuildError, match="no checkpoint to resume from") as err:
+        fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=2, progress=False, resume=True)
+    assert "\n" not in str(err.value)
+    assert not (tmp_path / "m").exists()
+
+
+def _cli_workspace(tmp_path, model_workspace):
+    import tomli_w
+
+    ws = tmp_path / "ws"
+    shutil.copytree(model_workspace.root, ws)
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text(tomli_w.dumps(model_recipe().dump()))
+    return ws, ["-w", str(ws), "-p", str(recipe)]
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    return err
+
+
+def test_cli_resume_without_a_checkpoint_says_so(tmp_path, model_workspace, capsys):
+    _, args = _cli_workspace(tmp_path, model_workspace)
+    assert main([*args, "train", "--steps", "2", "--resume", "-q"]) == 2
+    assert "no checkpoint to resume from" in _one_line_error(capsys)
+
+
+def _damage(path, edit):
+    ckpt = torch.load(path, weights_only=True)
+    edit(ckpt)
+    torch.save(ckpt, path)
+
+
+@pytest.mark.parametrize("damage", ["no config", "weights of another model"])
+def test_cli_damaged_checkpoint_is_one_line_error(tmp_path, model_workspace, capsys, damage):
+    ws, args = _cli_workspace(tmp_path, model_workspace)
+    assert main([*args, "train", "--steps", "2", "-q"]) == 0
+    capsys.readouterr()
+    ckpt = ws / "models" / "hvae" / "checkpoint.pt"
+    if damage == "no config":
+        _damage(ckpt, lambda c: c.pop("config"))
+        expected = "damaged checkpoint: no 'config'"
+    else:
+        other = fit(tmp_path / "other", TINY.replace(width=8), model_pairs(4, 16), steps=1,
+                    progress=False)  # fmt: skip
+        theirs = torch.load(other / "checkpoint.pt", weights_only=True)
+
+        def swap(c):
+            c["model"], c["ema"] = theirs["model"], theirs["ema"]
+
+        _damage(ckpt, swap)
+        expected = "do not fit the model's config"
+    assert main([*args, "train", "--steps", "3", "--resume", "-q"]) == 2
+    assert expected in _one_line_error(capsys)
+    # Scoring it reads the checkpoint through the predictor: the CLI prints that in one line.
+    from bevbuild.cli import one_line
+
+    with pytest.raises(BevbuildError) as err:
+        load_predictor(ws / "models" / "hvae")
+    message = one_line(str(err.value))
+    assert "\n" not in message and ("damaged checkpoint" in message or "fit" in message)
+
+
+def test_ctrl_c_prints_how_to_go_on_and_exits_130(tmp_path, model_workspace, capsys, monkeypatch):
+    import bevbuild.model.train as train_module
+
+    _, args = _cli_workspace(tmp_path, model_workspace)
+
+    def interrupt(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train_module.EMA, "update", interrupt)
+    assert main([*args, "train", "--steps", "3", "-q"]) == 130
+    assert capsys.readouterr().err.strip() == "interrupted; rerun to resume"
