@@ -22,7 +22,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from . import __version__
+from . import __version__, log_checks
 from .atomic import _tmp_sibling, remove
 from .errors import BevbuildError
 
@@ -215,33 +215,64 @@ def _read_meta(path: Path) -> dict:
 
 
 class LogReader:
-    """Random access to the frames of one sequence; reads one row group per frame."""
+    """Random access to the frames of one sequence; reads one row group per frame.
+
+    Opening checks meta.json, both schemas and the frame table (order, timestamps, rigid
+    poses, one row group per frame holding its n_points) with validate's checks; reading a
+    frame checks its coordinates are finite. The first problem is a BevbuildError naming
+    the file, so no stage builds anything from a log `bevbuild validate` rejects.
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.meta = _read_meta(self.path)
+        for what in log_checks.meta_problems(self.meta):
+            raise BevbuildError(what, self.path / "meta.json")
+        self.embedding_dim = self.meta.get("embedding_dim")
+        fp, pp = self.path / "frames.parquet", self.path / "points.parquet"
         try:
-            frames = pq.read_table(self.path / "frames.parquet")
-            self._pf = pq.ParquetFile(self.path / "points.parquet")
+            frames = pq.read_table(fp)
+            self._pf = pq.ParquetFile(pp)
         except (OSError, pa.ArrowException) as exc:
             raise BevbuildError(f"cannot read parquet: {exc}", self.path) from None
+        for file, got, expected in (
+            (fp, frames.schema, FRAMES_SCHEMA),
+            (pp, self._pf.schema_arrow, points_schema(self.embedding_dim)),
+        ):
+            what = _schema_problem(got, expected)
+            if what:
+                raise BevbuildError(what, file)
         self.frame_ids = frames.column("frame").to_numpy().astype(np.int64)
         self.timestamps = frames.column("timestamp").to_numpy()
         self.n_points = frames.column("n_points").to_numpy().astype(np.int64)
-        poses = frames.column("pose").to_pylist()
-        self.has_poses = all(p is not None for p in poses)
-        self.poses = (
-            np.stack(
-                [
-                    np.full((4, 4), np.nan) if p is None else np.asarray(p).reshape(4, 4)
-                    for p in poses
-                ]
-            )
-            if poses
-            else np.zeros((0, 4, 4))
-        )
-        self._row_group_of = _row_groups_by_frame(self._pf)
-        self.embedding_dim = self.meta.get("embedding_dim")
+        self.poses, known = _pose_matrix(frames)
+        self.has_poses = bool(known.all())
+        for what in (
+            log_checks.order_problem(self.frame_ids),
+            log_checks.timestamp_problem(self.timestamps),
+            *log_checks.pose_problems(self.frame_ids, self.poses, known)[:1],
+        ):
+            if what:
+                raise BevbuildError(what, fp)
+        self._row_group_of = _row_groups_by_frame(self._pf, pp)
+        self._check_row_groups(fp, pp)
+
+    def _check_row_groups(self, fp: Path, pp: Path) -> None:
+        """Every frame's points in its one row group, as many as frames.parquet says."""
+        listed = dict(zip(self.frame_ids.tolist(), self.n_points.tolist(), strict=True))
+        for frame in self._row_group_of:
+            if frame not in listed:
+                raise BevbuildError(
+                    f"points of frame {frame} which frames.parquet does not list", pp
+                )
+        meta = self._pf.metadata
+        for frame, n in listed.items():
+            rg = self._row_group_of.get(frame)
+            held = 0 if rg is None else meta.row_group(rg).num_rows
+            if held != n:
+                raise BevbuildError(
+                    f"frame {frame}: n_points is {n} but points.parquet holds {held}", fp
+                )
 
     @property
     def sequence(self) -> str:
@@ -266,12 +297,18 @@ class LogReader:
         else:
             table = self._pf.read_row_group(rg)
         xyz = np.stack([table.column(c).to_numpy() for c in "xyz"], axis=1).astype(np.float32)
+        t = table.column("t").to_numpy().astype(np.float32)
+        if not (np.isfinite(xyz).all() and np.isfinite(t).all()):
+            what = log_checks.point_problem(
+                frame, {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "t": t}
+            )
+            raise BevbuildError(what, self.path / "points.parquet")
         out = Frame(
             frame=frame,
             timestamp=float(self.timestamps[i]),
             pose=pose,
             xyz=xyz.reshape(-1, 3),
-            t=table.column("t").to_numpy().astype(np.float32),
+            t=t,
             instance=table.column("instance").to_numpy().astype(np.uint32),
         )
         if "label" in table.column_names:
@@ -286,21 +323,44 @@ class LogReader:
             yield self[i]
 
 
-def _row_groups_by_frame(pf: pq.ParquetFile) -> dict[int, int]:
+def _row_groups_by_frame(pf: pq.ParquetFile, where: Path) -> dict[int, int]:
     """frame -> row group, from the row-group statistics (written by LogWriter)."""
     out: dict[int, int] = {}
     col = pf.schema_arrow.get_field_index("frame")
     for rg in range(pf.metadata.num_row_groups):
         stats = pf.metadata.row_group(rg).column(col).statistics
         if stats is None or not stats.has_min_max or stats.min != stats.max:
-            raise BevbuildError(
-                f"row group {rg} does not hold exactly one frame", getattr(pf, "path", "")
-            )
+            raise BevbuildError(f"row group {rg} does not hold exactly one frame", where)
+        if int(stats.min) in out:
+            raise BevbuildError(f"frame {int(stats.min)} is in two row groups", where)
         out[int(stats.min)] = rg
     return out
 
 
 # ---- validation ----------------------------------------------------------------------------
+
+
+def _schema_problem(got: pa.Schema, expected: pa.Schema) -> str | None:
+    """One line naming both schemas when they differ (wrong column names or types)."""
+    if got.equals(expected):
+        return None
+
+    def one_line(schema: pa.Schema) -> str:
+        return schema.to_string(show_schema_metadata=False).replace("\n", "; ")
+
+    return f"schema is '{one_line(got)}', expected '{one_line(expected)}'"
+
+
+def _pose_matrix(frames: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 4, 4) poses (NaN where null) and (N,) whether each frame has one."""
+    col = frames.column("pose").combine_chunks()
+    n = len(col)
+    known = ~np.asarray(col.is_null().to_numpy(zero_copy_only=False), bool)
+    poses = np.full((n, 4, 4), np.nan)
+    if known.any():
+        flat = col.filter(pa.array(known)).flatten().to_numpy(zero_copy_only=False)
+        poses[known] = np.asarray(flat, np.float64).reshape(-1, 4, 4)
+    return poses, known
 
 
 def validate_log(path: str | Path, taxonomy=None, max_problems: int = 50) -> list[str]:
@@ -322,10 +382,11 @@ def validate_log(path: str | Path, taxonomy=None, max_problems: int = 50) -> lis
             bad(path / name, "missing file")
     if problems:
         return problems
-    for key in ("sequence", "source", "taxonomy", "sensor"):
-        if key not in meta:
-            bad(path / "meta.json", f"missing key {key!r}")
+    for what in log_checks.meta_problems(meta):
+        bad(path / "meta.json", what)
     emb_dim = meta.get("embedding_dim")
+    if not isinstance(emb_dim, int | None) or isinstance(emb_dim, bool):
+        return problems
     fp, pp = path / "frames.parquet", path / "points.parquet"
     try:
         frames = pq.read_table(fp)
@@ -337,44 +398,31 @@ def validate_log(path: str | Path, taxonomy=None, max_problems: int = 50) -> lis
     except (OSError, pa.ArrowException) as exc:
         bad(pp, f"unreadable parquet ({exc})")
         return problems
-    if not frames.schema.equals(FRAMES_SCHEMA):
-        bad(
-            fp,
-            f"schema is {frames.schema.to_string(show_schema_metadata=False)!r}, "
-            f"expected {FRAMES_SCHEMA.to_string()!r}".replace("\n", "; "),
-        )
+    schema_problem = _schema_problem(frames.schema, FRAMES_SCHEMA)
+    if schema_problem:
+        bad(fp, schema_problem)
         return problems
-    expected = points_schema(emb_dim)
-    if not pf.schema_arrow.equals(expected):
-        got = pf.schema_arrow.to_string(show_schema_metadata=False).replace("\n", "; ")
-        bad(pp, f"schema is {got!r}, expected {expected.to_string()!r}".replace("\n", "; "))
+    schema_problem = _schema_problem(pf.schema_arrow, points_schema(emb_dim))
+    if schema_problem:
+        bad(pp, schema_problem)
         return problems
 
     frame_ids = frames.column("frame").to_numpy().astype(np.int64)
     n_points = frames.column("n_points").to_numpy().astype(np.int64)
-    if len(frame_ids) and np.any(np.diff(frame_ids) <= 0):
-        k = int(np.argmax(np.diff(frame_ids) <= 0))
-        bad(fp, f"frames not sorted and unique: frame {frame_ids[k + 1]} after {frame_ids[k]}")
-    ts = frames.column("timestamp").to_numpy()
-    if not np.all(np.isfinite(ts)):
-        bad(fp, "non-finite timestamp")
-
-    for i, pose in enumerate(frames.column("pose").to_pylist()):
-        if pose is None:
-            continue
-        m = np.asarray(pose).reshape(4, 4)
-        r = m[:3, :3]
-        if not np.all(np.isfinite(m)):
-            bad(fp, f"frame {frame_ids[i]}: pose not finite")
-        elif not np.allclose(m[3], [0, 0, 0, 1], atol=1e-6):
-            bad(fp, f"frame {frame_ids[i]}: pose last row is not [0, 0, 0, 1]")
-        elif not np.allclose(r @ r.T, np.eye(3), atol=1e-4) or abs(np.linalg.det(r) - 1) > 1e-4:
-            bad(fp, f"frame {frame_ids[i]}: pose rotation is not orthonormal with determinant 1")
-        if len(problems) >= max_problems:
-            return problems
+    for what in (
+        log_checks.order_problem(frame_ids),
+        log_checks.timestamp_problem(frames.column("timestamp").to_numpy()),
+    ):
+        if what:
+            bad(fp, what)
+    poses, known_pose = _pose_matrix(frames)
+    for what in log_checks.pose_problems(frame_ids, poses, known_pose)[:max_problems]:
+        bad(fp, what)
+    if len(problems) >= max_problems:
+        return problems[:max_problems]
 
     known = None
-    if emb_dim is None:
+    if emb_dim is None and isinstance(meta.get("taxonomy", "carla"), str):
         try:
             known = Taxonomy.load(meta.get("taxonomy", "carla")).known
         except BevbuildError as exc:
@@ -398,16 +446,15 @@ def validate_log(path: str | Path, taxonomy=None, max_problems: int = 50) -> lis
             bad(pp, f"points not sorted by frame: frame {fid} after {last}")
         last = fid
         counts[fid] = counts.get(fid, 0) + len(f)
-        for c in ("x", "y", "z", "t"):
-            v = table.column(c).to_numpy()
-            if not np.all(np.isfinite(v)):
-                bad(pp, f"frame {fid}: non-finite {c} coordinate")
-                break
+        what = log_checks.point_problem(
+            fid, {c: table.column(c).to_numpy() for c in log_checks.POINT_COLUMNS}
+        )
+        if what:
+            bad(pp, what)
         if known is not None:
-            labels = table.column("label").to_numpy()
-            unknown = ~known(labels)
-            if unknown.any():
-                bad(pp, f"frame {fid}: label {int(labels[unknown][0])} not in the taxonomy")
+            what = log_checks.label_problem(fid, table.column("label").to_numpy(), known)
+            if what:
+                bad(pp, what)
         if len(problems) >= max_problems:
             return problems
 

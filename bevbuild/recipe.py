@@ -12,7 +12,14 @@ import tomllib
 from pathlib import Path
 from typing import Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from .errors import BevbuildError
 from .executor import Executor
@@ -22,11 +29,14 @@ from .resources import pipelines_dir
 # Ray is up to date for `bevbuild run` where the same one built locally is.
 RUN_ONLY = {"world": ("executor", "ray_address"), "accumulate": ("executor", "ray_address")}
 
+MAX_GRID = 1 << 15  # cells per side; what fits in memory is checked before accumulating
+
 PAPER_QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_default=True)
+    # allow_inf_nan: every float of a recipe is finite (`resolution_m = inf` is a key error)
+    model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False)
 
 
 class SensorConfig(Section):
@@ -73,7 +83,7 @@ class ImportConfig(Section):
 
 
 class AugmentConfig(Section):
-    copies: int = Field(4, ge=0)  # K augmented copies per training sample (0 = none)
+    copies: int = Field(4, ge=0, le=1000)  # K augmented copies per training sample (0 = none)
     rotation: bool = True  # uniform random heading
     max_translation_m: float = Field(10.0, ge=0)  # translation within this radius
     zoom_std: float = Field(0.1, ge=0)  # zoom = 1 + N(0, std), clipped
@@ -83,13 +93,13 @@ class AugmentConfig(Section):
 class AccumulateConfig(Section):
     poses: Literal["kiss-icp", "open3d", "gt"] = "kiss-icp"  # odometry source
     deskew: bool | None = None  # deskew raw sweeps by point time; unset: if sensor says raw
-    grid_size: int = Field(128, gt=0)  # H = W cells
-    resolution_m: float = Field(0.625, gt=0)  # metres per cell (paper: 0.3125 at 256)
-    fine_factor: int = Field(4, ge=1)  # fine world map cell = resolution_m / fine_factor
-    past_horizon_m: float = Field(20.0, ge=0)  # travelled distance before the present
-    future_horizon_m: float = Field(40.0, ge=0)  # travelled distance after the present
-    spacing_m: float = Field(5.0, gt=0)  # minimum travel between two samples
-    max_height_m: float = Field(2.0, gt=0)  # points higher above the ground are dropped
+    grid_size: int = Field(128, gt=0, le=MAX_GRID)  # H = W cells (memory checked before a run)
+    resolution_m: float = Field(0.625, gt=0, le=100)  # metres per cell (paper: 0.3125 at 256)
+    fine_factor: int = Field(4, ge=1, le=64)  # fine world map cell = resolution_m / fine_factor
+    past_horizon_m: float = Field(20.0, ge=0, le=1e5)  # travelled distance before the present
+    future_horizon_m: float = Field(40.0, ge=0, le=1e5)  # travelled distance after the present
+    spacing_m: float = Field(5.0, gt=0, le=1e5)  # minimum travel between two samples
+    max_height_m: float = Field(2.0, gt=0, le=1e3)  # points higher above the ground are dropped
     filter_dynamic: bool = True  # drop points sufficiently similar to `dynamic`
     max_rel_translation_pct: float = Field(2.0, gt=0)  # odometry error bound
     on_bad_odometry: Literal["exclude", "gt"] = "gt"  # past the bound: leave out, or use gt
@@ -149,15 +159,21 @@ class Recipe(Section):
     # Where the recipe came from, for messages (not part of the recipe itself).
     _source: str = "<defaults>"
 
-    @model_validator(mode="after")
-    def _splits_are_disjoint(self) -> Recipe:
+    @field_validator("splits")
+    @classmethod
+    def _splits_are_disjoint(cls, splits: dict[str, list[str]]) -> dict[str, list[str]]:
         seen: dict[str, str] = {}
-        for split, names in self.splits.items():
+        for split, names in splits.items():
+            if not names:
+                raise ValueError(f"split {split!r} lists no sequence (a split needs at least one)")
+            twice = sorted({n for n in names if names.count(n) > 1})
+            if twice:
+                raise ValueError(f"split {split!r} lists sequence {twice[0]!r} twice")
             for name in names:
                 if name in seen and seen[name] != split:
                     raise ValueError(f"sequence {name!r} is in both {seen[name]!r} and {split!r}")
                 seen[name] = split
-        return self
+        return splits
 
     @property
     def source(self) -> str:
@@ -203,7 +219,8 @@ def _describe(err: dict) -> str:
         return f"key '{key}' is required"
     got = err.get("input")
     got_s = f" (got {got!r})" if not isinstance(got, dict | list) else ""
-    return f"key '{key}': {err['msg'].lower()}{got_s}"
+    msg = err["msg"].removeprefix("Value error, ")
+    return f"key '{key}': {msg[:1].lower()}{msg[1:]}{got_s}"
 
 
 def parse_recipe(data: dict, source: str) -> Recipe:

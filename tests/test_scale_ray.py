@@ -233,7 +233,7 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
     with pytest.raises(RuntimeError, match="odometry failed"):
         accumulate(ws, recipe(), progress=False)
     assert calls["odometry"] == NAMES and calls["accumulate"] == []
-    assert sorted(p.name for p in (partial / "odometry").iterdir()) == ["ray-a.pkl", "ray-b.pkl"]
+    assert sorted(p.name for p in (partial / "odometry").iterdir()) == ["ray-a.npz", "ray-b.npz"]
     assert not ws.dataset("train").exists() and not ws.dataset("eval").exists()
 
     # 2. interrupted while accumulating the second training sequence

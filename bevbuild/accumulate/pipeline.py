@@ -17,7 +17,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
-import pickle
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -110,7 +109,8 @@ def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str
     def count(frame) -> None:
         if hist is not None:
             rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
-            hist[:] += np.bincount(rows[rows >= 0], minlength=len(hist))
+            _check_labels(reader, frame.frame, frame.label, rows, tax)
+            hist[:] += np.bincount(rows, minlength=len(hist))
         if report is not None:
             report(1)
 
@@ -129,7 +129,7 @@ def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str
     }
     if job["method"] == "gt":
         if hist is not None:
-            _label_histogram(reader, lookup, hist)
+            _label_histogram(reader, lookup, hist, tax)
         if report is not None:
             report(len(reader))
     else:
@@ -181,13 +181,25 @@ def registration_mask(tax, lookup: np.ndarray | None):
     return select
 
 
-def _label_histogram(reader, lookup: np.ndarray, hist: np.ndarray) -> None:
+def _label_histogram(reader, lookup: np.ndarray, hist: np.ndarray, tax) -> None:
     """Label counts from the label column alone, one row group at a time."""
     pf = reader._pf
+    frame_of = {rg: frame for frame, rg in reader._row_group_of.items()}
     for rg in range(pf.metadata.num_row_groups):
         labels = pf.read_row_group(rg, columns=["label"]).column("label").to_numpy()
         rows = lookup[np.minimum(labels, len(lookup) - 1)]
-        hist += np.bincount(rows[rows >= 0], minlength=len(hist))
+        _check_labels(reader, frame_of.get(rg, -1), labels, rows, tax)
+        hist += np.bincount(rows, minlength=len(hist))
+
+
+def _check_labels(reader, frame: int, labels: np.ndarray, rows: np.ndarray, tax) -> None:
+    """Every label of a frame is a class of the taxonomy (validate's check), else one line."""
+    if rows.size and rows.min() < 0:
+        from ..errors import BevbuildError
+        from ..log_checks import label_problem
+
+        what = label_problem(frame, labels, lambda ids: rows >= 0)
+        raise BevbuildError(f"{what} {tax.name!r}", reader.path / "points.parquet")
 
 
 def fit_dynamic(
@@ -539,8 +551,9 @@ class Partial:
     """`WORKSPACE/bev/.partial/`: what a run of accumulate finished before it was cut off, kept
     until its splits are complete, so a rerun does only what is missing.
 
-    - `odometry/<sequence>.pkl`: the phase-1 result of a sequence, with the digest of its job
-      and log;
+    - `odometry/<sequence>.npz`: the phase-1 result of a sequence, with the digest of its job
+      and log (bevbuild.npz_tree: JSON and plain arrays, read without pickle, so a file
+      planted there cannot run code; one that is not a tree of this job is recomputed);
     - `<split>.zarr`: the split's store while it is built (the final layout; renamed into
       place when every sequence is in) and `<split>.json`: the digest of its layout and the
       results of the sequences whose rows are completely written.
@@ -555,31 +568,46 @@ class Partial:
     # -- phase 1 --
 
     def _odometry_path(self, name: str) -> Path:
-        return self.root / "odometry" / f"{name}.pkl"
+        return self.root / "odometry" / f"{name}.npz"
 
     def odometry(self, jobs: list[dict]) -> tuple[dict[str, dict], list[dict]]:
         """({name: result} of the jobs an earlier run finished, the jobs still to run)."""
+        from ..npz_tree import NotATree, read_tree
+
+        self._drop_legacy()
         done, todo = {}, []
         for job in jobs:
             path = self._odometry_path(job["name"])
             saved = None
             if path.is_file():
                 try:
-                    saved = pickle.loads(path.read_bytes())
-                except (OSError, pickle.UnpicklingError, EOFError, AttributeError, ValueError):
+                    saved = read_tree(path)
+                except NotATree:
                     saved = None
-            if isinstance(saved, dict) and saved.get("key") == digest(_log_identity(job)):
+            if (
+                isinstance(saved, dict)
+                and saved.get("key") == digest(_log_identity(job))
+                and isinstance(saved.get("result"), dict)
+                and saved["result"].get("name") == job["name"]
+            ):
                 done[job["name"]] = saved["result"]
             else:
                 todo.append(job)
         return done, todo
 
     def save_odometry(self, job: dict, result: dict) -> None:
-        from ..atomic import atomic_file
+        from ..npz_tree import write_tree
 
-        blob = {"key": digest(_log_identity(job)), "result": result}
-        with atomic_file(self._odometry_path(job["name"]), "wb") as f:
-            pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL)
+        write_tree(
+            self._odometry_path(job["name"]), {"key": digest(_log_identity(job)), "result": result}
+        )
+
+    def _drop_legacy(self) -> None:
+        """Remove, unread, the pickles of older versions (`odometry/*.pkl`)."""
+        folder = self.root / "odometry"
+        if folder.is_dir():
+            for path in folder.glob("*.pkl"):
+                path.unlink(missing_ok=True)
 
     # -- phase 2 --
 
@@ -642,6 +670,7 @@ class Partial:
         """Drop the odometry of `sequences` (their splits are complete) and empty folders."""
         for name in sequences:
             self._odometry_path(name).unlink(missing_ok=True)
+        self._drop_legacy()
         for d in (self.root / "odometry", self.root):
             with contextlib.suppress(OSError):
                 d.rmdir()  # only when empty: another split's partial work stays

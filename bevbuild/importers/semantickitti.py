@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BevbuildError
+from ..log_checks import pose_faults
 from .source import SourceFrame, check_finite, numbered_files, read_number_rows, sweep_time
 
 # The Velodyne HDL-64E S2 of the KITTI car (Geiger et al., IJRR 2013): 64 beams from +2° to
@@ -120,6 +121,11 @@ class SemanticKittiSequence:
                 f"{poses_path}: {len(camera_poses)} poses for {len(self.scans)} scans; only the "
                 "frames with a scan are imported"
             )
+        rows = np.zeros((len(camera_poses), 4, 4))
+        rows[:, :3] = camera_poses.reshape(-1, 3, 4)
+        rows[:, 3, 3] = 1.0
+        for line, what in pose_faults(rows)[:1]:
+            raise BevbuildError(f"line {line + 1}: {what} (a rigid 3x4 camera pose)", poses_path)
         self.tr = tr
         self.poses = camera_to_lidar_poses(camera_poses[self.frames], tr)
         self.times = times[self.frames]
