@@ -19,6 +19,8 @@ normalise(counts @ E). docs/formats.md is the full description.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -181,16 +183,114 @@ def _open_group(path: Path):
     return group
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return f"{type(exc).__name__}: {text[:200]}"
+
+
+def _read(path: Path, name: str, array, index=Ellipsis) -> np.ndarray:
+    """array[index] as numpy; a chunk that does not decode is one line naming store and array."""
+    try:
+        return np.asarray(array[index])
+    except Exception as exc:  # zarr and its codecs raise many types for a damaged chunk
+        where = "" if index is Ellipsis else f" sample {index}"
+        raise BevbuildError(
+            f"array {name!r}{where}: unreadable chunk ({_one_line(exc)}); "
+            "`bevbuild validate` lists every damaged chunk",
+            path,
+        ) from None
+
+
+def _open_arrays(group, path: Path, mode: str) -> tuple[dict[str, Any], list[str]]:
+    """The arrays a store of `mode` needs, by name, and one line per array that is missing or
+    whose zarr.json does not parse (a mode attribute that names the other mode's arrays says
+    so)."""
+    arrays: dict[str, Any] = {}
+    problems: list[str] = []
+    for name in (*map_names(mode), "embedding_table", *SAMPLE_ARRAYS):
+        meta = path / name / "zarr.json"
+        try:
+            arrays[name] = group[name]
+            continue
+        except Exception as exc:  # KeyError when absent; JSON/metadata errors when damaged
+            error = exc
+        if meta.is_file():
+            problems.append(f"array {name!r}: unreadable zarr.json ({_one_line(error)})")
+            continue
+        hint = ""
+        other = next((m for m in MODES if m != mode), None)
+        if name in map_names(mode) and (path / map_names(other)[0]).is_dir():
+            hint = f" (attribute 'mode' is {mode!r}, but the store holds the arrays of {other!r})"
+        problems.append(f"missing array {name!r}{hint}")
+    return arrays, problems
+
+
+def _layout_problems(
+    arrays: dict[str, Any], mode: str, grid: int, table_shape: tuple[int, int]
+) -> list[str]:
+    """Shapes and dtypes: both maps (N, grid, grid, depth) of the mode's dtype with the same N,
+    depth = C (counts) or D (dense) of the embedding table, per-sample arrays of length N."""
+    c, d = table_shape
+    depth, dtype = (c, np.uint16) if mode == "counts" else (d, np.float16)
+    p_name, f_name = map_names(mode)
+    problems = []
+    for name in (p_name, f_name):
+        arr = arrays[name]
+        if arr.dtype != dtype or arr.ndim != 4 or tuple(arr.shape[1:]) != (grid, grid, depth):
+            want = f"{np.dtype(dtype)} (N, {grid}, {grid}, {depth})"
+            problems.append(f"array {name!r} is {arr.dtype} {arr.shape}, expected {want}")
+    if problems:
+        return problems
+    n, n_f = arrays[p_name].shape[0], arrays[f_name].shape[0]
+    if n != n_f:
+        return [
+            f"arrays {p_name!r} ({n} samples) and {f_name!r} ({n_f} samples) hold different "
+            "numbers of samples"
+        ]
+    for name, (dt, shape) in SAMPLE_ARRAYS.items():
+        arr = arrays[name]
+        if arr.dtype != np.dtype(dt) or tuple(arr.shape) != (n, *shape):
+            problems.append(
+                f"array {name!r} is {arr.dtype} {arr.shape}, expected {dt} {(n, *shape)}"
+            )
+    return problems
+
+
 class BevStore:
-    """Read access to a `bevbuild-bev/1` dataset; `open_dataset(path)` makes one."""
+    """Read access to a `bevbuild-bev/1` dataset; `open_dataset(path)` makes one.
+
+    Opening checks what every reader relies on (the mode, each array present with readable
+    metadata, shapes and dtypes consistent); a chunk that does not decode is a BevbuildError
+    naming the store, the array and the sample when it is read.
+    """
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
         self.group = _open_group(self.path)
         self.attrs: dict[str, Any] = dict(self.group.attrs)
         self.mode: str = self.attrs.get("mode", "counts")
-        self._maps = [self.group[name] for name in map_names(self.mode)]
-        self.embedding_table: np.ndarray = np.asarray(self.group["embedding_table"][...])
+        if self.mode not in MODES:
+            raise BevbuildError(
+                f"attribute 'mode' is {self.mode!r}, not one of {', '.join(MODES)}", self.path
+            )
+        grid = self.attrs.get("grid_size")
+        if not isinstance(grid, int) or isinstance(grid, bool) or grid <= 0:
+            raise BevbuildError(
+                f"attribute 'grid_size' is {grid!r}, not a positive integer", self.path
+            )
+        arrays, problems = _open_arrays(self.group, self.path, self.mode)
+        if problems:
+            raise BevbuildError(problems[0], self.path)
+        self._arrays = arrays
+        self._names = map_names(self.mode)
+        self._maps = [arrays[name] for name in self._names]
+        table = _read(self.path, "embedding_table", arrays["embedding_table"])
+        if table.ndim != 2:
+            raise BevbuildError(f"array 'embedding_table' is {table.shape}, not (C, D)", self.path)
+        problems = _layout_problems(arrays, self.mode, grid, table.shape)
+        if problems:
+            raise BevbuildError(problems[0], self.path)
+        self.embedding_table: np.ndarray = table
 
     def __len__(self) -> int:
         return int(self._maps[0].shape[0])
@@ -216,16 +316,22 @@ class BevStore:
             raise IndexError(i)
         return i % len(self)
 
+    def raw_maps(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """(present, future) of sample i as stored: (H, W, C) uint16 or (H, W, D) float16."""
+        i = self._check(i)
+        return tuple(
+            _read(self.path, name, arr, i)
+            for name, arr in zip(self._names, self._maps, strict=True)
+        )
+
     def counts(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(present, future) (H, W, C) uint16 class counts of sample i."""
         if self.mode != "counts":
             raise BevbuildError("a dense (open-vocabulary) dataset has no class counts", self.path)
-        i = self._check(i)
-        return np.asarray(self._maps[0][i]), np.asarray(self._maps[1][i])
+        return self.raw_maps(i)
 
     def embeddings(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(present, future) (H, W, D) float32 cell embeddings, zero where unobserved."""
-        i = self._check(i)
         if self.mode == "counts":
             from .accumulate.bev import counts_to_embedding
 
@@ -233,22 +339,28 @@ class BevStore:
             return counts_to_embedding(p, self.embedding_table), counts_to_embedding(
                 f, self.embedding_table
             )
-        return (
-            np.asarray(self._maps[0][i], np.float32),
-            np.asarray(self._maps[1][i], np.float32),
-        )
+        p, f = self.raw_maps(i)
+        return np.asarray(p, np.float32), np.asarray(f, np.float32)
 
     def sample_info(self, i: int) -> dict[str, Any]:
         i = self._check(i)
-        g = self.group
-        seq = int(g["sequence_index"][i])
+
+        def get(name: str) -> np.ndarray:
+            return _read(self.path, name, self._arrays[name], i)
+
+        seq = int(get("sequence_index"))
+        sequences = self.attrs.get("sequences") or []
+        if not 0 <= seq < len(sequences):
+            raise BevbuildError(
+                f"sample {i}: sequence_index {seq} outside attribute 'sequences'", self.path
+            )
         return {
-            "sequence": self.attrs["sequences"][seq],
+            "sequence": sequences[seq],
             "sequence_index": seq,
-            "frame": int(g["frame"][i]),
-            "pose": np.asarray(g["pose"][i]),
-            "augmentation": np.asarray(g["augmentation"][i]),
-            "copy": int(g["copy"][i]),
+            "frame": int(get("frame")),
+            "pose": get("pose"),
+            "augmentation": get("augmentation"),
+            "copy": int(get("copy")),
         }
 
 
@@ -321,10 +433,7 @@ def _make_torch_dataset():
             if self._store is None:
                 self._store = open_dataset(self.path)
             store = self._store
-            if store.mode == "counts":
-                raw = store.counts(i)
-            else:
-                raw = tuple(np.asarray(m[store._check(i)], np.float32) for m in store._maps)
+            raw = store.raw_maps(i)
             return tuple(downsample_sum(m.astype(np.float32), self.downsample) for m in raw)
 
         def _convert(self, m: np.ndarray) -> np.ndarray:
@@ -366,14 +475,16 @@ def __getattr__(name: str):
 # ---- validation ----------------------------------------------------------------------------
 
 
-def validate_dataset(path: str | Path, max_problems: int = 50) -> list[str]:
+def validate_dataset(path: str | Path, max_problems: int = 50, progress: bool = False) -> list[str]:
     """Every problem of a dataset, one line each; empty when valid. Streams by sample.
 
-    Checks the schema (attributes, arrays, shapes, dtypes, chunks), the embedding table
-    (unit rows, C x D as the attributes say, equal to the taxonomy's where it has the same
-    embedding model), the per-sample arrays (sequence index in range, originals and every
-    evaluation sample un-augmented, poses rigid), and each sample's maps: every cell observed
-    in x is observed in x*, counts of x* at least those of x, dense vectors unit or zero.
+    Checks the schema (attributes, arrays and their metadata, shapes, dtypes, chunks), the
+    embedding table (unit rows, C x D as the attributes say, equal to the taxonomy's where it
+    has the same embedding model), the per-sample arrays (sequence index in range, originals
+    and every evaluation sample un-augmented, poses rigid), and reads every chunk of each
+    sample's maps (`progress`: with a progress bar): a chunk that does not decode is a
+    problem of its own, and in the others every cell observed in x is observed in x*, counts
+    of x* at least those of x, dense vectors unit or zero.
     """
     path = Path(path)
     problems: list[str] = []
@@ -381,6 +492,13 @@ def validate_dataset(path: str | Path, max_problems: int = 50) -> list[str]:
     def bad(what: str) -> bool:
         problems.append(f"{path}: {what}")
         return len(problems) >= max_problems
+
+    def read(name: str, array, index=Ellipsis) -> np.ndarray | None:
+        try:
+            return _read(path, name, array, index)
+        except BevbuildError as exc:
+            bad(exc.message.split("; `bevbuild validate`")[0])
+            return None
 
     try:
         group = _open_group(path)
@@ -398,14 +516,15 @@ def validate_dataset(path: str | Path, max_problems: int = 50) -> list[str]:
     if mode not in MODES:
         return [f"{path}: attribute 'mode' is {mode!r}, not one of {MODES}"]
     grid, dim, names = attrs["grid_size"], attrs["dim"], attrs["class_names"]
-    keys = set(group.array_keys())
-    needed = {*map_names(mode), "embedding_table", *SAMPLE_ARRAYS}
-    for name in sorted(needed - keys):
-        bad(f"missing array {name!r}")
+    arrays, missing = _open_arrays(group, path, mode)
+    for what in missing:
+        bad(what)
     if problems:
         return problems
 
-    table = np.asarray(group["embedding_table"][...])
+    table = read("embedding_table", arrays["embedding_table"])
+    if table is None:
+        return problems
     if table.dtype != np.float32 or table.shape != (len(names), dim):
         bad(
             f"embedding_table is {table.dtype} {table.shape}, expected float32 "
@@ -417,55 +536,65 @@ def validate_dataset(path: str | Path, max_problems: int = 50) -> list[str]:
         bad("embedding_table rows are not unit vectors")
     _check_table_against_taxonomy(attrs, table, bad)
 
+    layout = _layout_problems(arrays, mode, grid, table.shape)
+    for what in layout:
+        bad(what)
+    if layout:
+        return problems
     p_name, f_name = map_names(mode)
-    depth, dtype = (len(names), np.uint16) if mode == "counts" else (dim, np.float16)
-    n = None
     for name in (p_name, f_name):
-        arr = group[name]
-        if arr.dtype != dtype or arr.ndim != 4 or arr.shape[1:] != (grid, grid, depth):
-            want = f"{np.dtype(dtype)} (N, {grid}, {grid}, {depth})"
-            bad(f"array {name!r} is {arr.dtype} {arr.shape}, expected {want}")
-            return problems
-        if tuple(arr.chunks) != (1, grid, grid, depth):
+        arr = arrays[name]
+        if tuple(arr.chunks) != (1, *arr.shape[1:]):
             bad(f"array {name!r} chunks are {arr.chunks}, expected one sample per chunk")
-        n = arr.shape[0] if n is None else n
-        if arr.shape[0] != n:
-            bad(f"arrays {p_name!r} and {f_name!r} hold different numbers of samples")
-            return problems
+    n = int(arrays[p_name].shape[0])
 
     per: dict[str, np.ndarray] = {}
-    for name, (dt, shape) in SAMPLE_ARRAYS.items():
-        arr = group[name]
-        if arr.dtype != np.dtype(dt) or arr.shape != (n, *shape):
-            want = f"{dt} {(n, *shape)}"
-            bad(f"array {name!r} is {arr.dtype} {arr.shape}, expected {want}")
-        else:
-            per[name] = np.asarray(arr[...])
+    for name in SAMPLE_ARRAYS:
+        values = read(name, arrays[name])
+        if values is not None:
+            per[name] = values
     if len(per) == len(SAMPLE_ARRAYS) and n:
         _check_sample_arrays(attrs, per, bad)
     if len(problems) >= max_problems:
         return problems
 
-    p_arr, f_arr = group[p_name], group[f_name]
-    for i in range(n or 0):
-        p, f = np.asarray(p_arr[i]), np.asarray(f_arr[i])
-        if mode == "counts":
-            seen_p, seen_f = p.any(axis=-1), f.any(axis=-1)
-            fewer = int(np.any(f < p, axis=-1).sum())
-            if fewer and bad(f"sample {i}: x* has fewer points than x in {fewer} cells"):
+    bar = contextlib.nullcontext(None)
+    if progress and n and sys.stdout.isatty():  # (a bar in a log file is noise)
+        from .progress import progress as progress_bar
+
+        bar = progress_bar(transient=True)
+    with bar as shown:
+        task = shown.add_task(f"reading {path.name}", total=n) if shown is not None else None
+        for i in range(n):
+            p, f = read(p_name, arrays[p_name], i), read(f_name, arrays[f_name], i)
+            if shown is not None:
+                shown.advance(task)
+            if len(problems) >= max_problems:
                 break
-        else:
-            pn = np.linalg.norm(p.astype(np.float32), axis=-1)
-            fn = np.linalg.norm(f.astype(np.float32), axis=-1)
-            seen_p, seen_f = pn > 0, fn > 0
-            off = (np.abs(pn[seen_p] - 1) > 1e-2).sum() + (np.abs(fn[seen_f] - 1) > 1e-2).sum()
-            if not (np.all(np.isfinite(pn)) and np.all(np.isfinite(fn))) or off:
-                if bad(f"sample {i}: cell vectors are neither unit nor zero"):
-                    break
-        lost = int(np.count_nonzero(seen_p & ~seen_f))
-        if lost and bad(f"sample {i}: {lost} cells observed in x are unobserved in x*"):
-            break
+            if p is None or f is None:
+                continue
+            if _check_maps(i, p, f, mode, bad):
+                break
     return problems
+
+
+def _check_maps(i: int, p: np.ndarray, f: np.ndarray, mode: str, bad) -> bool:
+    """The content checks of one sample's maps; True when the problem limit is reached."""
+    if mode == "counts":
+        seen_p, seen_f = p.any(axis=-1), f.any(axis=-1)
+        fewer = int(np.any(f < p, axis=-1).sum())
+        if fewer and bad(f"sample {i}: x* has fewer points than x in {fewer} cells"):
+            return True
+    else:
+        pn = np.linalg.norm(p.astype(np.float32), axis=-1)
+        fn = np.linalg.norm(f.astype(np.float32), axis=-1)
+        seen_p, seen_f = pn > 0, fn > 0
+        off = (np.abs(pn[seen_p] - 1) > 1e-2).sum() + (np.abs(fn[seen_f] - 1) > 1e-2).sum()
+        if not (np.all(np.isfinite(pn)) and np.all(np.isfinite(fn))) or off:
+            if bad(f"sample {i}: cell vectors are neither unit nor zero"):
+                return True
+    lost = int(np.count_nonzero(seen_p & ~seen_f))
+    return bool(lost and bad(f"sample {i}: {lost} cells observed in x are unobserved in x*"))
 
 
 def _check_sample_arrays(attrs: dict, per: dict[str, np.ndarray], bad) -> None:

@@ -7,27 +7,42 @@ from typing import Annotated
 
 import typer
 
+from . import resolve
+
 ORDER = 80
 
 
 def register(app: typer.Typer) -> None:
     @app.command(rich_help_panel="Inspect")
     def validate(
+        ctx: typer.Context,
         path: Annotated[Path, typer.Argument(help="A sequence folder (logs/<seq>) or a dataset.")],
     ) -> None:
         """Check a sensor-log directory or a BEV dataset; one line per problem, exit 2 if invalid.
+
+        A dataset is read whole, every chunk of every sample (with a progress bar): a damaged
+        chunk, a missing array or one whose metadata does not parse is a line of its own.
 
         [bold]Examples[/bold]
 
           bevbuild validate workspace/logs/town-000
           bevbuild validate workspace/bev/train.zarr
+          bevbuild validate predictions.zarr   (a bevbuild-pred/1 store, against -w's datasets)
         """
         from ..errors import BevbuildError
         from ..validation import validate_path
 
         if not path.exists():
             raise BevbuildError("no such file or directory", path)
-        kind, problems = validate_path(path)
+        from ..benchmark.predictions import is_predictions, validate_predictions
+
+        if is_predictions(path):  # checked against the workspace's datasets (-w, -p)
+            kind, problems = (
+                "bevbuild-pred/1 predictions",
+                validate_predictions(path, *resolve(ctx)),
+            )
+        else:
+            kind, problems = validate_path(path, progress=True)
         if problems:
             for line in problems:
                 typer.echo(line, err=True)
