@@ -59,8 +59,10 @@ def register(app: typer.Typer) -> None:
           bevbuild accumulate --executor ray --ray-address 10.0.0.1:6379
         """
         from ..accumulate import accumulate as run
+        from ..lock import hold
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        hold(ctx, ws, ws.bev)  # one writer per workspace; bev/ writable (bevbuild/lock.py)
         names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
         if ray_address is not None and executor is None:
             executor = "ray"

@@ -1,7 +1,8 @@
-"""`bevbuild benchmark`: best-of-N scoring of the model and the baselines."""
+"""`bevbuild benchmark`: best-of-N scoring of a predictor and the baselines (protocol 2)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated
 
 import typer
@@ -25,6 +26,22 @@ def register(app: typer.Typer) -> None:
                 "--model", help="Model folder under WORKSPACE/models/ (default: recipe's)."
             ),
         ] = None,
+        predictor: Annotated[
+            str | None,
+            typer.Option(
+                "--predictor",
+                help="Score this predictor instead of the trained model: module:attr, an"
+                " entry point of bevbuild.predictors, or present|nearest (default: the"
+                " recipe's [benchmark] predictor).",
+            ),
+        ] = None,
+        predictions: Annotated[
+            Path | None,
+            typer.Option(
+                "--predictions",
+                help="Score a bevbuild-pred/1 store of draws (docs/formats.md) instead.",
+            ),
+        ] = None,
         device: Annotated[
             str,
             typer.Option("--device", help="auto | cpu | cuda | cuda:N", rich_help_panel="Advanced"),
@@ -32,26 +49,43 @@ def register(app: typer.Typer) -> None:
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
-        """Score the model on every evaluation split, best of n = 1, 2, 4, …, N samples.
+        """Score a predictor on every evaluation split, best of n = 1, 2, 4, …, N samples
+        (protocol bevbuild-benchmark/2).
 
         Per query and mask (All: cells observed in x*; Unobs.: observed in x* but not in x)
-        the best-of-n IoU, mIoU and mean cosine similarity of the model and of the
-        baselines `present` (x itself) and `nearest` (each unobserved cell copies its
-        nearest observed one), as the paper's Tables 1–3; definitions in docs/metrics.md.
-        Writes WORKSPACE/reports/<model>/: results.json, table.md, best-of-n curves,
-        conditional samples (Figure 5) and unconditional samples (Figure 6).
+        the pooled best-of-n IoU (one draw per sample, chosen jointly over the queries), mIoU
+        and mean cosine similarity of the predictor and of the baselines `present` (x
+        itself) and `nearest` (each unobserved cell copies its nearest observed one), as the
+        paper's Tables 1–3; definitions in docs/metrics.md. The predictor is the trained
+        model, any object with sample(x, n) (--predictor; docs/benchmarking-your-model.md)
+        or a store of draws (--predictions). Writes WORKSPACE/reports/<name>/: results.json,
+        table.md, best-of-n curves, conditional samples (Figure 5) and unconditional samples
+        (Figure 6).
 
         [bold]Examples[/bold]
 
           bevbuild benchmark --samples 32
           bevbuild benchmark --samples 8 --model hvae-small
+          bevbuild benchmark --predictor mypkg.world_model:Predictor
+          bevbuild benchmark --predictions preds.zarr --samples 8
           bevbuild -w /data/ws -p paper benchmark --device cuda
         """
         from ..benchmark import benchmark, rich_tables
+        from ..benchmark.predictors import report_name
+        from ..lock import hold
 
         ws, recipe = resolve(ctx, workspace, pipeline)
-        results = benchmark(ws, recipe, samples=samples, model=model, device=device)
+        hold(ctx, ws, ws.root / "reports")  # before the scoring (bevbuild/lock.py)
+        results = benchmark(
+            ws,
+            recipe,
+            samples=samples,
+            model=model,
+            predictor=predictor,
+            predictions=predictions,
+            device=device,
+        )
         out = console()
         for table in rich_tables(results):
             out.print(table)
-        typer.echo(f"wrote {ws.report(results['model'])}/")
+        typer.echo(f"wrote {ws.report(report_name(results['model']))}/")

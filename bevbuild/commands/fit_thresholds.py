@@ -73,9 +73,11 @@ def register(app: typer.Typer) -> None:
           bevbuild fit-thresholds --split train --queries "road,road marking,sidewalk"
           bevbuild -w /data/ws -p paper fit-thresholds
         """
+        from ..lock import hold
         from ..thresholds import fit_thresholds
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        hold(ctx, ws, ws.root, ws.figures)  # before the fit, not after it (bevbuild/lock.py)
         names = None
         if queries is not None:
             names = [q.strip() for q in queries.split(",") if q.strip()]

@@ -79,11 +79,13 @@ def register(app: typer.Typer) -> None:
           bevbuild validate workspace/logs/town-010
         """
         from ..errors import BevbuildError
+        from ..lock import hold
         from ..recipe import SCENARIOS, SequenceSpec
         from ..world import generate_world as run
         from ..world.generate import default_sequences
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        hold(ctx, ws, ws.logs)  # one writer per workspace (bevbuild/lock.py)
         if scenario is not None and scenario not in SCENARIOS:
             raise BevbuildError(
                 f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})", "--scenario"

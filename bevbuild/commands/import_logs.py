@@ -59,8 +59,10 @@ def register(app: typer.Typer) -> None:
 
         from ..importers import ImportLogsWarning
         from ..importers import import_logs as run_import
+        from ..lock import hold
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        hold(ctx, ws, ws.logs)  # one writer per workspace (bevbuild/lock.py)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", ImportLogsWarning)
             summary = run_import(ws, recipe, src, fmt.value, sequence=sequence, progress=not quiet)

@@ -52,9 +52,11 @@ def register(app: typer.Typer) -> None:
         """
         import json
 
+        from ..lock import hold
         from ..pipeline import run
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        hold(ctx, ws, ws.logs, ws.bev, ws.figures, ws.root / "models", ws.root / "reports")
         out = console()
         out.print(f"pipeline {recipe.name!r} ({recipe.source}) in {ws.root}")
         results = run(ws, recipe, force=force, start=start, until=until, log=out.print)

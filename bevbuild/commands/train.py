@@ -57,9 +57,12 @@ def register(app: typer.Typer) -> None:
           bevbuild --pipeline paper train
           torchrun --standalone --nproc_per_node 4 -m bevbuild.cli train
         """
+        from ..lock import hold
         from ..model.train import is_main_process, train
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        if is_main_process():  # under torchrun rank 0 writes, and locks, for all
+            hold(ctx, ws, ws.model(recipe.model.name).parent)
         out_dir = train(
             ws,
             recipe,

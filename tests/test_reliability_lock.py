@@ -1,0 +1,215 @@
+"""One writer per workspace, and outputs that cannot be written refused before the work
+(issue 18, items 7 and 10)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import tomli_w
+from _fixtures_bench import bench_make_workspace
+
+from bevbuild import lock
+from bevbuild.cli import main
+from bevbuild.errors import BevbuildError
+
+RECIPE = {
+    "name": "lock-test",
+    "splits": {"train": ["train-seq"], "urban": ["urban-seq"]},
+    "thresholds": {"queries": ["road", "sidewalk"]},
+}
+
+
+@pytest.fixture
+def ws(tmp_path):
+    return bench_make_workspace(tmp_path / "ws", train=4, evaluation=2, grid=16)
+
+
+@pytest.fixture
+def recipe(tmp_path):
+    path = tmp_path / "recipe.toml"
+    path.write_text(tomli_w.dumps(RECIPE))
+    return str(path)
+
+
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: "), err
+    return err
+
+
+def _holder(root: Path) -> subprocess.Popen:
+    """Another process that takes the workspace lock and keeps it until killed."""
+    code = (
+        "import sys, time; from bevbuild.lock import acquire; acquire(sys.argv[1]);"
+        " print('held', flush=True); time.sleep(120)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code, str(root)], stdout=subprocess.PIPE)
+    assert proc.stdout.readline().strip() == b"held"
+    return proc
+
+
+def test_a_second_writer_is_refused_and_readers_are_not(ws, recipe, capsys):
+    holder = _holder(ws.root)
+    try:
+        for command in (["fit-thresholds"], ["accumulate"], ["run", "--until", "thresholds"]):
+            assert main(["-w", str(ws.root), "-p", recipe, *command]) == 2
+            assert f"workspace is in use by PID {holder.pid}" in _one_line_error(capsys)
+        assert not ws.thresholds.exists()
+        # A stage that only reads takes no lock.
+        assert main(["validate", str(ws.dataset("urban"))]) == 0
+        capsys.readouterr()
+    finally:
+        holder.kill()
+        holder.wait()
+    # SIGKILL left the lock file behind: its process is gone, so the lock is stale.
+    held = json.loads((ws.root / lock.LOCK_NAME).read_text())
+    assert held["pid"] == holder.pid
+    assert main(["-w", str(ws.root), "-p", recipe, "fit-thresholds"]) == 0
+    assert ws.thresholds.is_file()
+    assert not (ws.root / lock.LOCK_NAME).exists()  # released when the command ended
+
+
+def test_the_stale_lock_rule(tmp_path):
+    import socket
+
+    root = tmp_path / "ws"
+    root.mkdir()
+    path = root / lock.LOCK_NAME
+    me = socket.gethostname()
+    parent = os.getppid()  # a live process that holds no lock
+
+    def held_by(**holder):
+        path.write_text(json.dumps({"host": me, "command": "bevbuild run", **holder}))
+
+    held_by(pid=parent, started_ticks=lock._start_time(parent))
+    with pytest.raises(BevbuildError, match=f"in use by PID {parent}"):
+        lock.acquire(root)
+    held_by(pid=parent, started_ticks="1")  # that PID now belongs to a later process
+    taken = lock.acquire(root)
+    assert json.loads(path.read_text())["pid"] == os.getpid()
+    lock.release(taken)
+    assert not path.exists()
+    held_by(pid=parent, host="another-host")  # cannot be checked from here: in use
+    with pytest.raises(BevbuildError, match="on another-host"):
+        lock.acquire(root)
+    path.write_text("{")  # half-written by a writer that is just starting: in use
+    with pytest.raises(BevbuildError, match="in use by another process"):
+        lock.acquire(root)
+    os.utime(path, (0, 0))  # ... or left long ago by a crash: stale
+    lock.release(lock.acquire(root))
+
+
+def test_two_concurrent_writers_one_wins(tmp_path):
+    """Both race for the lock; exactly one gets it, the other gets the one-line refusal."""
+    root = tmp_path / "ws"
+    code = (
+        "import sys, time; from bevbuild.lock import acquire; from bevbuild.errors import"
+        " BevbuildError\ntry:\n    acquire(sys.argv[1]); print('got', flush=True);"
+        " time.sleep(3)\nexcept BevbuildError as e:\n    print('refused', e, flush=True)"
+    )
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code, str(root)], stdout=subprocess.PIPE)
+        for _ in range(2)
+    ]
+    outs = sorted(p.communicate(timeout=120)[0].decode().split()[0] for p in procs)
+    assert outs == ["got", "refused"]
+
+
+# ---- write failures, before the work ---------------------------------------------------------
+
+
+def test_a_workspace_that_is_a_file_is_one_line_error(tmp_path, recipe, capsys):
+    path = tmp_path / "ws"
+    path.write_text("not a folder")
+    for command in (["generate-world", "-q"], ["fit-thresholds"], ["train", "-q"]):
+        assert main(["-w", str(path), "-p", recipe, *command]) == 2
+        assert "the workspace is not a directory" in _one_line_error(capsys)
+    assert path.read_text() == "not a folder"
+
+
+@pytest.mark.parametrize(
+    ("command", "blocked"),
+    [
+        (["accumulate"], "bev"),
+        (["generate-world", "-q"], "logs"),
+        (["fit-thresholds"], "figures"),
+        (["train", "-q"], "models"),
+        (["run"], "bev"),
+    ],
+)
+def test_an_output_folder_that_is_a_file_fails_before_the_work(
+    ws, recipe, capsys, command, blocked
+):
+    target = ws.root / blocked
+    if target.is_dir():
+        shutil.rmtree(target)
+    target.write_text("in the way")
+    assert main(["-w", str(ws.root), "-p", recipe, *command]) == 2
+    err = _one_line_error(capsys)
+    assert "is a file, not a folder" in err and f"{blocked}" in err
+    assert not ws.thresholds.exists()  # fit-thresholds did not fit first and fail after
+    assert target.read_text() == "in the way"
+
+
+def _read_only_run(root: Path, args: list[str]) -> subprocess.CompletedProcess:
+    """`bevbuild ARGS` with `root` on a read-only file system. As root (for whom permission
+    bits do not apply) the folder is bind-mounted read-only in a private mount namespace, so
+    writes fail with EROFS as on a read-only disk; otherwise its mode is made r-x."""
+    cli = [sys.executable, "-m", "bevbuild.cli", *args]
+    if os.geteuid() != 0:
+        root.chmod(0o555)
+        try:
+            return subprocess.run(cli, capture_output=True, text=True, timeout=300)
+        finally:
+            root.chmod(0o755)
+    if shutil.which("unshare") is None:
+        pytest.skip("running as root without unshare: cannot make a read-only folder")
+    script = 'mount --bind "$1" "$1" && mount -o remount,ro,bind "$1" && shift && exec "$@"'
+    probe = subprocess.run(
+        ["unshare", "-m", "sh", "-c", script, "sh", str(root), "true"], capture_output=True
+    )
+    if probe.returncode != 0:
+        pytest.skip(f"no private mount namespace here ({probe.stderr.decode().strip()})")
+    return subprocess.run(
+        ["unshare", "-m", "sh", "-c", script, "sh", str(root), *cli],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_a_read_only_workspace_fails_at_once_in_one_line(ws, recipe):
+    before = sorted(p.name for p in ws.root.iterdir())
+    done = _read_only_run(ws.root, ["-w", str(ws.root), "-p", recipe, "fit-thresholds"])
+    err = done.stderr.strip()
+    assert done.returncode == 2, err
+    assert len(err.splitlines()) == 1 and "the workspace is not writable" in err
+    assert sorted(p.name for p in ws.root.iterdir()) == before
+    # A read-only workspace can still be read.
+    done = _read_only_run(ws.root, ["validate", str(ws.dataset("urban"))])
+    assert done.returncode == 0, done.stderr
+
+
+def test_check_writable_probes_and_leaves_nothing(tmp_path):
+    lock.check_writable(tmp_path / "a" / "b", tmp_path)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "f").write_text("x")
+    with pytest.raises(BevbuildError, match="inside a file"):
+        lock.check_writable(tmp_path / "f" / "sub")
+
+
+def test_ctrl_c_releases_the_lock(ws, recipe, capsys, monkeypatch):
+    import bevbuild.thresholds as th
+
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(th, "write_histograms", interrupt)
+    assert main(["-w", str(ws.root), "-p", recipe, "fit-thresholds"]) == 130
+    assert not (ws.root / lock.LOCK_NAME).exists()
