@@ -44,7 +44,8 @@ APPENDIX_A = [
     ("guard rail", "structural", "static"),
 ]
 
-PAPER = Path(__file__).resolve().parents[2] / "shared" / "paper"
+# The paper's Appendix A, carried verbatim so the check runs in a clean clone.
+APPENDIX_A_TEXT = Path(__file__).parent / "data" / "paper_appendix_a.txt"
 
 
 @pytest.fixture(scope="module")
@@ -57,10 +58,8 @@ def test_carla_equals_appendix_a(carla):
     assert [c.levels for c in carla.classes] == APPENDIX_A
 
 
-@pytest.mark.skipif(not PAPER.is_dir(), reason="the paper text is not beside the checkout")
 def test_transcription_matches_paper_text():
-    text = "\n".join(p.read_text() for p in PAPER.glob("*.txt"))
-    section = text[text.index("Appendix A. Semantic Taxonomy") : text.index("Appendix B.")]
+    section = APPENDIX_A_TEXT.read_text()
     rows = re.findall(
         r"^\| *([a-z][a-z ]*?) *\| *([a-z][a-z ]*?) *\| *([a-z][a-z ]*?) *\|$", section, flags=re.M
     )
