@@ -48,7 +48,7 @@ def deskew_points(xyz: np.ndarray, t: np.ndarray, delta: np.ndarray, period: flo
     return out.astype(np.float32)
 
 
-def kiss_icp_config(max_range: float, threads: int = 0, deskew: bool = False):
+def kiss_icp_config(max_range: float, threads: int = 1, deskew: bool = False):
     from kiss_icp.config import load_config
 
     config = load_config(None)
@@ -79,7 +79,7 @@ class KissOdometry:
     sweep's motion to the sweep's start, the log's pose convention.
     """
 
-    def __init__(self, max_range: float, threads: int = 0, deskew: bool = False):
+    def __init__(self, max_range: float, threads: int = 1, deskew: bool = False):
         from kiss_icp.kiss_icp import KissICP
 
         self.icp = KissICP(kiss_icp_config(max_range, threads, deskew))
@@ -139,7 +139,7 @@ class Open3dOdometry:
 
 
 def make_odometry(
-    method: str, max_range: float, threads: int = 0, deskew_period: float | None = None
+    method: str, max_range: float, threads: int = 1, deskew_period: float | None = None
 ):
     if method == "kiss-icp":
         return KissOdometry(max_range, threads, deskew=bool(deskew_period))
@@ -154,7 +154,7 @@ def estimate_poses(
     max_range: float,
     mount_height: float,
     *,
-    threads: int = 0,
+    threads: int = 1,
     deskew_period: float | None = None,
     select: Callable[[object], np.ndarray] | None = None,
     on_frame: Callable[[object], None] | None = None,
@@ -164,7 +164,9 @@ def estimate_poses(
     (default: `non_ground` by the sensor's ground plane). With `deskew_period` (s, the sweep
     period) raw sweeps are motion-compensated by their point times (KISS-ICP; Open3D ICP
     registers sweeps as they are, frame to frame, as the paper did). `on_frame(frame)` is
-    called for each, after registration."""
+    called for each, after registration. `threads`: KISS-ICP's registration threads; 1 (the
+    default) gives the same poses to the last bit on every run, 0 (all cores) does not: its
+    multi-threaded reductions add up in a varying order (poses differ by up to ~1e-14)."""
     odo = make_odometry(method, max_range, threads, deskew_period)
     poses: list[np.ndarray] = []
     for frame in frames:

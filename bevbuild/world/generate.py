@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import BevbuildError
 from ..recipe import Recipe, SensorConfig, SequenceSpec
 
-WORLD_VERSION = 1  # bump when the same spec would give other bytes
+WORLD_VERSION = 2  # bump when the same spec would give other bytes
 FIGURE_NAME = "topdown.png"
 
 

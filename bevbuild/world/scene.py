@@ -21,11 +21,13 @@ from .roads import DIRS, OPPOSITE, Edge, LineType, RoadLayout, lane_points
 # CARLA 0.9.15 semantic tags
 ROAD, SIDEWALK, BUILDING, WALL, FENCE, POLE, TRAFFIC_LIGHT, TRAFFIC_SIGN = 1, 2, 3, 4, 5, 6, 7, 8
 VEGETATION, TERRAIN, PEDESTRIAN, CAR, TRUCK, BUS, STATIC = 9, 10, 12, 14, 15, 16, 20
-ROAD_MARKING, GROUND, GUARD_RAIL = 24, 25, 28
+ROAD_MARKING, GROUND, BRIDGE, GUARD_RAIL = 24, 25, 26, 28
 
 TERRAIN_DROP = 0.05  # terrain below the road surface
 MARKING_LIFT = 0.01
 CURB_HEIGHT = 0.15
+# thickness of runs along roads (m): a fence's mesh panels, a wall, a guard rail's W-beam
+RUN_THICKNESS = {FENCE: 0.05, WALL: 0.25, GUARD_RAIL: 0.1}
 MARKING_WIDTH = {LineType.STRIPED: 0.12, LineType.CONTINUOUS: 0.12, LineType.CONTINUOUS_LINE: 0.15}
 
 
@@ -221,6 +223,34 @@ def wall_strip(ground: Ground, lane, s, lat, z0, z1):
     hi = np.concatenate([xy, (g + z1)[..., None]], -1)
     v = np.stack([lo, hi], 2).reshape(-1, 3)
     return v, strip_triangles(k, m)
+
+
+def wall_slab(ground: Ground, lane, s, lat, z0, z1, thickness):
+    """A run with thickness: both faces at lat ± thickness / 2, its top, and its two ends."""
+    h = thickness / 2
+    parts = [
+        wall_strip(ground, lane, s, lat - h, z0, z1),
+        wall_strip(ground, lane, s, lat + h, z0, z1),
+        surface_strip(ground, lane, s, lat - h, lat + h, z1),
+    ]
+    s = np.atleast_2d(s)
+    ends = np.concatenate([s[:, :1], s[:, :1], s[:, -1:], s[:, -1:]], 1)  # (k, 4): two per end
+    xy0, _ = lane_points(lane, ends, lat - h)
+    xy1, _ = lane_points(lane, ends, lat + h)
+    g = ground.height(xy0[..., 0], xy0[..., 1])
+    z = np.where(np.arange(4) % 2 == 0, z0, z1) + g
+    quad = np.stack([xy0, xy1], 2)  # (k, 4, 2, 2): per end, bottom/top rows, two faces
+    v = np.concatenate([quad, np.broadcast_to(z[..., None, None], (*z.shape, 2, 1))], -1)
+    v = v.reshape(-1, 3)  # per strip: 8 vertices (end a bottom 0,1, top 2,3; end b 4..7)
+    cap = np.array([[0, 1, 3], [0, 3, 2], [4, 5, 7], [4, 7, 6]])
+    t = (cap[None] + 8 * np.arange(s.shape[0])[:, None, None]).reshape(-1, 3)
+    parts.append((v, t))
+    vs, ts, n = [], [], 0
+    for pv, pt in parts:
+        vs.append(pv)
+        ts.append(pt + n)
+        n += len(pv)
+    return np.concatenate(vs), np.concatenate(ts)
 
 
 def samples(s0: float, s1: float, step: float) -> np.ndarray:
@@ -593,8 +623,11 @@ class WorldBuilder:
             v, t, _ = boxes(cx, cy, lo, hi, length + 2 * proud, width + 2 * proud, yaw)
             self.mb.add(v, t, BUILDING, inst)
 
-    def vertical_run(self, edge: Edge, d, z0, z1, label, post_every=0.0, s0=None, s1=None):
-        """A fence, wall or rail along an edge, with posts every `post_every` metres."""
+    def vertical_run(
+        self, edge: Edge, d, z0, z1, label, post_every=0.0, s0=None, s1=None, post=(0.1, 0.0)
+    ):
+        """A fence, wall or rail along an edge, RUN_THICKNESS[label] thick, with posts every
+        `post_every` metres; post = (size, offset outward of the run's centre line)."""
         s0 = edge.s0 if s0 is None else s0
         s1 = edge.s1 if s1 is None else s1
         s = self._clip_s(edge.lane, s0, s1)
@@ -602,14 +635,16 @@ class WorldBuilder:
             return
         inst = self.mb.new_instances(1)
         lat = edge.side * (edge.offset + d)
-        self.mb.add(*wall_strip(self.ground, edge.lane, s, lat, z0, z1), label, inst)
+        slab = wall_slab(self.ground, edge.lane, s, lat, z0, z1, RUN_THICKNESS[label])
+        self.mb.add(*slab, label, inst)
         xy, h = lane_points(edge.lane, s, lat)
         self.occ.mark(xy[:, 0], xy[:, 1])
         if post_every > 0:
+            size, offset = post
             ps = np.arange(s[0], s[-1], post_every)
-            (pxy), ph = lane_points(edge.lane, ps, lat)
+            (pxy), ph = lane_points(edge.lane, ps, lat + edge.side * offset)
             pz = self.ground.height(pxy[:, 0], pxy[:, 1])
-            v, t, _ = boxes(pxy[:, 0], pxy[:, 1], pz - 0.1, pz + z1 + 0.05, 0.1, 0.1, ph)
+            v, t, _ = boxes(pxy[:, 0], pxy[:, 1], pz - 0.1, pz + z1 + 0.05, size, size, ph)
             self.mb.add(v, t, label, inst)
 
     def scatter_trees(self, density_per_ha: float, rng, near: float = 140.0) -> None:
@@ -846,17 +881,22 @@ class WorldBuilder:
         self.mb.add(np.column_stack([pts, z]), [[0, 1, 3], [0, 3, 2]], ROAD_MARKING)
 
     def highway(self) -> None:
+        """Median barrier or rails with lights, W-beam guard rails on 2 m posts along the
+        shoulders, delineator posts every 50 m, marker signs every 100 m, lights along the
+        verges where the median has none, sign gantries and overpasses every 0.5-1 km, and the
+        verges (`_verge`)."""
         lay = self.layout
         rng = self.rng(2)
         edges = [e for e in lay.edges if e.kind in ("shoulder", "verge")]
+        median_lights = bool(rng.random() < 0.7)
         for e in [e for e in lay.edges if e.kind == "median"]:
             if lay.median_wall:
                 self.vertical_run(e, 0.0, 0.0, 0.9, WALL)
             else:
-                for d in (-0.7, 0.7):
-                    self.vertical_run(e, d, 0.55, 0.85, GUARD_RAIL, 4.0)
+                for d in (-0.7, 0.7):  # posts on the median side of each beam
+                    self.vertical_run(e, d, 0.5, 0.81, GUARD_RAIL, 2.0, post=(0.15, -d / 3.5))
             s = self._clip_s(e.lane, e.s0, e.s1)
-            if s is not None and rng.random() < 0.7:
+            if s is not None and median_lights:
                 ps = np.arange(s[0] + 10, s[-1], 48.0)
                 xy, h = self.edge_points(e, ps, 0.0)
                 for side in (1, -1):
@@ -866,17 +906,75 @@ class WorldBuilder:
             if length < 10:
                 continue
             rail_d = 0.6 if e.kind == "shoulder" else 0.9
-            self.vertical_run(e, rail_d, 0.55, 0.85, GUARD_RAIL, 4.0)
+            self.vertical_run(e, rail_d, 0.5, 0.81, GUARD_RAIL, 2.0, post=(0.15, 0.2))
+            self._roadside(e, rng, rail_d, lights=not median_lights)
             self._verge(e, rng, start=rail_d + 1.5)
+        self._spans(rng)
         self.scatter_trees(1.5, rng, near=110.0)
+
+    def _roadside(self, e: Edge, rng, rail_d: float, lights: bool) -> None:
+        """Behind a shoulder's rail: delineator posts (50 m), marker signs (100 m), lights."""
+        s = self._clip_s(e.lane, e.s0, e.s1)
+        if s is None:
+            return
+        phase = float(rng.uniform(0, 50))
+        xy, _ = self.edge_points(e, np.arange(s[0] + phase, s[-1], 50.0), rail_d + 0.4)
+        self.poles(xy[:, 0], xy[:, 1], 1.0, radius=0.08)
+        xy, h = self.edge_points(e, np.arange(s[0] + phase + 25, s[-1], 100.0), rail_d + 0.6)
+        self.signs(xy[:, 0], xy[:, 1], h, rng, height=1.3)
+        if lights:
+            ps = np.arange(s[0] + float(rng.uniform(0, 40)), s[-1], float(rng.uniform(38, 55)))
+            xy, h = self.edge_points(e, ps, rail_d + 1.2)
+            self.street_lights(xy[:, 0], xy[:, 1], h - e.side * np.pi / 2, 10.0)
+
+    def _spans(self, rng) -> None:
+        """Sign gantries (legs beside both carriageways and in the median, a beam with boards
+        over the lanes) and overpasses (a deck on abutments and a median pier), one every
+        500-1000 m along the median."""
+        for e in [e for e in self.layout.edges if e.kind == "median"]:
+            s = self._clip_s(e.lane, e.s0, e.s1)
+            if s is None:
+                continue
+            at = float(s[0] + rng.uniform(150, 500))
+            while at < s[-1] - 20:
+                self._span(e, at, rng)
+                at += float(rng.uniform(500, 1000))
+
+    def _span(self, e: Edge, at: float, rng) -> None:
+        # median centre to 2 m beyond the rails: half the median, three lanes, the shoulder
+        half = e.offset + 2.5 * e.lane.width + 2.5 + 2.0
+        (cx, cy), h = self.edge_points(e, at, 0.0)
+        across = float(h) + e.side * np.pi / 2  # from the forward carriageway to the other
+        ux, uy = math.cos(across), math.sin(across)
+        z = float(self.ground.height(cx, cy))
+        inst = self.mb.new_instances(1)
+        if rng.random() < 0.6:  # a gantry
+            d = np.array([-half, 0.0, half])
+            v, t, _ = boxes(cx + d * ux, cy + d * uy, z - 0.2, z + 7.6, 0.5, 0.5, h)
+            self.mb.add(v, t, POLE, inst)
+            v, t, _ = boxes(cx, cy, z + 6.8, z + 7.6, 2 * half + 0.5, 0.6, across)
+            self.mb.add(v, t, POLE, inst)
+            for side in (-1, 1):
+                c = side * half / 2
+                v, t, _ = boxes(cx + c * ux, cy + c * uy, z + 5.0, z + 7.4, 0.15, 9.0, h)
+                self.mb.add(v, t, TRAFFIC_SIGN, inst)
+        else:  # an overpass: abutments beyond both verges, a median pier, the deck
+            d = np.array([-half - 2.0, half + 2.0])
+            v, t, _ = boxes(cx + d * ux, cy + d * uy, z - 0.5, z + 6.0, 14.0, 1.5, h)
+            self.mb.add(v, t, BRIDGE, inst)
+            v, t, _ = boxes(cx, cy, z - 0.2, z + 5.6, 3.0, 1.2, h)
+            self.mb.add(v, t, BRIDGE, inst)
+            v, t, _ = boxes(cx, cy, z + 5.6, z + 6.9, 2 * half + 30.0, 12.0, across)
+            self.mb.add(v, t, BRIDGE, inst)
+        self.occ.mark(cx + np.array([-half, half]) * ux, cy + np.array([-half, half]) * uy)
 
     def _verge(self, e: Edge, rng, start: float) -> None:
         """Bushes, trees, a fence or noise wall, signs and the odd building beyond an edge."""
         length = e.s1 - e.s0
-        s = np.sort(rng.uniform(e.s0, e.s1, int(length / 6)))
+        s = np.sort(rng.uniform(e.s0, e.s1, int(length / 4)))
         xy, _ = self.edge_points(e, s, start + rng.uniform(0.5, 6, len(s)))
         self.bushes(xy[:, 0], xy[:, 1], rng)
-        s = np.sort(rng.uniform(e.s0, e.s1, int(length / 9)))
+        s = np.sort(rng.uniform(e.s0, e.s1, int(length / 6)))
         xy, _ = self.edge_points(e, s, start + rng.uniform(6, 30, len(s)))
         self.trees(xy[:, 0], xy[:, 1], rng, scale=float(rng.uniform(1.0, 1.4)))
         if length > 60:
@@ -884,8 +982,10 @@ class WorldBuilder:
             for a in pieces:
                 b = min(a + 150.0, e.s1)
                 kind = rng.random()
-                if kind < 0.25:
-                    self.vertical_run(e, start + 1.0, 0.0, 3.5, WALL, 0.0, a, b)
+                if kind < 0.25:  # a noise barrier: panels between H-beams every 4 m
+                    height = float(rng.uniform(3.0, 4.5))
+                    post = (0.25, -0.25)  # the beams stand proud on the road side
+                    self.vertical_run(e, start + 1.0, 0.0, height, WALL, 4.0, a, b, post)
                 elif kind < 0.75:
                     self.vertical_run(e, start + rng.uniform(8, 16), 0.0, 1.8, FENCE, 3.0, a, b)
         s = np.arange(e.s0 + rng.uniform(20, 120), e.s1 - 5, rng.uniform(150, 300))

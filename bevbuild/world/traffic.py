@@ -2,7 +2,11 @@
 
 The ego is a highway-env `IDMVehicle` following the layout's route (it keeps its distance to
 the vehicle ahead, and slows for curves and turns: its target speed is capped so that it
-reaches each curve at sqrt(a_lat · radius), a_lat = 3.5 m/s², braking at 2 m/s²). Traffic is
+reaches each curve at min(sqrt(a_lat · radius), yaw_rate · radius), a_lat = 3 m/s² and
+yaw_rate = 0.5 rad/s, braking at 2 m/s²; on a road of several lanes it moves to the lane that
+leads into its next road). Every vehicle steers within what a car can do: its yaw rate is at
+most min(0.7 rad/s, 4 m/s² / speed) (highway-env's controller alone turned the ego by 140°/s
+at a junction and changed lanes with 30 m/s² of lateral acceleration). Traffic is
 IDM/MOBIL vehicles (cars, trucks, buses) that pick a random road at every junction; a fixed
 number of them is kept around the ego: vehicles far behind are removed and new ones appear
 beyond the sensor range.
@@ -25,7 +29,10 @@ from .lidar import DynamicObjects
 from .roads import RoadLayout, lane_points, lane_radius, successors
 from .scene import BUS, CAR, CURB_HEIGHT, PEDESTRIAN, TRUCK, VEHICLE_SIZE
 
-LATERAL_ACCEL = 3.5  # m/s², for curve speeds
+LATERAL_ACCEL = 3.0  # m/s², the speed planned for curves: sqrt(a R) ...
+YAW_RATE = 0.5  # rad/s, ... and at most YAW_RATE R
+MAX_LATERAL_ACCEL = 4.0  # m/s², what steering may ever ask (lane changes, corrections)
+MAX_YAW_RATE = 0.7  # rad/s (40°/s), likewise
 BRAKING = 2.0  # m/s², before curves
 SIDEWALK_LIFT = CURB_HEIGHT
 VEHICLE_INSTANCE0 = 1_000_000  # instance ids of traffic vehicles start here
@@ -77,10 +84,35 @@ class Car(IDMVehicle):
         self.lane = net.get_lane(best)
 
     def act(self, action=None) -> None:
-        if self is not self.traffic.ego and len(self.route) < 3:
+        if self is self.traffic.ego:
+            self._route_lane()
+        elif len(self.route) < 3:
             self.traffic.extend_route(self)
         self.target_speed = min(self.cruise, self._curve_speed())
         super().act(action)
+        if "steering" in self.action:
+            self.action["steering"] = self._limit_steering(self.action["steering"])
+
+    def _limit_steering(self, steering: float) -> float:
+        """The steering angle clipped so that the yaw rate of highway-env's bicycle model,
+        speed sin(beta) / (length / 2) with tan(beta) = tan(steering) / 2, stays within
+        min(MAX_YAW_RATE, MAX_LATERAL_ACCEL / speed)."""
+        speed = max(float(self.speed), 1.0)
+        rate = min(MAX_YAW_RATE, MAX_LATERAL_ACCEL / speed)
+        sin_beta = min(1.0, rate * self.LENGTH / 2 / speed)
+        limit = math.atan(2 * math.tan(math.asin(sin_beta)))
+        return float(np.clip(steering, -limit, limit))
+
+    def _route_lane(self) -> None:
+        """On a road of several lanes, aim for the lane whose end meets the next road of the
+        route (a left turn leaves from the inner lane): a lane change well before the turn."""
+        a, b, i = self.target_lane_index
+        route = self.route or []
+        if self.lane_index[:2] != (a, b) or len(route) < 2 or route[0][:2] != (a, b):
+            return
+        lane = self.traffic.route_lane(a, b, route[1][1])
+        if lane is not None and lane != i:
+            self.target_lane_index = (a, b, lane)
 
     def lane_distance_to(self, other, lane=None) -> float:
         # Past the switch to the next road, measure gaps along it: projected on the lane being
@@ -114,9 +146,11 @@ class Car(IDMVehicle):
 
 
 def _curve_limit(radius: float, distance: float) -> float:
+    """The speed from which a curve of `radius` this far ahead is reached at its own limit."""
     if not math.isfinite(radius):
         return math.inf
-    return math.sqrt(LATERAL_ACCEL * radius + 2 * BRAKING * distance)
+    at_curve = min(LATERAL_ACCEL * radius, (YAW_RATE * radius) ** 2)
+    return math.sqrt(at_curve + 2 * BRAKING * distance)
 
 
 class NearRoad(Road):
@@ -213,6 +247,7 @@ class Traffic:
         self.road = NearRoad(network=layout.network, np_random=np.random.default_rng([seed, 0x7B]))
         self._radius: dict = {}
         self._succ: dict = {}
+        self._route_lane: dict = {}
         self.time = 0.0
         self.next_id = 0
         net = layout.network
@@ -245,6 +280,24 @@ class Traffic:
         if road not in self._succ:
             self._succ[road] = successors(self.layout.network, road)
         return self._succ[road]
+
+    def route_lane(self, a: str, b: str, c: str) -> int | None:
+        """The lane of road (a, b) whose end is nearest a lane start of road (b, c) (None: a
+        single lane, or one as near as another)."""
+        key = (a, b, c)
+        if key not in self._route_lane:
+            lanes = self.layout.network.graph[a][b]
+            nxt = self.layout.network.graph.get(b, {}).get(c, [])
+            best = None
+            if len(lanes) > 1 and nxt:
+                starts = np.array([lane_points(n, 0.0)[0] for n in nxt])
+                ends = np.array([lane_points(ln, ln.length)[0] for ln in lanes])
+                gap = np.linalg.norm(ends[:, None] - starts[None], axis=2).min(axis=1)
+                order = np.argsort(gap, kind="stable")
+                if gap[order[1]] > gap[order[0]] + 0.5:
+                    best = int(order[0])
+            self._route_lane[key] = best
+        return self._route_lane[key]
 
     def extend_route(self, car: Car) -> None:
         """Extend a traffic vehicle's route by a random next road (none at a dead end)."""
