@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 import zlib
 from pathlib import Path
@@ -145,7 +144,9 @@ def accumulate(
     if executor == "ray":
         threads = 1  # a Ray task holds one CPU
     else:
-        threads = max(1, (os.cpu_count() or 1) // workers) if workers > 1 else 0
+        # one registration thread: KISS-ICP's multi-threaded reductions give poses that differ
+        # by ~1e-14 from run to run; the workers run sequences in parallel instead
+        threads = 1
     partial = pipeline.Partial(ws.bev)
     ws_abs = Path(ws.root).absolute()  # paths for the tasks: a Ray worker runs elsewhere
 
@@ -361,6 +362,7 @@ def accumulate(
     }
     if progress:
         print_tables(result)
+    warn_fallback(entries)
     return result
 
 
@@ -419,6 +421,27 @@ def _odometry_entry(r: dict, method: str, cfg) -> tuple[dict, np.ndarray | None]
     return entry, poses
 
 
+def odometry_fallback(entries: dict[str, dict]) -> list[str]:
+    """Sorted names of the sequences whose estimated poses were flagged and replaced by the
+    log's ground truth (`on_bad_odometry = "gt"`)."""
+    return sorted(n for n, e in entries.items() if e["method"] != "gt" and e["used"] == "gt")
+
+
+def warn_fallback(entries: dict[str, dict]) -> None:
+    """Say on stderr, whatever the progress setting, which sequences fell back to ground truth:
+    a dataset built from them was not built by the pipeline's odometry."""
+    names = odometry_fallback(entries)
+    if not names:
+        return
+    from rich.console import Console
+
+    worst = ", ".join(f"{n} ({entries[n]['rel_translation_pct']:.2f} %)" for n in names)
+    Console(stderr=True, highlight=False).print(
+        f"[bold red]warning:[/] odometry fell back to ground-truth poses for {len(names)} "
+        f"sequence(s): {worst}; the datasets record them in attribute `odometry_fallback`"
+    )
+
+
 def _attrs(recipe, tax, cfg, split, seqs, method, entries, dynamic, mode) -> dict:
     from .. import __version__
 
@@ -434,6 +457,7 @@ def _attrs(recipe, tax, cfg, split, seqs, method, entries, dynamic, mode) -> dic
         "recipe_hash": accumulate_hash(recipe),
         "version": __version__,
         "excluded": [s for s in seqs if entries.get(s, {}).get("used") == "excluded"],
+        "odometry_fallback": odometry_fallback({s: entries[s] for s in seqs if s in entries}),
         "odometry": {s: entries[s] for s in seqs if s in entries},
         "filters": {
             "max_height_m": cfg.max_height_m,
