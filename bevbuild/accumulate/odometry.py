@@ -5,10 +5,12 @@ has ground truth they are anchored at its first pose, so both live in the same w
 
 Only non-ground points are registered: planar ground defeats scan matching (the ring pattern
 moves with the sensor). Ground is semantic where the log has it: the classes that are members
-of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*). Without
-semantics, the points within 0.3 m of the sensor's ground plane z = -mount_height. The
-semantic test follows slopes and keeps the base of every wall; on a sloping generated town
-the plane test let the rising road through and KISS-ICP drifted (21 % against 0.6 %).
+of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*). Where
+labels do not say (an import without labels: every point `unlabeled`, so the semantic test
+keeps every point of a sweep; or a taxonomy without ground classes), Patchwork++ finds the
+ground geometrically (`ground_removal.py`). Both follow slopes and keep the base of every
+wall; on a sloping generated town the plane test z = -mount_height (`non_ground`) let the
+rising road through and KISS-ICP drifted (21 % against 0.6 %).
 
 Errors against ground truth:
 - ATE: root mean square of the translation differences after the rigid (rotation and
@@ -160,17 +162,25 @@ def estimate_poses(
     on_frame: Callable[[object], None] | None = None,
 ) -> np.ndarray:
     """(N, 4, 4) sensor->world poses relative to the first sweep, streaming over `frames`
-    (objects with `.xyz` and `.t`). `select(frame)` is the (N,) mask of the points to register
-    (default: `non_ground` by the sensor's ground plane). With `deskew_period` (s, the sweep
+    (objects with `.xyz` and `.t`). `select(frame)` is the (N,) mask of the points to register;
+    without `select`, or for a sweep where it keeps every point (labels that mark nothing as
+    ground), Patchwork++ removes the ground. With `deskew_period` (s, the sweep
     period) raw sweeps are motion-compensated by their point times (KISS-ICP; Open3D ICP
     registers sweeps as they are, frame to frame, as the paper did). `on_frame(frame)` is
     called for each, after registration. `threads`: KISS-ICP's registration threads; 1 (the
     default) gives the same poses to the last bit on every run, 0 (all cores) does not: its
     multi-threaded reductions add up in a varying order (poses differ by up to ~1e-14)."""
     odo = make_odometry(method, max_range, threads, deskew_period)
+    geometric = None  # Patchwork++, made on the first sweep whose labels say nothing
     poses: list[np.ndarray] = []
     for frame in frames:
-        keep = select(frame) if select is not None else non_ground(frame.xyz, mount_height)
+        keep = select(frame) if select is not None else None
+        if keep is None or keep.all():  # no point labelled ground: find it geometrically
+            if geometric is None:
+                from .ground_removal import PatchworkGround
+
+                geometric = PatchworkGround(mount_height, max_range)
+            keep = geometric.mask(frame.xyz)
         poses.append(odo.register(frame.xyz[keep], frame.t[keep]))
         if on_frame is not None:
             on_frame(frame)
