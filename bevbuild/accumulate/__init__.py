@@ -11,6 +11,7 @@ for open-vocabulary logs); the training split augmented. Modules:
 - `samples`: present frames and their windows.
 - `bev`: the fine world map and the binning.
 - `augment`: rotation, translation, zoom and quadratic warp of point coordinates.
+- `memory`: what a task needs, checked before anything is allocated.
 - `pipeline`: the streaming per-sequence work, in a process pool.
 """
 
@@ -75,6 +76,7 @@ def accumulate(
     from ..taxonomy import Taxonomy
     from . import pipeline
     from .augment import IDENTITY, sample_augmentations
+    from .memory import check_fits
     from .samples import TooShort, select_windows, travelled
 
     t_start = time.perf_counter()
@@ -140,6 +142,14 @@ def accumulate(
 
     bar = _Bars(progress)
     workers, executor, ray_address = resolve_settings(cfg, workers, executor, ray_address)
+    check_fits(  # before any work: a grid that cannot fit leaves no bev/.partial behind
+        cfg.grid_size,
+        len(tax) if mode == "counts" else tax.dim,
+        1 + (cfg.augment.copies if "train" in split_names else 0),
+        mode,
+        1 if executor == "ray" else workers,
+        recipe.source,
+    )
     run = {"workers": workers, "executor": executor, "ray_address": ray_address}
     if executor == "ray":
         threads = 1  # a Ray task holds one CPU
