@@ -184,3 +184,117 @@ def test_kiss_icp_on_a_generated_town(request):
         }
     )
     assert result["has_gt"] and result["errors"]["rel_translation_pct"] < 1.0, result["errors"]
+
+
+def test_kiss_icp_gives_the_same_poses_to_the_last_bit_on_every_run(scene_log):
+    """#18 item 12: one registration thread by default, so a seed gives one dataset."""
+    runs = [estimate_poses(scene_log, "kiss-icp", 60.0, 1.8, select=_semantic_select())]
+    runs.append(estimate_poses(scene_log, "kiss-icp", 60.0, 1.8, select=_semantic_select()))
+    assert runs[0].tobytes() == runs[1].tobytes()
+
+
+def _accumulate_kiss(root, acc_workspace, **accumulate_section):
+    import shutil
+
+    from _fixtures_accumulate import acc_recipe_dict
+
+    from bevbuild.accumulate import accumulate
+    from bevbuild.recipe import parse_recipe
+    from bevbuild.workspace import Workspace
+
+    src, _ = acc_workspace
+    shutil.copytree(src / "logs", root / "logs")
+    recipe = acc_recipe_dict(poses="kiss-icp", workers=2, **accumulate_section)
+    recipe["accumulate"]["augment"] = {"copies": 0}
+    accumulate(Workspace(root), parse_recipe(recipe, "test"), progress=False)
+    return root / "bev"
+
+
+def test_accumulate_with_kiss_icp_writes_the_same_bytes_twice(acc_workspace, tmp_path):
+    import zarr
+
+    stores = [_accumulate_kiss(tmp_path / k, acc_workspace) for k in ("a", "b")]
+    for split in ("train", "eval"):
+        a, b = (zarr.open_group(str(s / f"{split}.zarr"), mode="r") for s in stores)
+        for name in ("pose", "present", "future"):
+            assert a[name][:].tobytes() == b[name][:].tobytes(), (split, name)
+        assert a.attrs["odometry_fallback"] == [] == b.attrs["odometry_fallback"]
+
+
+def test_ground_truth_fallback_is_recorded_and_said_loudly(acc_workspace, tmp_path, capfd):
+    import zarr
+
+    # a bound no estimate meets: every sequence falls back to its ground truth
+    bev = _accumulate_kiss(
+        tmp_path, acc_workspace, max_rel_translation_pct=1e-9, on_bad_odometry="gt"
+    )
+    err = capfd.readouterr().err
+    assert "fell back to ground-truth poses for 3 sequence(s)" in err
+    assert all(name in err for name in ("acc-a", "acc-b", "acc-c"))
+    assert zarr.open_group(str(bev / "train.zarr"), mode="r").attrs["odometry_fallback"] == [
+        "acc-a",
+        "acc-b",
+    ]
+    assert zarr.open_group(str(bev / "eval.zarr"), mode="r").attrs["odometry_fallback"] == ["acc-c"]
+
+
+def _kitti_layout_from(log: LogReader, root, frames: int):
+    """A SemanticKITTI sequence folder without labels/ holding a log's first sweeps."""
+    from _fixtures_import import KITTI_TR_00
+
+    (root / "velodyne").mkdir(parents=True)
+    for i in range(frames):
+        xyz = log[i].xyz
+        scan = np.hstack([xyz, np.zeros((len(xyz), 1), np.float32)]).astype("<f4")
+        scan.tofile(root / "velodyne" / f"{i:06d}.bin")
+    camera = KITTI_TR_00 @ log.poses[:frames] @ np.linalg.inv(KITTI_TR_00)
+    np.savetxt(root / "poses.txt", camera[:, :3, :4].reshape(frames, 12), "%.12e")
+    np.savetxt(root / "times.txt", 0.1 * np.arange(frames), "%.6e")
+    p0 = " ".join(["0.0"] * 12)
+    tr = " ".join(f"{v:.12e}" for v in KITTI_TR_00[:3, :4].reshape(-1))
+    (root / "calib.txt").write_text(f"P0: {p0}\nP1: {p0}\nP2: {p0}\nP3: {p0}\nTr: {tr}\n")
+
+
+def test_an_import_without_labels_registers_without_its_ground(request, tmp_path):
+    """Labels that say nothing (every point `unlabeled`): Patchwork++ removes the ground,
+    checked against the generator's labels, and KISS-ICP tracks the import."""
+    import warnings
+
+    from bevbuild.accumulate.ground_removal import PatchworkGround
+    from bevbuild.accumulate.pipeline import odometry_task
+    from bevbuild.importers import import_logs
+    from bevbuild.recipe import parse_recipe
+    from bevbuild.taxonomy import Taxonomy
+    from bevbuild.workspace import Workspace
+
+    town = LogReader(request.getfixturevalue("town_log"))
+    ground_ids = [1, 2, 10, 24, 25]  # road, sidewalk, terrain, road marking, ground (CARLA)
+    patchwork = PatchworkGround(1.8, 80.0)
+    for i in (0, 100, 200):
+        f = town[i]
+        keep, truth = patchwork.mask(f.xyz), ~np.isin(f.label, ground_ids)
+        assert (keep == truth).mean() > 0.85
+        assert (keep & ~truth).sum() < 0.1 * (~truth).sum()  # little ground is left in
+    frames = 150
+    _kitti_layout_from(town, tmp_path / "src" / "00", frames)
+    ws = Workspace(tmp_path / "ws")
+    recipe = parse_recipe({"taxonomy": "semantickitti", "splits": {"val": ["00"]}}, "<test>")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no labels (test split?)"
+        import_logs(ws, recipe, tmp_path / "src" / "00", "semantickitti", progress=False)
+    imported = LogReader(ws.log("00"))
+    assert len(imported) == frames and (imported[0].label == imported[0].label[0]).all()
+    result = odometry_task(
+        {
+            "name": "00",
+            "log": str(ws.log("00")),
+            "method": "kiss-icp",
+            "threads": 1,
+            "num_classes": len(Taxonomy.load("semantickitti")),
+            "taxonomy": "semantickitti",
+            "filter_dynamic": False,
+            "max_per_class": 1000,
+            "seed": 0,
+        }
+    )
+    assert result["errors"]["rel_translation_pct"] < 1.5, result["errors"]
