@@ -32,3 +32,23 @@ def nearest(x):
         ii = torch.as_tensor(ii, device=x.device)
         jj = torch.as_tensor(jj, device=x.device)
     return x[:, ii, jj]
+
+
+class Present:
+    """The `present` baseline as a predictor (docs/benchmarking-your-model.md): one draw, x."""
+
+    deterministic = True  # one draw is every draw: the benchmark asks for n = 1
+
+    def sample(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        """(B, D, H, W) -> (B, n, D, H, W), every draw x (a view, no copy)."""
+        return present(x)[:, None].expand(-1, n, -1, -1, -1)
+
+
+class Nearest:
+    """The `nearest` baseline as a predictor: one draw, `nearest(x)` per map."""
+
+    deterministic = True
+
+    def sample(self, x: torch.Tensor, n: int) -> torch.Tensor:
+        filled = torch.stack([nearest(m) for m in x])
+        return filled[:, None].expand(-1, n, -1, -1, -1)

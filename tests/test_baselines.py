@@ -43,3 +43,15 @@ def test_nearest_on_torch_matches_numpy_and_handles_empty_maps():
 def test_present_is_x_itself():
     x = torch.from_numpy(_map(seed=1))
     assert torch.equal(present(x), x)
+
+
+def test_baseline_predictors_draw_the_baseline_for_every_map_of_a_batch():
+    from bevbuild.baselines import Nearest, Present
+
+    x = torch.from_numpy(np.stack([_map(seed=s) for s in range(3)]))
+    for predictor, fill in ((Present(), present), (Nearest(), nearest)):
+        draws = predictor.sample(x, 4)
+        assert draws.shape == (3, 4, *x.shape[1:]) and predictor.deterministic
+        for b in range(3):
+            for k in range(4):
+                assert torch.equal(draws[b, k], fill(x[b]))

@@ -1,8 +1,11 @@
-"""benchmark: best-of-N scoring of methods against x*, the report, and the stage's errors."""
+"""benchmark: protocol 2 for any predictor (the baselines, the HVAE, a predictor from outside
+the package, an entry point, a predictions store), each against an independent computation
+from the raw zarr arrays with torchmetrics; results.json, the report and the stage's errors."""
 
 from __future__ import annotations
 
 import json
+import textwrap
 
 import numpy as np
 import pytest
@@ -18,274 +21,468 @@ from torchmetrics.classification import BinaryJaccardIndex
 
 from bevbuild import benchmark as bm
 from bevbuild.baselines import nearest
+from bevbuild.benchmark.split import content_hash, evenly_spaced
 from bevbuild.cli import main
 from bevbuild.taxonomy import Taxonomy
 from bevbuild.thresholds import fit_thresholds
 
 QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
 
+# A predictor defined outside the package: draw j is the (pooled) x shifted by 1 - j coarse
+# cells along W (draw 1 is x itself), so the best-of-n selection has work to do.
+ROLL_MODULE = """
+import torch
+
+
+class Roll:
+    downsample = 2
+
+    def sample(self, x, n):
+        return torch.stack([torch.roll(x, shifts=1 - j, dims=-1) for j in range(n)], dim=1)
+
+
+class RollFine(Roll):
+    downsample = 1
+
+
+def make_fine():
+    return RollFine()
+"""
+
+
+def _roll(x: np.ndarray, j: int) -> np.ndarray:
+    """The Roll predictor's draw j of a (D, h, w) map, independently (numpy)."""
+    return np.roll(x, 1 - j, axis=-1)
+
 
 @pytest.fixture(scope="module")
 def scored_ws(tmp_path_factory):
-    """A workspace with datasets and fitted thresholds, and the scoring inputs."""
-    ws = bench_make_workspace(tmp_path_factory.mktemp("bm"))
-    recipe = bench_recipe()
-    fit_thresholds(ws, recipe, progress=False)
-    return ws, recipe, bm._inputs(ws, recipe, QUERIES)
+    """A workspace with datasets and fitted thresholds (tests must not write to it)."""
+    ws = bench_make_workspace(tmp_path_factory.mktemp("bm"), train=12, evaluation=5, grid=16)
+    fit_thresholds(ws, bench_recipe(), progress=False)
+    return ws
 
 
-class _Recorder:
-    """The evaluation pairs, remembering the last x* read so a test method can use it."""
-
-    def __init__(self, pairs):
-        self.pairs, self.future = pairs, None
-        self.mode, self.embedding_table = pairs.mode, pairs.embedding_table
-
-    def __len__(self):
-        return len(self.pairs)
-
-    def __getitem__(self, i):
-        present, future = self.pairs[i]
-        self.future = torch.einsum("chw,cd->dhw", future, self.embedding_table)
-        return present, future
+@pytest.fixture
+def roll_module(tmp_path, monkeypatch):
+    """`rollmod` importable from a folder outside the package, as if on PYTHONPATH."""
+    folder = tmp_path / "thirdparty"
+    folder.mkdir()
+    (folder / "rollmod.py").write_text(ROLL_MODULE)
+    monkeypatch.syspath_prepend(str(folder))
+    return folder
 
 
-def _independent(ws, thresholds, fill=None):
-    """Per query and mask: the mean IoU (%) of x (or fill(x)) against x* over the samples
-    whose union is non-empty, each IoU by torchmetrics, and the mean cosine; from raw zarr."""
-    g = zarr.open_group(str(ws.dataset("urban")), mode="r")
+def _ws_copy(ws, tmp_path):
+    return bench_copy_workspace(ws, tmp_path / "ws")
+
+
+def _recipe_file(tmp_path, **benchmark):
+    config = {"samples": 4, "figures": 1, **benchmark}
+    bench_recipe(benchmark=config).write_resolved(tmp_path)
+    return str(tmp_path / "recipe.toml")
+
+
+# ---- the independent computation ---------------------------------------------------------------
+
+
+def _dense(counts: np.ndarray, table: np.ndarray) -> np.ndarray:
+    d = counts.astype(np.float64) @ table
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
+
+
+def _pool_counts(counts: np.ndarray, f: int) -> np.ndarray:
+    h, w, c = counts.shape
+    return counts.astype(np.float64).reshape(h // f, f, w // f, f, c).sum(axis=(1, 3))
+
+
+def _protocol2(ws, split, draws_of, f=1, n_values=(1, 2, 4), indices=None):
+    """Protocol 2 from the raw zarr arrays: draws_of(sample, x pooled (D, h, w)) -> (N, D, h, w)
+    draws; upsampled nearest by f; joint selection by hand; pooled IoU by torchmetrics'
+    BinaryJaccardIndex fed every cell of the split at once. Returns {mask: {query: [per n]}},
+    {mask: [mIoU per n]} in percent (None: absent)."""
+    g = zarr.open_group(str(ws.dataset(split)), mode="r")
     table = np.asarray(g["embedding_table"][:], np.float64)
+    thresholds = json.loads(ws.thresholds.read_text())["queries"]
     tax = Taxonomy.load("carla")
-
-    def dense(counts):
-        d = counts.astype(np.float64) @ table
-        n = np.linalg.norm(d, axis=-1, keepdims=True)
-        return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
-
-    iou = {q: {"all": [], "unobs": []} for q in QUERIES}
-    cos = {"all": [], "unobs": []}
-    for i in range(g["future"].shape[0]):
-        x, xs = dense(g["present"][i]), dense(g["future"][i])
-        if fill is not None:
-            x = fill(x.transpose(2, 0, 1)).transpose(1, 2, 0)
+    e = np.stack([tax.query_embedding(q) for q in QUERIES]).astype(np.float64)
+    tau = np.array([thresholds[q]["tau"] for q in QUERIES])
+    indices = range(g["future"].shape[0]) if indices is None else indices
+    truth, preds, masks = [], [], {"all": [], "unobs": []}
+    for s in indices:
+        xs = _dense(g["future"][s], table)
+        x = _dense(g["present"][s], table)
+        pooled = _dense(_pool_counts(g["present"][s], f), table).transpose(2, 0, 1)
+        draws = np.asarray(draws_of(s, pooled), np.float64)
+        draws = draws.repeat(f, axis=-2).repeat(f, axis=-1).transpose(0, 2, 3, 1)
+        norm = np.linalg.norm(draws, axis=-1, keepdims=True)
+        draws = np.divide(draws, norm, out=np.zeros_like(draws), where=norm > 0)
         seen = np.any(xs != 0, -1)
-        masks = {"all": seen, "unobs": seen & ~np.any(dense(g["present"][i]) != 0, -1)}
-        for mask, m in masks.items():
-            cos[mask].append(np.einsum("hwd,hwd->hw", x, xs)[m].mean())
-            for q in QUERIES:
-                e, tau = tax.query_embedding(q), thresholds["queries"][q]["tau"]
-                t, p = torch.from_numpy(xs @ e > tau)[m], torch.from_numpy(x @ e > tau)[m]
-                if (t | p).any():
-                    iou[q][mask].append(BinaryJaccardIndex()(p.int(), t.int()).item())
-    iou = {q: {k: 100 * np.mean(v) if v else None for k, v in d.items()} for q, d in iou.items()}
-    return iou, {k: float(np.mean(v)) for k, v in cos.items()}
+        masks["all"].append(seen)
+        masks["unobs"].append(seen & ~np.any(x != 0, -1))
+        truth.append(xs @ e.T > tau)  # (H, W, Q)
+        preds.append(draws @ e.T > tau)  # (N, H, W, Q)
+    q_range = range(len(QUERIES))
+    seen_all = list(zip(truth, masks["all"], strict=True))
+    present = [any((t[..., k] & m).any() for t, m in seen_all) for k in q_range]
+
+    def iou(p, t):
+        return BinaryJaccardIndex()(torch.from_numpy(p).int(), torch.from_numpy(t).int()).item()
+
+    chosen = {}
+    for n in n_values:
+        picks = []
+        for p, t, m in zip(preds, truth, masks["all"], strict=True):
+            scores = []
+            for d in range(min(n, len(p))):
+                per = [
+                    iou(p[d][m][:, k], t[m][:, k]) if (p[d][m][:, k] | t[m][:, k]).any() else 1.0
+                    for k in q_range
+                    if present[k]
+                ]
+                scores.append(np.mean(per) if per else 0.0)
+            picks.append(int(np.argmax(scores)))  # the first maximum
+        chosen[n] = picks
+    out, miou = {}, {}
+    for mask in ("all", "unobs"):
+        out[mask], rows = {}, []
+        for k, q in enumerate(QUERIES):
+            vals = []
+            for n in n_values:
+                t = np.concatenate([t[mm][:, k] for t, mm in zip(truth, masks[mask], strict=True)])
+                p = np.concatenate(
+                    [p[c][mm][:, k] for p, c, mm in zip(preds, chosen[n], masks[mask], strict=True)]
+                )
+                vals.append(100 * iou(p, t) if t.any() else None)
+            out[mask][q] = vals
+            rows.append(vals)
+        miou[mask] = [
+            None
+            if all(r[j] is None for r in rows)
+            else float(np.mean([r[j] for r in rows if r[j] is not None]))
+            for j in range(len(n_values))
+        ]
+    return out, miou
 
 
-def _score(scored_ws, methods, samples=4, pairs=None, keep=0):
-    ws, _, inputs = scored_ws
-    pairs = pairs or bm._open_pairs(ws.dataset("urban"), 1)
-    return bm.score_split(pairs, methods, inputs, samples, table=bm._table(pairs), keep=keep)
+def _assert_equal(method: dict, ref, tol=1e-3):
+    iou, miou = ref
+    for mask in ("all", "unobs"):
+        for q in QUERIES:
+            for got, want in zip(method["iou"][q][mask], iou[mask][q], strict=True):
+                assert (got is None) == (want is None), (q, mask)
+                if want is not None:
+                    assert got == pytest.approx(want, abs=tol), (q, mask)
+        for got, want in zip(method["miou"][mask], miou[mask], strict=True):
+            assert (got is None) == (want is None)
+            if want is not None:
+                assert got == pytest.approx(want, abs=tol)
 
 
-@pytest.mark.parametrize("baseline", ["present", "nearest"])
-def test_baselines_score_as_an_independent_torchmetrics_computation(scored_ws, baseline):
-    ws, _, inputs = scored_ws
-    summary, _ = _score(scored_ws, {baseline: (bm.baseline_methods()[baseline], True)})
-    got = summary[baseline]
-    iou, cos = _independent(ws, inputs.thresholds, nearest if baseline == "nearest" else None)
+# ---- baselines and protocol predictors -------------------------------------------------------
+
+
+def test_baselines_score_as_an_independent_protocol_2_computation(scored_ws, tmp_path):
+    ws = _ws_copy(scored_ws, tmp_path)
+    results = bm.benchmark(ws, bench_recipe(benchmark={"samples": 4, "figures": 0}),
+                           predictor="nearest", progress=False)  # fmt: skip
+    methods = results["splits"]["urban"]["methods"]
+    assert set(methods) == {"nearest", "present"}
+    _assert_equal(methods["present"], _protocol2(ws, "urban", lambda s, x: x[None]))
+    ref = _protocol2(ws, "urban", lambda s, x: nearest(x)[None])
+    _assert_equal(methods["nearest"], ref)
+    for q in QUERIES:  # one draw: the same value for every n
+        assert len(set(methods["nearest"]["iou"][q]["all"])) == 1
+    assert all(methods["present"]["iou"][q]["unobs"][0] in (0.0, None) for q in QUERIES)
+    assert methods["present"]["cosine"]["unobs"] == 0.0
+
+
+def test_a_predictor_drawing_present_scores_exactly_the_present_baseline(scored_ws, tmp_path):
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = bench_recipe(benchmark={"samples": 8, "figures": 0})
+    reader = bm.stage.SplitReader(ws.dataset("urban"))
+    inputs = bm.stage.read_inputs(ws, recipe, QUERIES)
+
+    def copies(_i, x, _start, k):  # n identical draws, not declared deterministic
+        return x[:, None].expand(-1, k, -1, -1, -1)
+
+    methods = [
+        bm.scoring.Method("copies", copies),
+        bm.scoring.predictor_method("present", bm.predictors.baseline("present")),
+    ]
+    summary, _, _ = bm.scoring.score_split(reader, methods, inputs.queries, 8, list(range(5)))
+    got, want = summary["copies"], summary["present"]
     for q in QUERIES:
         for mask in ("all", "unobs"):
-            ref = iou[q][mask]
-            values = got["iou"][q][mask]
-            assert len(values) == 3 and len(set(values)) == 1  # deterministic: same for all n
-            if ref is None:
-                assert values[0] is None
-            else:
-                assert values[0] == pytest.approx(ref, abs=1e-3)
-    for mask in ("all", "unobs"):
-        assert got["cosine"][mask] == pytest.approx(cos[mask], abs=1e-5)
-        valid = [got["iou"][q][mask][0] for q in QUERIES if got["iou"][q][mask][0] is not None]
-        assert got["miou"][mask][0] == pytest.approx(np.mean(valid), abs=1e-3)
-    if baseline == "present":  # unobserved cells are zero vectors: never members
-        assert all(got["iou"][q]["unobs"][0] in (0.0, None) for q in QUERIES)
-        assert got["cosine"]["unobs"] == 0.0
+            assert got["iou"][q][mask] == want["iou"][q][mask]
+    assert got["miou"] == want["miou"]
+    assert got["cosine"] == pytest.approx(want["cosine"], abs=1e-5)
 
 
-def test_an_oracle_scores_100_and_best_of_n_takes_the_best_draw(scored_ws, monkeypatch):
-    ws, _, _ = scored_ws
-    pairs = _Recorder(bm._open_pairs(ws.dataset("urban"), 1))
-    present = bm.baseline_methods()["present"]
+def test_predictor_from_outside_the_package_scored_from_the_cli(
+    scored_ws, tmp_path, roll_module, capsys
+):
+    """`bevbuild benchmark --predictor rollmod:Roll`: downsample 2, so x is pooled and the
+    draws are upsampled; its numbers equal the independent protocol-2 computation."""
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = _recipe_file(tmp_path)
+    assert main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictor", "rollmod:Roll"]) == 0
+    out = capsys.readouterr().out
+    assert "model n = 1" in out and "rollmod:Roll" in out
+    results = json.loads((ws.report("rollmod-Roll") / "results.json").read_text())
+    assert results["model"] == "rollmod:Roll" and results["downsample"] == 2
+    assert results["predictor"]["class"] == "rollmod.Roll"
+    ref = _protocol2(ws, "urban", lambda s, x: np.stack([_roll(x, j) for j in range(4)]), f=2)
+    _assert_equal(results["splits"]["urban"]["methods"]["rollmod:Roll"], ref)
+    # The selection matters: best of 4 beats the first draw on this predictor.
+    miou = results["splits"]["urban"]["methods"]["rollmod:Roll"]["miou"]["all"]
+    assert miou[-1] > miou[0]
+    lat = results["splits"]["urban"]["methods"]["rollmod:Roll"]["latency"]
+    assert lat["one_map"] > 0 and lat["batched_per_map"] > 0 and lat["n"] == 4
 
-    def oracle(_inp, _x, n):
-        return pairs.future[None, None].expand(-1, n, -1, -1, -1)
 
-    drawn = {"k": 0}
+def test_a_zero_argument_factory_and_an_entry_point_name_a_predictor(
+    scored_ws, tmp_path, roll_module, monkeypatch
+):
+    dist = roll_module / "rollpreds-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: rollpreds\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[bevbuild.predictors]\nroll-fine = rollmod:RollFine\n")
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = bench_recipe(benchmark={"samples": 2, "figures": 0})
+    by_ep = bm.benchmark(ws, recipe, predictor="roll-fine", progress=False)
+    by_factory = bm.benchmark(ws, recipe, predictor="rollmod:make_fine", progress=False)
+    a = by_ep["splits"]["urban"]["methods"]["roll-fine"]
+    b = by_factory["splits"]["urban"]["methods"]["rollmod:make_fine"]
+    assert a["iou"] == b["iou"] and by_ep["downsample"] == 1
+    ref = _protocol2(ws, "urban", lambda s, x: np.stack([_roll(x, j) for j in range(2)]),
+                     n_values=(1, 2))  # fmt: skip
+    _assert_equal(a, ref)
+    assert (ws.report("roll-fine") / "results.json").is_file()
 
-    def alternating(_inp, x, n):
-        # Draw j (counted over the whole sample, across chunks) is x for j < 3, else x*.
-        out = []
-        for _ in range(n):
-            out.append(x[0] if drawn["k"] % 8 < 3 else pairs.future)
-            drawn["k"] += 1
-        return torch.stack(out)[None]
 
-    methods = {
-        "oracle": (oracle, False),
-        "present": (present, True),
-        "alternating": (alternating, False),
+def test_predictions_store_round_trip_equals_the_predictor(scored_ws, tmp_path, roll_module):
+    """export-inputs -> a third party writes draws with zarr -> validate -> benchmark
+    --predictions gives the numbers of --predictor on the same draws."""
+    from rollmod import RollFine
+
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = _recipe_file(tmp_path, max_samples=4)
+    args = ["-w", str(ws.root), "-p", recipe]
+    assert main([*args, "export-inputs", "--split", "urban", str(tmp_path / "in.zarr")]) == 0
+    inputs = zarr.open_group(str(tmp_path / "in.zarr"), mode="r")
+    assert inputs.attrs["format"] == "bevbuild-inputs/1"
+    assert inputs.attrs["dataset_fingerprint"] == content_hash(ws.dataset("urban"))
+    ids = inputs["sample_id"][:]
+    assert ids.tolist() == evenly_spaced(5, 4)
+    # The third party: float16 x in, float16 draws out (S, N, H, W, D), ids in another order.
+    root = zarr.open_group(str(tmp_path / "pred.zarr"), mode="w", zarr_format=3)
+    root.attrs.update({"format": "bevbuild-pred/1", "name": "roll-offline"})
+    group = root.create_group("urban")
+    group.attrs["dataset_fingerprint"] = inputs.attrs["dataset_fingerprint"]
+    order = np.arange(len(ids))[::-1]
+    x = torch.from_numpy(inputs["present"][:][order].astype(np.float32)).permute(0, 3, 1, 2)
+    draws = RollFine().sample(x, 4).permute(0, 1, 3, 4, 2).numpy().astype(np.float16)
+    group.create_array("draws", data=draws)
+    group.create_array("sample_id", data=ids[order].astype(np.int64))
+    assert main([*args, "validate", str(tmp_path / "pred.zarr")]) == 0
+    assert main([*args, "benchmark", "--predictions", str(tmp_path / "pred.zarr")]) == 0
+    stored = json.loads((ws.report("roll-offline") / "results.json").read_text())
+    assert main([*args, "benchmark", "--predictor", "rollmod:RollFine"]) == 0
+    live = json.loads((ws.report("rollmod-RollFine") / "results.json").read_text())
+    a = stored["splits"]["urban"]["methods"]["roll-offline"]
+    b = live["splits"]["urban"]["methods"]["rollmod:RollFine"]
+    for q in QUERIES:  # float16 maps: equal up to a cell's rounding at τ
+        for mask in ("all", "unobs"):
+            for u, v in zip(a["iou"][q][mask], b["iou"][q][mask], strict=True):
+                assert (u is None) == (v is None) and (u is None or abs(u - v) < 0.5)
+    assert stored["splits"]["urban"]["samples"] == 4
+
+
+def test_validate_names_what_is_wrong_with_a_predictions_store(scored_ws, tmp_path, capsys):
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = _recipe_file(tmp_path)
+    fingerprint = content_hash(ws.dataset("urban"))
+
+    def store(name, shape=(5, 2, 16, 16, 384), ids=range(5), fp=fingerprint):
+        root = zarr.open_group(str(tmp_path / name), mode="w", zarr_format=3)
+        root.attrs["format"] = "bevbuild-pred/1"
+        g = root.create_group("urban")
+        g.attrs["dataset_fingerprint"] = fp
+        g.create_array("draws", shape=shape, dtype="float16")
+        g.create_array("sample_id", data=np.asarray(list(ids), np.int64))
+        return str(tmp_path / name)
+
+    cases = {
+        store("shape.zarr", shape=(5, 2, 16, 384)): "expected (S, N, H, W, D)",
+        store("dim.zarr", shape=(5, 2, 16, 16, 8)): "D = 8, the dataset's embeddings 384",
+        store("grid.zarr", shape=(5, 2, 5, 5, 384)): "5x5 cells",
+        store("ids.zarr", shape=(4, 2, 16, 16, 384), ids=range(4)): "missing [4]",
+        store("fp.zarr", fp="0123"): "dataset_fingerprint '0123'",
     }
-    summary, _ = _score(scored_ws, methods, samples=8, pairs=pairs)
-    for q in QUERIES:
-        assert summary["oracle"]["iou"][q]["all"] == [100.0] * 4
-        alt, base = summary["alternating"]["iou"][q]["all"], summary["present"]["iou"][q]["all"]
-        # n = 1, 2: only x drawn so far; n = 4, 8: x* among the draws.
-        assert alt[:2] == pytest.approx(base[:2]) and alt[2:] == [100.0, 100.0]
-    assert summary["oracle"]["cosine"]["all"] == pytest.approx(1.0, abs=1e-6)
-    assert summary["oracle"]["seconds_per_sample"] >= 0
-    # Drawing in chunks of 3 maps gives the same result.
-    monkeypatch.setattr(bm, "MAP_BUDGET_BYTES", 3 * 4 * 384 * 32 * 32)
-    drawn["k"] = 0
-    chunked, _ = _score(scored_ws, methods, samples=8, pairs=pairs)
-    assert chunked["alternating"]["iou"] == summary["alternating"]["iou"]
+    for path, message in cases.items():
+        assert main(["-w", str(ws.root), "-p", recipe, "validate", path]) == 2
+        err = capsys.readouterr().err
+        assert message in err, (path, err)
+        assert "Traceback" not in err
+        rc = main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictions", path])
+        err = capsys.readouterr().err
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and message in err
+    good = store("good.zarr")
+    assert main(["-w", str(ws.root), "-p", recipe, "validate", good]) == 0
+    assert "valid bevbuild-pred/1" in capsys.readouterr().out
+    # Two draws stored, eight asked for.
+    rc = main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictions", good, "-n", "8"])
+    assert rc == 2 and "holds 2 draws per sample" in capsys.readouterr().err
 
 
-def test_the_report_has_the_table_layout_and_figures(scored_ws, tmp_path):
-    ws, recipe, inputs = scored_ws
-    methods = {k: (m, True) for k, m in bm.baseline_methods().items()}
-    summary, examples = _score(scored_ws, methods, samples=32, keep=2)
-    results = {
-        "samples": 32,
-        "n_values": [1, 2, 4, 8, 16, 32],
-        "model": "baselines",
-        "queries": QUERIES,
-        "splits": {"urban": {"samples": 6, "methods": summary}},
+def test_bad_predictor_specs_are_one_line_errors(scored_ws, tmp_path, roll_module, capsys):
+    ws = _ws_copy(scored_ws, tmp_path)
+    (roll_module / "badmod.py").write_text(
+        "import torch\nclass Wrong:\n    def sample(self, x, n):\n        return x\n"
+    )
+    recipe = _recipe_file(tmp_path)
+    cases = {
+        "nosuch": "no predictor 'nosuch'",
+        "nosuchmod:X": "cannot import 'nosuchmod'",
+        "rollmod:Nope": "has no attribute 'Nope'",
+        "rollmod:torch": "has no sample(x, n) method",
+        "badmod:Wrong": "returned draws of shape (1, 384, 16, 16), expected (1, 4, 384, 16, 16)",
     }
-    table = bm._table(bm._open_pairs(ws.dataset("urban"), 1))
-    bm.write_report(tmp_path / "r", recipe, results, inputs, {"urban": examples}, table)
-    md = (tmp_path / "r" / "table.md").read_text().splitlines()
-    head = next(line for line in md if line.startswith("| query"))
-    assert head.split("|")[3:-1] == [
-        " n = 1 ", " n = 2 ", " n = 4 ", " n = 8 ", " n = 16 ", " n = 32 ", " present ", " nearest "
-    ]  # fmt: skip
-    rows = [line for line in md if line.startswith("| ") and "---" not in line][1:]
-    assert len(rows) == 2 * (len(QUERIES) + 1)  # a row per query and mask, plus mIoU
-    road_unobs = rows[1].split("|")
-    assert road_unobs[2].strip() == "Unobs."
-    assert road_unobs[-2].strip() == f"{summary['nearest']['iou']['road']['unobs'][0]:.2f}"
-    for name in ("results.json", "curves-urban.png", "samples-urban.png", "recipe.toml"):
-        assert (tmp_path / "r" / name).stat().st_size > 0
-    assert json.loads((tmp_path / "r" / "results.json").read_text()) == results
+    for spec, message in cases.items():
+        assert main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictor", spec]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err
 
 
-def test_missing_inputs_name_the_stage_to_run(tmp_path, capsys):
-    ws = bench_make_workspace(tmp_path, train=4, evaluation=2, grid=16)
-    recipe_args = ["-w", str(ws.root)]
-    assert main([*recipe_args, "benchmark"]) == 2
-    assert "run `bevbuild fit-thresholds`" in capsys.readouterr().err
-    fit_thresholds(ws, bench_recipe(), progress=False)
-    assert main([*recipe_args, "benchmark"]) == 2  # the quickstart's splits: no datasets
-    assert "run `bevbuild accumulate`" in capsys.readouterr().err
-    recipe = bench_recipe()
-    with pytest.raises(Exception, match="run `bevbuild train`"):
-        bm.benchmark(ws, recipe, progress=False)
-    short = bench_recipe(thresholds={"queries": ["road"]})
-    fit_thresholds(ws, short, progress=False)
-    with pytest.raises(Exception, match="no threshold for 'road marking'"):
-        bm.benchmark(ws, recipe, progress=False)
+# ---- thresholds.json -----------------------------------------------------------------------------
 
 
-# ---- with a trained model ---------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda d: d["queries"]["road"].update(tau=float("nan")), "key 'queries.road.tau'"),
+        (lambda d: d["queries"]["road"].update(tau="0.5"), "key 'queries.road.tau'"),
+        (lambda d: d["queries"]["road"].pop("tau") and None, "key 'queries.road.tau' is missing"),
+        (lambda d: d["queries"]["road"].update(tau=3.0), "key 'queries.road.tau'"),
+        (lambda d: [d], "not a JSON object of thresholds"),
+    ],
+    ids=["nan", "string", "missing", "out-of-range", "list"],
+)
+def test_bad_thresholds_are_one_line_errors_everywhere(scored_ws, tmp_path, capsys, edit, message):
+    ws = _ws_copy(scored_ws, tmp_path)
+    data = json.loads(ws.thresholds.read_text())
+    data = edit(data) or data
+    ws.thresholds.write_text(json.dumps(data))  # json writes NaN as the literal NaN
+    recipe = _recipe_file(tmp_path)
+    base = ["-w", str(ws.root), "-p", recipe]
+    commands = [
+        ["benchmark", "--predictor", "present"],
+        ["show", str(ws.dataset("urban")), "-q", "road", "--out", str(tmp_path / "s.png")],
+        ["taxonomy", "query", "road"],
+    ]
+    for command in commands:
+        assert main([*base, *command]) == 2, command
+        err = capsys.readouterr().err
+        assert message in err and str(ws.thresholds) in err, (command, err)
+        assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
 
-def _best_of_n_reference(draws, future, present, q_emb, tau, n_values):
-    """Per sample: {mask: (Q, len(n)) best-of-n IoU or NaN}, torchmetrics for each draw."""
-    seen = (future != 0).any(0)
-    masks = {"all": seen, "unobs": seen & ~(present != 0).any(0)}
-    target = torch.einsum("dhw,qd->qhw", future, q_emb) > tau[:, None, None]
-    pred = torch.einsum("ndhw,qd->nqhw", draws, q_emb) > tau[None, :, None, None]
-    out = {}
-    for mask, m in masks.items():
-        table = torch.full((len(q_emb), len(n_values)), float("nan"), dtype=torch.float64)
-        for k in range(len(q_emb)):
-            t = target[k][m]
-            for j, n in enumerate(n_values):
-                if any(not (pred[d, k][m] | t).any() for d in range(n)):
-                    continue
-                table[k, j] = max(
-                    BinaryJaccardIndex()(pred[d, k][m].int(), t.int()).item() for d in range(n)
-                )
-        out[mask] = table
-    return out
+def test_an_absent_query_is_null_and_results_json_is_strict(scored_ws, tmp_path):
+    """Vegetation removed from the urban ground truth: absent there, null in results.json for
+    every method and n, left out of mIoU, and `—` in the table."""
+    from _fixtures_bench import VEGETATION, bench_scene_counts, bench_write_dataset
+
+    ws = _ws_copy(scored_ws, tmp_path)
+    present, future = bench_scene_counts(4, 16, seed=7)
+    for counts in (present, future):
+        counts[..., 1] += counts[..., VEGETATION]  # vegetation cells become road
+        counts[..., VEGETATION] = 0
+    bench_write_dataset(ws.dataset("urban"), present, future, split="urban")
+    results = bm.benchmark(ws, bench_recipe(benchmark={"samples": 2, "figures": 0}),
+                           predictor="nearest", progress=False)  # fmt: skip
+    split = results["splits"]["urban"]
+    assert "vegetation" in split["absent"]["all"] and "vegetation" in split["absent"]["unobs"]
+    for method in split["methods"].values():
+        assert method["iou"]["vegetation"] == {"all": [None, None], "unobs": [None, None]}
+        others = [method["iou"][q]["all"][0] for q in QUERIES if q != "vegetation"]
+        assert method["miou"]["all"][0] == pytest.approx(np.mean(others), abs=1e-3)
+    text = (ws.report("nearest") / "results.json").read_text()
+
+    def no_constants(name):
+        raise AssertionError(f"{name} in results.json")
+
+    json.loads(text, parse_constant=no_constants)
+    assert "| vegetation | All | — |" in (ws.report("nearest") / "table.md").read_text()
 
 
-def test_the_model_scores_as_an_independent_computation_of_its_draws(bench_trained):
+def test_odometry_fallback_is_warned_and_recorded(scored_ws, tmp_path, capsys):
+    ws = _ws_copy(scored_ws, tmp_path)
+    group = zarr.open_group(str(ws.dataset("urban")), mode="r+")
+    group.attrs["odometry_fallback"] = ["urban-seq"]
+    recipe = _recipe_file(tmp_path)
+    assert main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictor", "present"]) == 0
+    assert "odometry fell back to ground-truth poses for urban-seq" in capsys.readouterr().err
+    results = json.loads((ws.report("present") / "results.json").read_text())
+    assert results["odometry_fallback"] == {"urban": ["urban-seq"]}
+    assert results["splits"]["urban"]["odometry_fallback"] == ["urban-seq"]
+
+
+# ---- the workspace's model --------------------------------------------------------------------
+
+
+def test_the_hvae_scores_as_an_independent_computation_of_its_draws(bench_trained):
     from bevbuild.dataset import BevDataset
     from bevbuild.model import load_predictor
+    from bevbuild.model.predictor import HVAEPredictor
 
     ws, recipe, _ = bench_trained
     results = json.loads((ws.report("tiny") / "results.json").read_text())
-    predictor = load_predictor(ws.model("tiny"), device="cpu")
-    inputs = bm._inputs(ws, recipe, QUERIES)
-    counts = BevDataset(ws.dataset("urban"), mode="counts")
-    table = counts.embedding_table
-    model_in = BevDataset(ws.dataset("urban"), mode=predictor.input_mode)
-    n_values = [1, 2, 4]
+    predictor = HVAEPredictor(load_predictor(ws.model("tiny"), device="cpu"))
+    dense = BevDataset(ws.dataset("urban"), downsample=predictor.downsample, mode="dense")
     torch.manual_seed(recipe.seed)  # the benchmark draws with the recipe's seed, in order
-    per_sample, cosines = [], {"all": [], "unobs": []}
-    for i in range(len(counts)):
-        p, f = (torch.einsum("chw,cd->dhw", t, table) for t in counts[i])
-        draws = predictor.sample(model_in[i][0][None], 4)[0]
-        per_sample.append(
-            _best_of_n_reference(draws, f, p, inputs.query_embeddings, inputs.tau, n_values)
-        )
-        seen = (f != 0).any(0)
-        for mask, m in {"all": seen, "unobs": seen & ~(p != 0).any(0)}.items():
-            cos = (draws * f).sum(1)
-            cosines[mask] += [cos[d][m].mean().item() for d in range(4)]
-    got = results["splits"]["urban"]["methods"]["hvae"]
-    for mask in ("all", "unobs"):
-        stacked = torch.stack([s[mask] for s in per_sample])  # (samples, Q, n)
-        expected = 100 * torch.nanmean(stacked, dim=0)
-        for k, q in enumerate(QUERIES):
-            for j in range(len(n_values)):
-                value = got["iou"][q][mask][j]
-                if torch.isnan(expected[k, j]):
-                    assert value is None
-                else:
-                    assert value == pytest.approx(expected[k, j].item(), abs=1e-3)
-            assert got["scored"][q][mask] == (~torch.isnan(stacked[:, k])).sum(0).tolist()
-        assert got["cosine"][mask] == pytest.approx(np.mean(cosines[mask]), abs=1e-5)
-        # Best of more draws is never worse.
-        miou = got["miou"][mask]
-        assert all(b >= a - 1e-9 for a, b in zip(miou, miou[1:], strict=False))
+    draws = {s: predictor.sample(dense[s][0][None], 4)[0].numpy() for s in range(len(dense))}
+    ref = _protocol2(ws, "urban", lambda s, x: draws[s], f=predictor.downsample)
+    _assert_equal(results["splits"]["urban"]["methods"]["tiny"], ref, tol=1e-2)
 
 
-def test_results_json_table_and_figures_of_a_benchmark(bench_trained):
+def test_results_json_identifies_what_was_scored(bench_trained):
+    from bevbuild import __version__
     from bevbuild.model import load_predictor
+    from bevbuild.thresholds_file import thresholds_hash
 
     ws, recipe, stages = bench_trained
     assert [r.status for r in stages] == ["ran", "ran", "ran"]
     report = ws.report("tiny")
     results = json.loads((report / "results.json").read_text())
+    loaded = load_predictor(ws.model("tiny"), "cpu")
+    assert results["protocol"] == "bevbuild-benchmark/2" and results["version"] == __version__
+    assert results["recipe_hash"] == recipe.section_hash()
     assert results["samples"] == 4 and results["n_values"] == [1, 2, 4]
-    assert results["hashes"]["model"] == load_predictor(ws.model("tiny"), "cpu").model_hash
-    assert results["hashes"]["thresholds"] == bm.file_hash(ws.thresholds)
-    assert results["hashes"]["datasets"]["urban"] == {"recipe_hash": "fixture", "samples": 3}
+    identity = results["predictor"]["identity"]
+    assert identity["checkpoint_hash"] == loaded.model_hash == results["hashes"]["model"]
+    assert identity["step"] == loaded.step == 6
+    assert identity["train_limit"] == {"steps": 6, "minutes": None}
+    assert results["hashes"]["thresholds"] == thresholds_hash(ws.thresholds)
+    assert results["hashes"]["datasets"]["urban"] == {
+        "content_hash": content_hash(ws.dataset("urban")),
+        "recipe_hash": "fixture",
+        "samples": 3,
+    }
+    assert results["odometry_fallback"] == {"urban": []}
     split = results["splits"]["urban"]
-    assert split["samples"] == 3 and set(split["methods"]) == {"hvae", "present", "nearest"}
-    for method in split["methods"].values():
-        assert set(method["iou"]) == set(QUERIES)
-        for v in method["miou"]["all"] + method["miou"]["unobs"]:
-            assert v is None or 0.0 <= v <= 100.0
-    assert split["methods"]["hvae"]["seconds_per_sample"] > 0
+    assert split["samples"] == 3 and set(split["methods"]) == {"tiny", "present", "nearest"}
+    assert split["methods"]["tiny"]["seconds_per_sample"] > 0
     md = (report / "table.md").read_text()
     assert "## urban (3 samples)" in md and "| **mIoU** | All |" in md
+    assert "| split | mask | model n = 1 | present | nearest | model n = 4 | gain |" in md
     for name in ("curves-urban.png", "samples-urban.png", "unconditional.png"):
         assert (report / name).read_bytes()[:4] == b"\x89PNG"
     assert (report / "recipe.toml").is_file()
 
 
-def test_benchmark_command_prints_the_table_and_max_samples_subsets(
+def test_benchmark_command_prints_the_summary_and_max_samples_subsets(
     bench_trained, tmp_path, capsys
 ):
     ws, _, _ = bench_trained
@@ -296,36 +493,31 @@ def test_benchmark_command_prints_the_table_and_max_samples_subsets(
     rc = main(["-w", str(ws.root), "-p", str(recipe), "benchmark", "--samples", "2"])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "urban: IoU (%) best of n" in out and "nearest" in out and "mIoU" in out
+    assert "at n = 1 against the baselines" in out and "urban: IoU (%) best of n" in out
     results = json.loads((ws.report("tiny") / "results.json").read_text())
     assert results["samples"] == 2 and results["n_values"] == [1, 2]  # --samples wins
     split = results["splits"]["urban"]
     assert (split["samples"], split["dataset_samples"]) == (2, 3)  # max_samples
-    for counts in split["methods"]["present"]["scored"].values():
-        assert max(counts["all"]) <= 2
     md = (ws.report("tiny") / "table.md").read_text()
     assert "## urban (2 of 3 samples, evenly spaced)" in md
-    assert f"{results['splits']['urban']['methods']['nearest']['miou']['all'][0]:.2f}" in out
+    assert f"{split['methods']['nearest']['miou']['all'][0]:.2f}" in out
     assert not (ws.report("tiny") / "unconditional.png").exists()  # figures = 0
 
 
-def test_evenly_spaced_subsets():
-    assert bm.evenly_spaced(10, 4) == [0, 3, 6, 9]
-    assert bm.evenly_spaced(3, None) == bm.evenly_spaced(3, 5) == [0, 1, 2]
-    assert bm.evenly_spaced(7, 1) == [0]
-
-
-def test_a_query_without_a_threshold_names_the_reason(scored_ws, tmp_path):
-    from bevbuild.workspace import Workspace
-
-    ws, recipe, inputs = scored_ws
-    data = json.loads(ws.thresholds.read_text())
-    data["queries"].pop("road marking")
-    data["skipped"] = {"road marking": "no member cells among the observed cells of split 'train'"}
-    other = Workspace(tmp_path)
-    other.thresholds.write_text(json.dumps(data))
-    with pytest.raises(Exception, match="fit-thresholds found no member cells"):
-        bm._inputs(other, recipe, QUERIES)
+def test_missing_inputs_name_the_stage_to_run(tmp_path, capsys):
+    ws = bench_make_workspace(tmp_path, train=4, evaluation=2, grid=16)
+    assert main(["-w", str(ws.root), "benchmark"]) == 2
+    assert "run `bevbuild fit-thresholds`" in capsys.readouterr().err
+    fit_thresholds(ws, bench_recipe(), progress=False)
+    assert main(["-w", str(ws.root), "benchmark"]) == 2  # the quickstart's splits: no datasets
+    assert "run `bevbuild accumulate`" in capsys.readouterr().err
+    recipe = bench_recipe()
+    with pytest.raises(Exception, match="run `bevbuild train`"):
+        bm.benchmark(ws, recipe, progress=False)
+    short = bench_recipe(thresholds={"queries": ["road"]})
+    fit_thresholds(ws, short, progress=False)
+    with pytest.raises(Exception, match="no threshold for 'road marking'"):
+        bm.benchmark(ws, recipe, progress=False)
 
 
 def test_a_dataset_the_model_cannot_read_is_an_error(bench_trained, tmp_path):
@@ -339,25 +531,64 @@ def test_a_dataset_the_model_cannot_read_is_an_error(bench_trained, tmp_path):
         bm.benchmark(ws, recipe, progress=False)
 
 
+def test_evenly_spaced_subsets():
+    assert evenly_spaced(10, 4) == [0, 3, 6, 9]
+    assert evenly_spaced(3, None) == evenly_spaced(3, 5) == [0, 1, 2]
+    assert evenly_spaced(7, 1) == [0]
+
+
 def test_head_draws_score_as_the_maps_they_project_to():
-    """Scoring in the head's width channels equals scoring the projected D-channel maps."""
+    """Scoring in the head's K channels equals scoring the projected D-channel maps."""
     g = torch.Generator().manual_seed(0)
     d, width, n, q, hw = 48, 8, 5, 3, 12
-    draws = bm.HeadDraws(
+    draws = bm.scoring.HeadDraws(
         torch.randn(1, n, width, hw, hw, generator=g),
         torch.randn(d, width, generator=g),
         torch.randn(d, generator=g),
     )
     q_emb = torch.nn.functional.normalize(torch.randn(q, d, generator=g), dim=1)
-    xs = torch.nn.functional.normalize(torch.randn(1, d, hw, hw, generator=g), dim=1)
-    xs[..., :3] = 0  # unobserved cells of x*
+    sums = torch.randn(2, d, hw, hw, generator=g)
     maps = draws.maps()
-    assert maps.shape == (1, n, d, hw, hw)
     assert torch.allclose(maps.norm(dim=2), torch.ones(1, n, hw, hw), atol=1e-5)
-    sims, cos = draws.scores(q_emb, xs)
-    want_sims = torch.einsum("bndhw,qd->bnqhw", maps, q_emb)
-    want_cos = (maps * xs[:, None]).sum(2)
-    assert sims.shape == want_sims.shape and cos.shape == want_cos.shape
-    assert torch.allclose(sims, want_sims, atol=1e-5)
-    assert torch.allclose(cos, want_cos, atol=1e-5)
-    assert torch.allclose(draws.maps(2), maps[:, :2], atol=1e-6)
+    sims, dots = draws.scores(q_emb, sums)
+    plain_sims, plain_dots = bm.scoring._plain_scores(maps, q_emb, sums)
+    assert torch.allclose(sims, plain_sims, atol=1e-5)
+    assert torch.allclose(dots, plain_dots, atol=1e-3)
+    want = torch.einsum("ndhw,mdhw->nm", maps[0], sums)
+    assert torch.allclose(dots[0], want, atol=1e-3)
+
+
+def test_the_hvae_predictor_reads_dense_maps_as_its_counts_input(bench_trained):
+    """A counts model's first convolution gives the same draws on the dense map."""
+    from bevbuild.dataset import BevDataset
+    from bevbuild.model import load_predictor
+    from bevbuild.model.predictor import HVAEPredictor
+
+    ws, _, _ = bench_trained
+    raw = load_predictor(ws.model("tiny"), device="cpu")
+    counts = BevDataset(ws.dataset("urban"), mode="counts")[0][0][None]
+    dense = BevDataset(ws.dataset("urban"), mode="dense")[0][0][None]
+    torch.manual_seed(0)
+    a = raw.sample(counts, 2)
+    torch.manual_seed(0)
+    b = HVAEPredictor(raw).sample(dense, 2)
+    assert torch.allclose(a, b, atol=1e-4)
+
+
+def test_textwrap_example_in_the_docs_runs(scored_ws, tmp_path, monkeypatch, capsys):
+    """The worked example of docs/benchmarking-your-model.md, as written there."""
+    from pathlib import Path
+
+    doc = (Path(__file__).parents[1] / "docs" / "benchmarking-your-model.md").read_text()
+    code = doc.split("```python\n", 1)[1].split("```", 1)[0]
+    folder = tmp_path / "mypkg"
+    folder.mkdir()
+    (folder / "__init__.py").write_text("")
+    (folder / "world_model.py").write_text(textwrap.dedent(code))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = _recipe_file(tmp_path)
+    spec = "mypkg.world_model:Blur"
+    assert main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictor", spec]) == 0
+    results = json.loads((ws.report("mypkg.world_model-Blur") / "results.json").read_text())
+    assert results["splits"]["urban"]["methods"][spec]["miou"]["all"][0] is not None

@@ -1,4 +1,5 @@
-"""Metrics against torchmetrics' binary Jaccard index, and the edge cases of docs/metrics.md."""
+"""Protocol-2 metrics against torchmetrics' binary Jaccard index, the joint selection by hand,
+and the edge cases of docs/metrics.md."""
 
 from __future__ import annotations
 
@@ -10,7 +11,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from torchmetrics.classification import BinaryJaccardIndex
 
-from bevbuild.metrics import BestOfNIoU, MeanCosine, best_of_n_values, mean_iou
+from bevbuild.metrics import (
+    BestOfNIoU,
+    MeanCosine,
+    best_of_n_values,
+    intersection_union,
+    mean_iou,
+    pooled_iou,
+    sample_scores,
+    select_draws,
+)
 
 
 def _random_case(seed, b=6, n=8, q=3, h=12, w=10):
@@ -21,71 +31,118 @@ def _random_case(seed, b=6, n=8, q=3, h=12, w=10):
     return pred, target, mask
 
 
-def _reference(pred, target, mask, n_values):
-    """Per query and n: best-of-n mean with torchmetrics computing each draw's IoU."""
-    b, n, q = pred.shape[:3]
-    out = torch.full((q, len(n_values)), math.nan, dtype=torch.float64)
-    for k in range(q):
-        for j, nv in enumerate(n_values):
-            scores = []
-            for s in range(b):
-                m = mask[s]
-                t = target[s, k][m]
-                draws = [pred[s, d, k][m] for d in range(nv)]
-                if any(not (p | t).any() for p in draws):
-                    continue  # an empty union: left out (docs/metrics.md)
-                scores.append(max(BinaryJaccardIndex()(p.int(), t.int()).item() for p in draws))
-            if scores:
-                out[k, j] = sum(scores) / len(scores)
-    return out
+def _masks(mask):
+    return {"all": mask, "unobs": mask}
+
+
+def _reference_selection(pred, target, mask, n):
+    """Per sample the draw among the first n with the best mean IoU over the queries present
+    in the split (torchmetrics IoU per query; an empty union counts 1), lowest index on ties."""
+    b, _, q = pred.shape[:3]
+    present = [bool((target[:, k] & mask).any()) for k in range(q)]
+    chosen = []
+    for s in range(b):
+        m = mask[s]
+        best, best_score = 0, -1.0
+        for d in range(n):
+            per_query = []
+            for k in range(q):
+                if not present[k]:
+                    continue
+                p, t = pred[s, d, k][m], target[s, k][m]
+                per_query.append(
+                    1.0 if not (p | t).any() else BinaryJaccardIndex()(p.int(), t.int()).item()
+                )
+            score = sum(per_query) / len(per_query) if per_query else 0.0
+            if score > best_score + 1e-12:
+                best, best_score = d, score
+        chosen.append(best)
+    return chosen
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_best_of_n_iou_matches_torchmetrics_on_random_masks(seed):
+def test_pooled_iou_is_torchmetrics_fed_the_whole_split(seed):
+    """With one draw, the pooled IoU of a query is BinaryJaccardIndex over every masked cell
+    of every sample at once; with n draws, over the cells of the selected draws."""
     pred, target, mask = _random_case(seed)
     metric = BestOfNIoU([1, 2, 4, 8], num_queries=3)
-    metric.update(pred[:4], target[:4], mask[:4])  # two updates: accumulation over batches
-    metric.update(pred[4:], target[4:], mask[4:])
-    ref = _reference(pred, target, mask, [1, 2, 4, 8])
-    torch.testing.assert_close(metric.compute(), ref, rtol=0, atol=1e-6)
+    metric.update(pred[:4], target[:4], _masks(mask[:4]))  # two updates: a streamed split
+    metric.update(pred[4:], target[4:], _masks(mask[4:]))
+    iou = metric.compute()["all"]
+    for j, n in enumerate([1, 2, 4, 8]):
+        chosen = _reference_selection(pred, target, mask, n)
+        assert metric.selected()[:, j].tolist() == chosen
+        for k in range(3):
+            p = torch.cat([pred[s, chosen[s], k][mask[s]] for s in range(len(pred))])
+            t = torch.cat([target[s, k][mask[s]] for s in range(len(pred))])
+            ref = BinaryJaccardIndex()(p.int(), t.int()).item()
+            assert iou[k, j].item() == pytest.approx(ref, abs=1e-6)
 
 
-def test_single_draw_iou_is_torchmetrics_per_sample_mean():
-    pred, target, mask = _random_case(7, n=1, q=1)
-    metric = BestOfNIoU([1], 1)
-    metric.update(pred, target, mask)
-    per_sample = [
-        BinaryJaccardIndex()(pred[s, 0, 0][mask[s]].int(), target[s, 0][mask[s]].int())
-        for s in range(len(pred))
-    ]
-    assert metric.compute()[0, 0].item() == pytest.approx(torch.stack(per_sample).mean().item())
+def test_joint_selection_by_hand():
+    """Two queries, one sample, three draws on a 1x4 strip; every cell observed."""
+    mask = torch.ones(1, 1, 4, dtype=torch.bool)
+    target = torch.tensor([[[[1, 1, 0, 0]], [[0, 0, 1, 1]]]], dtype=torch.bool)  # (1, 2, 1, 4)
+    pred = torch.zeros(1, 3, 2, 1, 4, dtype=torch.bool)
+    pred[0, 0, 0, 0] = torch.tensor([1, 1, 0, 0])  # draw 0: query 0 perfect, query 1 empty
+    pred[0, 1, 0, 0] = torch.tensor([1, 0, 0, 0])  # draw 1: 0.5 and 0.5
+    pred[0, 1, 1, 0] = torch.tensor([0, 0, 1, 0])
+    pred[0, 2, 0, 0] = torch.tensor([1, 1, 0, 0])  # draw 2: 1.0 and 0.5 (the best mean)
+    pred[0, 2, 1, 0] = torch.tensor([0, 0, 0, 1])
+    inter, union = intersection_union(pred, target, mask)
+    scores = sample_scores(inter, union, torch.tensor([True, True]))
+    assert scores[0].tolist() == pytest.approx([0.5, 0.5, 0.75])
+    assert select_draws(scores, 1).tolist() == [0]
+    assert select_draws(scores, 2).tolist() == [0]  # a tie goes to the lower index
+    assert select_draws(scores, 3).tolist() == [2]
+    # The per-query oracle would take draw 0 for query 0 and draw 1 or 2 for query 1; the
+    # protocol takes draw 2 for both.
+    metric = BestOfNIoU([1, 2, 3], 2)
+    metric.update(pred, target, _masks(mask))
+    iou = metric.compute()["all"]
+    assert iou[:, 2].tolist() == pytest.approx([1.0, 0.5])
+    assert iou[:, 0].tolist() == pytest.approx([1.0, 0.0])
 
 
-def test_empty_union_leaves_the_sample_out_of_that_querys_mean():
-    h = w = 4
-    target = torch.zeros(2, 2, h, w, dtype=torch.bool)
-    pred = torch.zeros(2, 1, 2, h, w, dtype=torch.bool)
-    mask = torch.ones(2, h, w, dtype=torch.bool)
-    # Query 0: sample 0 has truth and a half-right prediction; sample 1 is empty in both.
-    target[0, 0, :2] = True
-    pred[0, 0, 0, :1] = True
-    # Query 1: nothing anywhere.
+def test_an_empty_union_counts_one_in_the_selection_only():
+    # Query 1 has truth in sample 1 only; in sample 0 draw 1 paints it (a false positive).
+    mask = torch.ones(2, 1, 2, dtype=torch.bool)
+    target = torch.zeros(2, 2, 1, 2, dtype=torch.bool)
+    target[:, 0, 0, 0] = True
+    target[1, 1, 0, 1] = True
+    pred = torch.zeros(2, 2, 2, 1, 2, dtype=torch.bool)
+    pred[:, :, 0, 0, 0] = True  # query 0 right in every draw
+    pred[0, 1, 1, 0, 1] = True  # sample 0, draw 1: query 1 false positive
+    pred[1, :, 1, 0, 1] = True
+    metric = BestOfNIoU([2], 2)
+    metric.update(pred, target, _masks(mask))
+    # Sample 0: draw 0 scores (1 + 1)/2 (query 1's empty union counts 1), draw 1 (1 + 0)/2.
+    assert metric.selected()[:, 0].tolist() == [0, 0]
+    iou = metric.compute()["all"]
+    assert iou[1, 0].item() == pytest.approx(1.0)  # pooled: 1 / 1, the empty sample adds 0
+
+
+def test_an_absent_query_is_left_out_of_miou_and_false_positives_count():
+    mask = torch.ones(2, 3, 3, dtype=torch.bool)
+    target = torch.zeros(2, 2, 3, 3, dtype=torch.bool)
+    target[:, 0, :2] = True  # query 0 in both samples; query 1 nowhere
+    pred = torch.zeros(2, 1, 2, 3, 3, dtype=torch.bool)
+    pred[:, 0, 0, :1] = True  # half of query 0
+    pred[1, 0, 1, 2, 2] = True  # a false positive of the absent query
     metric = BestOfNIoU([1], 2)
-    metric.update(pred, target, mask)
-    iou = metric.compute()
-    assert iou[0, 0].item() == pytest.approx(0.5)  # not (0.5 + 1) / 2 nor (0.5 + 0) / 2
-    assert metric.count[0, 0].item() == 1
-    assert math.isnan(iou[1, 0].item())
-    assert mean_iou(iou).item() == pytest.approx(0.5)  # the query without samples is left out
-
-
-def test_false_positives_on_an_empty_truth_count_as_zero():
-    target = torch.zeros(1, 1, 3, 3, dtype=torch.bool)
-    pred = torch.zeros(1, 1, 1, 3, 3, dtype=torch.bool)
-    pred[0, 0, 0, 1, 1] = True
-    metric = BestOfNIoU([1], 1)
-    metric.update(pred, target, torch.ones(1, 3, 3, dtype=torch.bool))
-    assert metric.compute()[0, 0].item() == 0.0 and metric.count.item() == 1
+    metric.update(pred, target, _masks(mask))
+    iou = metric.compute()["all"]
+    assert iou[0, 0].item() == pytest.approx(0.5)
+    assert math.isnan(iou[1, 0].item())  # absent: no value, whatever was predicted
+    assert mean_iou(iou).item() == pytest.approx(0.5)
+    # A present query with false positives on samples whose truth is empty: they count.
+    target2 = target.clone()
+    target2[0, 1, 0, 0] = True
+    pred2 = pred.clone()
+    pred2[0, 0, 1, 0, 0] = True
+    metric = BestOfNIoU([1], 2)
+    metric.update(pred2, target2, _masks(mask))
+    assert metric.compute()["all"][1, 0].item() == pytest.approx(1 / 2)  # 1 / (1 + 1)
 
 
 def test_cells_outside_the_mask_do_not_count():
@@ -95,44 +152,34 @@ def test_cells_outside_the_mask_do_not_count():
     pred[0, 0, 0, 1, 1] = True  # a false positive, outside the mask
     mask = torch.tensor([[[True, True], [True, False]]])
     metric = BestOfNIoU([1], 1)
-    metric.update(pred, target, mask)
-    assert metric.compute()[0, 0].item() == 1.0
-    # An empty mask is an empty union: left out.
-    metric.update(pred, target, torch.zeros_like(mask))
-    assert metric.count.item() == 1
+    metric.update(pred, target, _masks(mask))
+    assert metric.compute()["all"][0, 0].item() == 1.0
 
 
-def test_a_perfect_empty_draw_ends_the_samples_best_of_n():
-    # Truth empty; draw 0 has a false positive (IoU 0), draw 1 correctly predicts nothing.
-    target = torch.zeros(1, 1, 3, 3, dtype=torch.bool)
-    pred = torch.zeros(1, 2, 1, 3, 3, dtype=torch.bool)
-    pred[0, 0, 0, 0, 0] = True
-    metric = BestOfNIoU([1, 2], 1)
-    metric.update(pred, target, torch.ones(1, 3, 3, dtype=torch.bool))
-    assert metric.count[0].tolist() == [1, 0]
-    assert metric.compute()[0, 0].item() == 0.0 and math.isnan(metric.compute()[0, 1].item())
+def test_pooled_iou_of_a_union_free_query_is_nan():
+    inter = torch.zeros(2, 1, 1, dtype=torch.int64)
+    assert math.isnan(pooled_iou(inter, inter, torch.zeros(2, dtype=torch.int64))[0].item())
 
 
 @settings(max_examples=40, deadline=None)
 # Some compiled dependency sets flush-to-zero in this process; no subnormals wanted anyway.
 @given(seed=st.integers(0, 10_000), density=st.floats(0.0, 1.0, allow_subnormal=False))
-def test_best_of_n_never_decreases_with_n(seed, density):
+def test_the_selected_score_never_decreases_with_n(seed, density):
     g = torch.Generator().manual_seed(seed)
     pred = torch.rand(5, 8, 2, 5, 5, generator=g) < density
     target = torch.rand(5, 2, 5, 5, generator=g) < density * 0.5
     mask = torch.rand(5, 5, 5, generator=g) < 0.8
-    metric = BestOfNIoU([1, 2, 4, 8], 2)
-    metric.update(pred, target, mask)
-    iou = metric.compute()
-    for k in range(2):
-        row = [v for v in iou[k].tolist() if not math.isnan(v)]
-        assert all(b >= a - 1e-12 for a, b in zip(row, row[1:], strict=False))
+    inter, union = intersection_union(pred, target, mask)
+    scores = sample_scores(inter, union, torch.tensor([True, True]))
+    picked = [scores[torch.arange(5), select_draws(scores, n)] for n in (1, 2, 4, 8)]
+    for a, b in zip(picked, picked[1:], strict=False):
+        assert bool((b >= a).all())
 
 
 def test_too_few_draws_is_an_error():
     pred, target, mask = _random_case(0, n=2)
     with pytest.raises(ValueError, match="need 4 draws"):
-        BestOfNIoU([1, 4], 3).update(pred, target, mask)
+        BestOfNIoU([1, 4], 3).update(pred, target, _masks(mask))
 
 
 def test_mean_cosine_is_eq_33_averaged_over_maps():
@@ -141,7 +188,7 @@ def test_mean_cosine_is_eq_33_averaged_over_maps():
     mask = torch.rand(3, 6, 6, generator=g) < 0.5
     mask[2] = False  # an empty mask: left out
     metric = MeanCosine()
-    metric.update(cos, mask)
+    metric.update(torch.where(mask[:, None], cos, 0.0).sum(dim=(-2, -1)), mask.sum(dim=(-2, -1)))
     expected = [cos[s, d][mask[s]].mean().item() for s in range(2) for d in range(4)]
     assert metric.compute() == pytest.approx(sum(expected) / len(expected))
     assert math.isnan(MeanCosine().compute())

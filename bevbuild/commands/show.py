@@ -52,18 +52,16 @@ def class_image(counts_or_emb, table, colors, counts: bool):
 
 
 def _threshold(ws, query: str, model: str) -> tuple[float | None, str]:
-    import json
-
-    from ..taxonomy import normalise_term
+    from ..thresholds_file import read_thresholds
 
     if not ws.thresholds.is_file():
         return None, f"no thresholds ({ws.thresholds} missing; run `bevbuild fit-thresholds`)"
-    data = json.loads(ws.thresholds.read_text())
-    if data.get("embedding_model") not in (None, model):
-        return None, f"thresholds are for {data.get('embedding_model')}, not {model}"
-    for key, entry in data.get("queries", {}).items():
-        if normalise_term(key) == normalise_term(query):
-            return float(entry["tau"]), f"τ = {float(entry['tau']):.3f}"
+    data = read_thresholds(ws.thresholds)  # an invalid file is a one-line error
+    if data.embedding_model not in (None, model):
+        return None, f"thresholds are for {data.embedding_model}, not {model}"
+    tau = data.tau(query)
+    if tau is not None:
+        return tau, f"τ = {tau:.3f}"
     return None, f"no τ for {query!r} in {ws.thresholds}"
 
 

@@ -106,12 +106,11 @@ def query(
       bevbuild taxonomy query road
       bevbuild taxonomy query "zebra crossing"
     """
-    import json
 
     import numpy as np
     from rich.table import Table
 
-    from ..taxonomy import Taxonomy, normalise_term
+    from ..taxonomy import Taxonomy
 
     ws, recipe = resolve(ctx, workspace, pipeline)
     tax = Taxonomy.load(name or recipe.taxonomy, None if name else recipe.embeddings)
@@ -119,10 +118,9 @@ def query(
     sims = tax.embedding_table @ q
     tau = None
     if ws.thresholds.is_file():
-        queries = json.loads(ws.thresholds.read_text()).get("queries", {})
-        for key, entry in queries.items():
-            if normalise_term(key) == normalise_term(text):
-                tau = float(entry["tau"])
+        from ..thresholds_file import read_thresholds
+
+        tau = read_thresholds(ws.thresholds).tau(text)  # an invalid file: a one-line error
     members = tax.membership(text)
     title = f"similarity to {text!r}" + (f" (τ = {tau:.4f})" if tau is not None else "")
     table = Table(title=title)

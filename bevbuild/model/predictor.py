@@ -107,6 +107,61 @@ class Predictor:
         return out.float().to(future.device)
 
 
+class HVAEPredictor:
+    """A trained HVAE as a benchmark predictor (docs/benchmarking-your-model.md): `sample(x,
+    n)` reads dense (B, D, H, W) maps at the model's resolution, whatever the model was
+    trained on (a counts model's first convolution is the same on dense maps), and
+    `downsample` is the pooling it was trained at. `sample_head` is the protocol's optional
+    fast path: the draws before their 1x1 head, so scores skip the D-channel maps."""
+
+    def __init__(self, predictor: Predictor):
+        self.predictor = predictor
+        self.device = predictor.device
+        self.downsample = predictor.downsample
+        self.model = predictor.model
+
+    def _check(self, x: Tensor) -> None:
+        p = self.predictor
+        want = (p.dim, p.grid_size, p.grid_size)
+        if x.ndim != 4 or tuple(x.shape[1:]) != want:
+            raise BevbuildError(
+                f"input of shape {tuple(x.shape)}; this model reads (B, {want[0]}, {want[1]},"
+                f" {want[2]}) dense maps (downsample {p.downsample})",
+                p.model_dir,
+            )
+
+    @torch.inference_mode()
+    def sample_head(self, x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Features h (B, n, width, H, W) and the head's W (D, width), b (D,): draws are
+        normalise(W h + b)."""
+        self._check(x)
+        with autocast(self.device):
+            h = self.model.sample_features(x.to(self.device, torch.float32), n, dense=True)
+        head = self.model.decoder.out
+        return h.float(), head.weight.flatten(1).float(), head.bias.float()
+
+    @torch.inference_mode()
+    def sample(self, x: Tensor, n: int) -> Tensor:
+        """(B, n, D, H, W) float32 unit maps given dense x (B, D, H, W), on x's device."""
+        h, _, _ = self.sample_head(x, n)
+        maps = self.model.project(h.flatten(0, 1))
+        return maps.view(*h.shape[:2], *maps.shape[1:]).float().to(x.device)
+
+    def unconditional(self, n: int, temperature: float = 0.8) -> Tensor:
+        """(n, D, H, W) maps drawn from the prior (the report's Figure 6)."""
+        return self.predictor.unconditional(n, temperature)
+
+    def identity(self) -> dict:
+        p = self.predictor
+        return {
+            "kind": "bevbuild-hvae",
+            "model": p.model_dir.name,
+            "checkpoint_hash": p.model_hash,
+            "step": p.step,
+            "train_minutes": p.meta.get("train_minutes"),
+        }
+
+
 def load_predictor(model_dir: str | Path, device: str = "auto") -> Predictor:
     """The model in `model_dir` (checkpoint.pt + model.json), EMA weights, on `device`."""
     model_dir = Path(model_dir)

@@ -397,11 +397,12 @@ class HVAE(nn.Module):
         pred = self.project(features.flatten(0, 1))
         return pred.view(*features.shape[:2], *pred.shape[1:])
 
-    def sample_features(self, present: Tensor, n: int = 1) -> Tensor:
+    def sample_features(self, present: Tensor, n: int = 1, dense: bool = False) -> Tensor:
         """(B, n, width, H, W): the decoder features of `sample`'s draws, before the 1x1
-        head (x̂ = normalise(W h + b) with W, b = self.decoder.out)."""
+        head (x̂ = normalise(W h + b) with W, b = self.decoder.out). `dense`: present is a
+        (B, D, H, W) embedding map even for a counts model (the same first convolution)."""
         b = present.shape[0]
-        acts_pm = self.encoder_pm(present, self.embedding_table)
+        acts_pm = self.encoder_pm(present, None if dense else self.embedding_table)
         acts_pm = {r: a.repeat_interleave(n, dim=0) for r, a in acts_pm.items()}
         features, _ = self.decoder(b * n, None, acts_pm, "pm")
         return features.view(b, n, *features.shape[1:])

@@ -1,0 +1,197 @@
+"""Stores for models outside Python (docs/formats.md): the inputs `bevbuild export-inputs`
+writes (`bevbuild-inputs/1`) and the predictions `bevbuild benchmark --predictions` scores
+(`bevbuild-pred/1`), with the checks `bevbuild validate` runs on a predictions store.
+
+bevbuild-inputs/1 (zarr v3 group): attrs format, split, dataset_fingerprint, grid_size,
+resolution_m, dim; arrays `present` (S, H, W, D) float16 (x: unit vectors, zero where
+unobserved) and `sample_id` (S,) int64 (the sample's index in the dataset).
+
+bevbuild-pred/1 (zarr v3 group): attrs format, name (the method name in results.json), and
+optionally identity (an object recorded as the predictor's identity); one group per split
+with attrs dataset_fingerprint and arrays `draws` (S, N, H', W', D) float16 (H' = H / f for a
+model working f times coarser) and `sample_id` (S,) int64, in any order.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import BevbuildError
+from .split import SplitReader, evenly_spaced
+
+INPUTS_FORMAT = "bevbuild-inputs/1"
+PRED_FORMAT = "bevbuild-pred/1"
+
+
+def _attrs_format(path: Path) -> str | None:
+    import json
+
+    try:
+        meta = json.loads((path / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return None
+    attrs = meta.get("attributes") if isinstance(meta, dict) else None
+    return attrs.get("format") if isinstance(attrs, dict) else None
+
+
+def is_predictions(path: Path) -> bool:
+    return Path(path).is_dir() and _attrs_format(Path(path)) == PRED_FORMAT
+
+
+def benchmark_indices(n: int, recipe) -> list[int]:
+    """The samples the benchmark scores of a split of n samples (`[benchmark] max_samples`)."""
+    return evenly_spaced(n, recipe.benchmark.max_samples)
+
+
+def export_inputs(ws, recipe, split: str, out: Path, progress: bool = True) -> Path:
+    """Write the x maps of `split` (the samples the benchmark scores) to `out`, atomically."""
+    import zarr
+
+    from ..atomic import atomic_dir
+
+    path = ws.dataset(split)
+    if not path.exists():
+        raise BevbuildError(f"no dataset for split {split!r}; run `bevbuild accumulate`", path)
+    reader = SplitReader(path)
+    ids = benchmark_indices(len(reader), recipe)
+    g_, d = reader.grid_size, reader.dim
+    with atomic_dir(out) as tmp:
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        root.attrs.update(
+            {
+                "format": INPUTS_FORMAT,
+                "split": split,
+                "dataset_fingerprint": reader.content_hash,
+                "grid_size": g_,
+                "resolution_m": float(reader.attrs.get("resolution_m", 0.0)),
+                "dim": d,
+            }
+        )
+        present = root.create_array(
+            "present", shape=(len(ids), g_, g_, d), chunks=(1, g_, g_, d), dtype="float16"
+        )
+        root.create_array("sample_id", shape=(len(ids),), dtype="int64")[...] = np.asarray(
+            ids, np.int64
+        )
+        for row, i in enumerate(ids):
+            present[row] = reader.full[i][0].permute(1, 2, 0).numpy().astype(np.float16)
+    return Path(out)
+
+
+class StoredPredictions:
+    """A `bevbuild-pred/1` store, checked against the workspace's datasets."""
+
+    def __init__(self, path: str | Path):
+        import zarr
+
+        self.path = Path(path)
+        if not is_predictions(self.path):
+            raise BevbuildError(f"not a {PRED_FORMAT} store (zarr.json format attribute)", path)
+        try:
+            self.root = zarr.open_group(str(self.path), mode="r")
+        except Exception as exc:  # zarr raises several types for a broken store
+            raise BevbuildError(f"cannot open zarr group: {exc}", self.path) from None
+        self.attrs = dict(self.root.attrs)
+        self.name = str(self.attrs.get("name") or self.path.stem)
+
+    def splits(self) -> list[str]:
+        return sorted(name for name, _ in self.root.groups())
+
+    def problems(self, split: str, reader: SplitReader, indices: list[int]) -> list[str]:
+        """Every problem of one split's predictions against its dataset, one line each."""
+        where = f"{self.path}: split {split!r}"
+        if split not in self.splits():
+            return [f"{where}: no group for this split"]
+        g = self.root[split]
+        out = []
+        for name in ("draws", "sample_id"):
+            if name not in g:
+                out.append(f"{where}: no array {name!r}")
+        if out:
+            return out
+        draws, ids = g["draws"], g["sample_id"]
+        if len(draws.shape) != 5:
+            return [f"{where}: draws has shape {draws.shape}, expected (S, N, H, W, D)"]
+        s, n, h, w, d = draws.shape
+        if d != reader.dim:
+            out.append(f"{where}: draws have D = {d}, the dataset's embeddings {reader.dim}")
+        if h != w or h < 1 or reader.grid_size % h:
+            out.append(
+                f"{where}: draws are {h}x{w} cells, expected the dataset's {reader.grid_size}"
+                f"x{reader.grid_size} or a grid that divides it"
+            )
+        if n < 1:
+            out.append(f"{where}: draws hold no draw (N = 0)")
+        if not np.issubdtype(np.dtype(str(draws.dtype)), np.floating):
+            out.append(f"{where}: draws are {draws.dtype}, expected float16")
+        if len(ids.shape) != 1 or ids.shape[0] != s:
+            out.append(f"{where}: sample_id has shape {ids.shape}, expected ({s},)")
+        elif not np.issubdtype(np.dtype(str(ids.dtype)), np.integer):
+            out.append(f"{where}: sample_id is {ids.dtype}, expected int64")
+        else:
+            got = np.asarray(ids[...]).tolist()
+            if len(set(got)) != len(got):
+                out.append(f"{where}: sample_id has duplicates")
+            elif set(got) != set(indices):
+                missing = sorted(set(indices) - set(got))[:5]
+                extra = sorted(set(got) - set(indices))[:5]
+                out.append(
+                    f"{where}: sample ids are not the benchmark's {len(indices)} samples"
+                    f" (missing {missing}, unexpected {extra}); write the ids"
+                    " `bevbuild export-inputs` gives"
+                )
+        fp = g.attrs.get("dataset_fingerprint")
+        if fp != reader.content_hash:
+            out.append(
+                f"{where}: dataset_fingerprint {fp!r} is not the dataset's"
+                f" {reader.content_hash!r} (predictions for another build of the split)"
+            )
+        return out
+
+    def draws_count(self, split: str) -> int:
+        return int(self.root[split]["draws"].shape[1])
+
+    def method(self, split: str, samples: int, grid_size: int):
+        """The split's draws as a `scoring.Method` of the store's name; draws coarser than
+        the dataset's `grid_size` are scored as a predictor's with that `downsample`."""
+        from .scoring import Method
+
+        g = self.root[split]
+        draws = g["draws"]
+        row = {int(i): r for r, i in enumerate(np.asarray(g["sample_id"][...]).tolist())}
+        n = int(draws.shape[1])
+        if n != 1 and n < samples:
+            raise BevbuildError(
+                f"split {split!r} holds {n} draws per sample; score it with --samples {n}"
+                " or fewer, or store more draws",
+                self.path,
+            )
+
+        def draw(index, _x, start, k):
+            block = np.asarray(draws[row[index], start : start + k], np.float32)  # (k,H,W,D)
+            return torch.from_numpy(block).permute(0, 3, 1, 2)[None]
+
+        f = grid_size // int(draws.shape[2])
+        return Method(self.name, draw, downsample=f, deterministic=n == 1, timed=False)
+
+
+def validate_predictions(path: Path, ws, recipe) -> list[str]:
+    """Problems of a predictions store against the workspace's datasets (`bevbuild validate`)."""
+    try:
+        store = StoredPredictions(path)
+    except BevbuildError as exc:
+        return [str(exc)]
+    if not store.splits():
+        return [f"{path}: no split group"]
+    out = []
+    for split in store.splits():
+        dataset = ws.dataset(split)
+        if not dataset.exists():
+            out.append(f"{path}: split {split!r}: no dataset {dataset} in the workspace")
+            continue
+        reader = SplitReader(dataset)
+        out += store.problems(split, reader, benchmark_indices(len(reader), recipe))
+    return out

@@ -1,0 +1,132 @@
+"""The predictor protocol and how `bevbuild benchmark` finds a predictor.
+
+A predictor is any object with
+
+    sample(x, n) -> draws      x float32 (B, D, H, W): unit vectors where observed, zero
+                               vectors elsewhere; draws (B, n, D, H, W), any float dtype
+
+and, optionally (checked, not required):
+
+- `downsample` (int, default 1): the pooling of the maps it reads and writes; it is given x
+  pooled by f and its draws are upsampled f x f (nearest) before scoring;
+- `deterministic` (bool, default False): every draw is the same, so one is drawn and scored
+  as the best of every n;
+- `device`: where x is put (default the CPU);
+- `sample_head(x, n) -> (h (B, n, K, H, W), W (D, K), b (D,))`: the draws as normalise(W h + b)
+  before they are formed, a fast path for models with a 1x1 output head;
+- `identity() -> dict`: what to record in results.json to tell this predictor's versions apart;
+- `unconditional(n, temperature) -> (n, D, H, W)`: maps for the report's Figure 6.
+
+`--predictor SPEC` (or `[benchmark] predictor`) names one: `present` or `nearest` (the
+baselines), an entry point of the group `bevbuild.predictors`, or `module:attr`. `attr` is a
+predictor or a zero-argument callable (a class, a factory) returning one.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import sys
+from pathlib import Path
+
+from ..errors import BevbuildError
+
+ENTRY_POINT_GROUP = "bevbuild.predictors"
+BASELINES = ("present", "nearest")
+
+
+def baseline(name: str):
+    from .. import baselines
+
+    return {"present": baselines.Present, "nearest": baselines.Nearest}[name]()
+
+
+def _entry_points() -> dict:
+    return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)}
+
+
+def _instantiate(obj, spec: str):
+    if isinstance(obj, type) or (not hasattr(obj, "sample") and callable(obj)):
+        try:
+            obj = obj()
+        except Exception as exc:  # a third party's constructor: any failure is theirs
+            raise BevbuildError(f"predictor {spec!r}: calling it failed ({exc})") from None
+    if not callable(getattr(obj, "sample", None)):
+        raise BevbuildError(
+            f"predictor {spec!r} has no sample(x, n) method (docs/benchmarking-your-model.md)"
+        )
+    downsample = getattr(obj, "downsample", 1)
+    if not isinstance(downsample, int) or isinstance(downsample, bool) or downsample < 1:
+        raise BevbuildError(f"predictor {spec!r}: downsample must be a positive int")
+    return obj
+
+
+def _import(spec: str):
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise BevbuildError(f"predictor {spec!r}: expected module:attr")
+    if "" not in sys.path and str(Path.cwd()) not in sys.path:
+        sys.path.insert(0, "")  # as `python -m` does: modules of the working directory
+    try:
+        obj = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise BevbuildError(f"predictor {spec!r}: cannot import {module_name!r} ({exc})") from None
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise BevbuildError(f"predictor {spec!r}: {module_name!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def resolve_predictor(spec: str):
+    """The predictor named by `spec` (a baseline, an entry point or module:attr)."""
+    if spec in BASELINES:
+        return baseline(spec)
+    if ":" in spec:
+        return _instantiate(_import(spec), spec)
+    eps = _entry_points()
+    if spec not in eps:
+        known = ", ".join(sorted([*BASELINES, *eps]))
+        raise BevbuildError(
+            f"no predictor {spec!r}: not module:attr, a baseline or an entry point of"
+            f" {ENTRY_POINT_GROUP!r} (known: {known})"
+        )
+    try:
+        obj = eps[spec].load()
+    except Exception as exc:  # a third party's import: any failure is theirs
+        raise BevbuildError(f"predictor {spec!r}: loading its entry point failed ({exc})") from None
+    return _instantiate(obj, spec)
+
+
+def describe(predictor, name: str) -> dict:
+    """What results.json records of a predictor."""
+    identity = getattr(predictor, "identity", None)
+    out = {
+        "name": name,
+        "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
+        "downsample": downsample_of(predictor),
+        "deterministic": is_deterministic(predictor),
+    }
+    if callable(identity):
+        out["identity"] = identity()
+    return out
+
+
+def downsample_of(predictor) -> int:
+    return int(getattr(predictor, "downsample", 1))
+
+
+def is_deterministic(predictor) -> bool:
+    return bool(getattr(predictor, "deterministic", False))
+
+
+def device_of(predictor):
+    import torch
+
+    dev = getattr(predictor, "device", None)
+    return torch.device(dev) if dev is not None else torch.device("cpu")
+
+
+def report_name(spec: str) -> str:
+    """A folder name under reports/ for a predictor spec (module:attr -> module-attr)."""
+    return "".join(c if c.isalnum() or c in "._-" else "-" for c in spec)

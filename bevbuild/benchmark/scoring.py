@@ -1,0 +1,284 @@
+"""Scoring the draws of methods on one evaluation split, protocol `bevbuild-benchmark/2`
+(docs/metrics.md; the math is `bevbuild.metrics`).
+
+Per sample: x, x* at the dataset's resolution; the masks All (observed in x*) and Unobs.
+(observed in x*, not in x); the ground-truth membership b(x*) per query. Each method is given
+x at its own resolution (pooled by its `downsample` f) and its draws are scored at the
+dataset's: for nearest upsampling, cos(upsampled x̂, e_q) is the upsampled cosine map, so the
+coarse similarity maps are thresholded and then upsampled, which is exact; the cosine to x*
+over a mask M is Σ_c x̂_c · (Σ of x* over the cells of c in M). A draw is reduced to its
+(Q, H, W) membership maps and two sums at once, so memory stays at a few maps.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from ..errors import BevbuildError
+from ..metrics import MASKS, BestOfNIoU, MeanCosine, best_of_n_values, mean_iou, truth_counts
+
+MAP_BUDGET_BYTES = 256 * 2**20  # drawn maps held at once (float32)
+
+
+@dataclass
+class Queries:
+    names: list[str]
+    tau: torch.Tensor  # (Q,)
+    embeddings: torch.Tensor  # (Q, D) unit
+
+
+@dataclass
+class HeadDraws:
+    """n draws held as features and a 1x1 head: x̂ = normalise(W h + b) (a predictor's
+    optional `sample_head`).
+
+    Everything scored of a draw is linear in x̂ up to its norm, so it is computed in the head's
+    K channels: q·x̂ = ((qW)·h + q·b) / |y| and |y|² = hᵀ(WᵀW)h + 2(Wᵀb)·h + b·b. The
+    (n, D, H, W) maps are never formed; `maps` forms them for figures."""
+
+    features: torch.Tensor  # (1, n, K, H, W)
+    weight: torch.Tensor  # (D, K)
+    bias: torch.Tensor  # (D,)
+
+    def maps(self, count: int | None = None) -> torch.Tensor:
+        """(1, count, D, H, W) unit maps of the first `count` draws (all by default)."""
+        from ..model.loss import NORM_EPS
+
+        h = self.features[0, :count].float()
+        y = torch.nn.functional.conv2d(h, self.weight[:, :, None, None].float(), self.bias.float())
+        return torch.nn.functional.normalize(y, dim=1, eps=NORM_EPS)[None]
+
+    def scores(self, q_emb: torch.Tensor, sums: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(1, n, Q, H, W) cosines to the queries and (1, n, M) Σ_cells x̂·sums[m] for
+        sums (M, D, H, W)."""
+        from ..model.loss import NORM_EPS
+
+        conv = torch.nn.functional.conv2d
+        h = self.features[0].float()  # (n, K, H, W)
+        w, b = self.weight.float(), self.bias.float()
+        sq = (h * conv(h, (w.t() @ w)[:, :, None, None], 2.0 * (w.t() @ b))).sum(1) + b @ b
+        inv = sq.clamp_min(NORM_EPS**2).rsqrt()  # (n, H, W)
+        sims = conv(h, (q_emb @ w)[:, :, None, None], q_emb @ b) * inv[:, None]
+        target = conv(sums, w.t()[:, :, None, None])  # Wᵀ sums: (M, K, H, W)
+        num = torch.einsum("nkhw,mkhw->nmhw", h, target) + torch.einsum("d,mdhw->mhw", b, sums)
+        return sims[None], (num * inv[:, None]).sum(dim=(-2, -1))[None]
+
+
+def _plain_scores(draws: torch.Tensor, q_emb: torch.Tensor, sums: torch.Tensor):
+    """Draws (1, n, D, H, W), normalised per cell (zero cells stay zero)."""
+    d = torch.nn.functional.normalize(draws[0].float(), dim=1)
+    n, dim, h, w = d.shape
+    flat = d.reshape(n, dim, h * w)
+    sims = torch.matmul(q_emb, flat).reshape(n, -1, h, w)
+    dots = flat.reshape(n, -1) @ sums.reshape(len(sums), -1).t()  # (n, M)
+    return sims[None], dots[None]
+
+
+def _scores(draws, q_emb, sums):
+    if isinstance(draws, HeadDraws):
+        return draws.scores(q_emb, sums)
+    return _plain_scores(draws, q_emb, sums)
+
+
+def sum_pool(maps: torch.Tensor, f: int) -> torch.Tensor:
+    """(B, C, H, W) -> (B, C, H/f, W/f) sums over f x f blocks."""
+    if f == 1:
+        return maps
+    b, c, h, w = maps.shape
+    return maps.reshape(b, c, h // f, f, w // f, f).sum(dim=(3, 5))
+
+
+def upsample(maps: torch.Tensor, f: int) -> torch.Tensor:
+    """Nearest upsampling of the last two dimensions by f."""
+    if f == 1:
+        return maps
+    return maps.repeat_interleave(f, dim=-2).repeat_interleave(f, dim=-1)
+
+
+# A method draws `k` maps of sample `index` from x at its resolution, starting at draw
+# `start`: (1, k, D, H/f, W/f) maps or HeadDraws.
+Draw = Callable[[int, torch.Tensor, int, int], "torch.Tensor | HeadDraws"]
+
+
+@dataclass
+class Method:
+    name: str
+    draw: Draw
+    downsample: int = 1
+    deterministic: bool = False
+    timed: bool = True  # whether draw time is sampling time (not for stored predictions)
+
+
+def predictor_method(name: str, predictor) -> Method:
+    """A protocol predictor (benchmark.predictors) as a Method."""
+    from .predictors import downsample_of, is_deterministic
+
+    head = getattr(predictor, "sample_head", None)
+
+    def draw(_index, x, _start, k):
+        if callable(head):
+            return HeadDraws(*head(x, k))
+        return predictor.sample(x, k)
+
+    return Method(name, draw, downsample_of(predictor), is_deterministic(predictor))
+
+
+def _check_draws(name: str, draws, want: tuple[int, ...]) -> None:
+    if isinstance(draws, HeadDraws):
+        got = (*draws.features.shape[:2], draws.weight.shape[0], *draws.features.shape[3:])
+    elif isinstance(draws, torch.Tensor):
+        got = tuple(draws.shape)
+    else:
+        raise BevbuildError(f"predictor {name!r} returned {type(draws).__name__}, not a tensor")
+    if tuple(got) != want:
+        raise BevbuildError(
+            f"predictor {name!r} returned draws of shape {tuple(got)}, expected {want}"
+            " (B, n, D, H, W) for its input (B, D, H, W)"
+        )
+    if isinstance(draws, torch.Tensor) and not draws.is_floating_point():
+        raise BevbuildError(f"predictor {name!r} returned {draws.dtype} draws, not floats")
+
+
+@dataclass
+class _MethodScore:
+    n_values: list[int]
+    queries: list[str]
+    iou: BestOfNIoU = field(init=False)
+    cosine: dict[str, MeanCosine] = field(init=False)
+
+    def __post_init__(self):
+        self.iou = BestOfNIoU(self.n_values, len(self.queries))
+        self.cosine = {m: MeanCosine() for m in MASKS}
+
+    def summary(self) -> dict:
+        table = self.iou.compute()
+        out: dict = {"iou": {q: {} for q in self.queries}, "miou": {}, "cosine": {}}
+        out["scored"] = {q: {} for q in self.queries}
+        samples = len(self.iou.counts("all")[0])
+        for m in MASKS:
+            for k, q in enumerate(self.queries):
+                out["iou"][q][m] = percent(table[m][k])
+                absent = bool(torch.isnan(table[m][k]).all())
+                out["scored"][q][m] = [0 if absent else samples] * len(self.n_values)
+            out["miou"][m] = percent(mean_iou(table[m]))
+            out["cosine"][m] = number(self.cosine[m].compute())
+        return out
+
+
+def percent(values: torch.Tensor) -> list[float | None]:
+    return [None if math.isnan(v) else round(100.0 * v, 4) for v in values.tolist()]
+
+
+def number(v: float) -> float | None:
+    return None if math.isnan(v) else round(v, 6)
+
+
+def score_split(
+    split,
+    methods: list[Method],
+    queries: Queries,
+    samples: int,
+    indices: list[int],
+    *,
+    device: str | torch.device = "cpu",
+    keep: int = 0,
+    progress_bar=None,
+    description: str = "",
+) -> tuple[dict, list[dict], list[str]]:
+    """Score `methods` on the samples `indices` of `split` (a `SplitReader`).
+
+    Returns ({name: summary}, examples, {mask: absent queries}): `examples` holds, for the
+    first `keep` samples, x, x* and the first draw of each method as dense (D, H, W) tensors
+    at the dataset's resolution, for figures."""
+    n_values = best_of_n_values(samples)
+    tau = queries.tau.to(device)
+    q_emb = queries.embeddings.to(device)
+    scores = {m.name: _MethodScore(n_values, queries.names) for m in methods}
+    factors = sorted({m.downsample for m in methods})
+    examples: list[dict] = []
+    task = progress_bar.add_task(description, total=len(indices)) if progress_bar else None
+    for order, i in enumerate(indices):
+        x, xs, pooled = split.sample(i, factors, device)
+        seen = (xs != 0).any(dim=1)  # (1, H, W)
+        masks = {"all": seen, "unobs": seen & ~(x != 0).any(dim=1)}
+        target = torch.einsum("bdhw,qd->bqhw", xs, q_emb) > tau[None, :, None, None]
+        truth = {m: truth_counts(target, masks[m]) for m in MASKS}
+        cells = {m: masks[m].sum(dim=(-2, -1)) for m in MASKS}
+        sums = {f: torch.cat([sum_pool(xs * masks[m][:, None], f) for m in MASKS]) for f in factors}
+        example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
+        for method in methods:
+            f = method.downsample
+            xin = pooled[f]
+            total = 1 if method.deterministic else samples
+            per_map = max(1, int(xin[0].numel()) * 4)
+            chunk = max(1, min(total, MAP_BUDGET_BYTES // per_map))
+            inters = {m: [] for m in MASKS}
+            unions = {m: [] for m in MASKS}
+            dots = []
+            drawn = 0
+            while drawn < total:
+                k = min(chunk, total - drawn)
+                draws = method.draw(i, xin, drawn, k)
+                _check_draws(method.name, draws, (1, k, *xin.shape[1:]))
+                sim, dot = _scores(draws, q_emb, sums[f])  # (1, k, Q, h, w), (1, k, 2)
+                pred = upsample(sim > tau[None, None, :, None, None], f)
+                for m in MASKS:
+                    mm = masks[m][:, None, None]
+                    inters[m].append((pred & target[:, None] & mm).sum(dim=(-2, -1)))
+                    unions[m].append(((pred | target[:, None]) & mm).sum(dim=(-2, -1)))
+                dots.append(dot)
+                if example is not None and drawn == 0:
+                    example[method.name] = first_map(draws, f)
+                drawn += k
+                del draws, sim, pred
+            score = scores[method.name]
+            for j, m in enumerate(MASKS):
+                score.iou.update_counts(
+                    m, torch.cat(inters[m], dim=1), torch.cat(unions[m], dim=1), truth[m]
+                )
+                score.cosine[m].update(torch.cat(dots, dim=1)[..., j], cells[m])
+        if example is not None:
+            examples.append(example)
+        if progress_bar is not None:
+            progress_bar.advance(task)
+    absent = {}
+    if methods:
+        ref = scores[methods[0].name].iou
+        from ..metrics import present_queries
+
+        for m in MASKS:
+            present = present_queries(ref.counts(m)[2]) if indices else None
+            absent[m] = [
+                q for k, q in enumerate(queries.names) if present is None or not present[k]
+            ]
+    return {name: s.summary() for name, s in scores.items()}, examples, absent
+
+
+def first_map(draws, f: int) -> torch.Tensor:
+    """The first draw as a (D, H, W) unit map at the dataset's resolution (CPU)."""
+    m = draws.maps(1)[0, 0] if isinstance(draws, HeadDraws) else draws[0, 0].float()
+    return upsample(torch.nn.functional.normalize(m, dim=0), f).cpu()
+
+
+def sampling_latency(predictor, xs: list[torch.Tensor], n: int, device) -> dict | None:
+    """Seconds per map of `predictor.sample` (whole D-channel maps, as a user draws them):
+    one map alone (n = 1) and n draws of a map in one batched call; None without maps."""
+    if not xs:
+        return None
+    cuda = torch.device(device).type == "cuda"
+
+    def timed(x, k):
+        t0 = time.perf_counter()
+        predictor.sample(x, k)
+        if cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    one = sum(timed(x, 1) for x in xs) / len(xs)
+    batched = sum(timed(x, n) for x in xs) / (len(xs) * n)
+    return {"one_map": round(one, 6), "batched_per_map": round(batched, 6), "n": n}

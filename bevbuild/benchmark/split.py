@@ -1,0 +1,93 @@
+"""One evaluation split as the benchmark reads it: dense x and x* at the dataset's resolution,
+x pooled for each predictor's `downsample`, the sample set, and what identifies the split."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..errors import BevbuildError
+
+
+def evenly_spaced(n: int, limit: int | None) -> list[int]:
+    """All of range(n), or `limit` indices spread evenly over it (first and last included)."""
+    if limit is None or limit >= n:
+        return list(range(n))
+    return sorted({int(round(v)) for v in np.linspace(0, n - 1, limit)})
+
+
+def content_hash(path: str | Path) -> str:
+    """A short sha256 of a store's contents: every file's relative path and bytes, in order.
+    Unlike the stage stamps (sizes and mtimes) it names what was scored, on any machine."""
+    path = Path(path)
+    h = hashlib.sha256()
+    for root, dirs, files in os.walk(path):
+        dirs.sort()
+        for name in sorted(files):
+            p = Path(root, name)
+            h.update(f"{p.relative_to(path).as_posix()}\0{p.stat().st_size}\0".encode())
+            with open(p, "rb") as f:
+                for block in iter(lambda f=f: f.read(1 << 20), b""):
+                    h.update(block)
+    return h.hexdigest()[:16]
+
+
+class SplitReader:
+    """`sample(i, factors, device)` -> x, x* (1, D, H, W) and {f: x pooled by f}.
+
+    Pooling is the dataset's own (`BevDataset(downsample=f)`): class counts (or embeddings,
+    for a dense store) summed over f x f blocks, then normalised."""
+
+    def __init__(self, path: str | Path):
+        from ..dataset import BevDataset
+
+        self.path = Path(path)
+        self.full = BevDataset(self.path, downsample=1, mode="dense")
+        self.attrs = dict(self.full.attrs)
+        self.dim = self.full.dim
+        self.grid_size = self.full.grid_size
+        self.embedding_table = (
+            self.full.embedding_table if self.attrs.get("mode") == "counts" else None
+        )
+        self._pooled: dict[int, object] = {}
+        self._hash: str | None = None
+
+    def __len__(self) -> int:
+        return len(self.full)
+
+    def check_downsample(self, f: int, name: str) -> None:
+        if f < 1 or self.grid_size % f:
+            raise BevbuildError(
+                f"predictor {name!r} has downsample {f}, which does not divide the grid"
+                f" size {self.grid_size}",
+                self.path,
+            )
+
+    def pooled_present(self, i: int, f: int) -> torch.Tensor:
+        from ..dataset import BevDataset
+
+        if f not in self._pooled:
+            self._pooled[f] = BevDataset(self.path, downsample=f, mode="dense")
+        return self._pooled[f][i][0]
+
+    def sample(self, i: int, factors, device) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        present, future = self.full[i]
+        x, xs = present[None].to(device), future[None].to(device)
+        pooled = {f: x if f == 1 else self.pooled_present(i, f)[None].to(device) for f in factors}
+        return x, xs, pooled
+
+    @property
+    def odometry_fallback(self) -> list[str]:
+        """Sequences whose poses fell back to ground truth (absent attribute: none known)."""
+        value = self.attrs.get("odometry_fallback") or []
+        return sorted(str(v) for v in value) if isinstance(value, list) else []
+
+    @property
+    def content_hash(self) -> str:
+        if self._hash is None:
+            self._hash = content_hash(self.path)
+        return self._hash
