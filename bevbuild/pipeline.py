@@ -2,15 +2,23 @@
 
 A stage is skipped when its last complete run left a stamp (`WORKSPACE/.stamps/<stage>.json`,
 written only after the stage finished) that still matches: the same hash of the recipe
-sections the stage reads, the same fingerprints of its inputs, and its outputs as it left
-them. A fingerprint is a hash of the relative path, size and modification time of every file
-under a path (cheap at paper scale: no data is read). So a rerun after an interruption
-resumes at the stage that did not finish; changing a recipe section reruns its stage and,
-since that rewrites their inputs, every stage after it. An interrupted `train` continues from
-its last checkpoint when the recipe and the training data are unchanged. Within a stage that
-reruns, work is kept per sequence: generate-world keeps each complete log of the same spec and
-sensor, and accumulate the finished sequences of an interrupted run (`bev/.partial/`);
-`--force` reruns every stage and regenerates the logs.
+sections the stage reads, the same content hashes of its inputs, and its outputs as it left
+them (bevbuild/content.py: hashes of the bytes, cached by size and mtime so a rerun does not
+read them again; a copy or a `touch` changes nothing). So a rerun after an interruption
+resumes at the stage that did not finish; changing a recipe section reruns its stage, and
+the stages after it rerun only where that changed their inputs' content. An interrupted
+`train` continues from its last checkpoint when the recipe and the training data are
+unchanged.
+
+Accumulate is keyed per split: each dataset records in its attributes (`inputs_key`) the
+hash of what it was built from (the accumulate, seed, taxonomy and embeddings sections, the
+split's name and sequence list, and the content hashes of those sequences' logs), and a run
+rebuilds only the splits whose key differs. Adding an evaluation split therefore builds that
+split's dataset and reruns the benchmark; thresholds and the model, whose inputs did not
+change, are kept. Within a stage that reruns, work is kept per sequence: generate-world keeps
+each complete log of the same spec and sensor, and accumulate the finished sequences of an
+interrupted run (`bev/.partial/`); `--force` reruns every stage, every split, and regenerates
+the logs.
 """
 
 from __future__ import annotations
@@ -23,13 +31,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from .content import ContentHashes
 from .errors import BevbuildError
 
 STAMP_FORMAT = "bevbuild-stamp/1"
 
 
 def fingerprint(path: Path) -> str:
-    """A short hash of what is at `path`: relative paths, sizes and mtimes of its files."""
+    """A cheap identity of what is at `path` (relative paths, sizes and mtimes of its files),
+    for what only has to notice a change within one interrupted run (accumulate's
+    `bev/.partial/`); the stages themselves are keyed by content (bevbuild/content.py)."""
     path = Path(path)
     if not path.exists():
         return "missing"
@@ -54,12 +65,12 @@ class Stage:
     sections: tuple[str, ...]  # the recipe sections it reads
     inputs: Callable  # (ws, recipe) -> list[Path]
     outputs: Callable  # (ws, recipe) -> list[Path]
-    run: Callable  # (ws, recipe, resume: bool, progress: bool) -> object
+    run: Callable  # (ws, recipe, resume: bool, progress: bool, hashes) -> object
     enabled: Callable = lambda ws, recipe: True  # noqa: E731
 
-    def state(self, ws, recipe) -> dict:
+    def state(self, ws, recipe, hashes: ContentHashes) -> dict:
         def fps(paths):
-            return {_rel(ws, p): fingerprint(p) for p in paths}
+            return {_rel(ws, p): hashes.of(p) for p in paths}
 
         return {
             "sections": recipe.section_hash(*self.sections),
@@ -78,32 +89,67 @@ def _rel(ws, path: Path) -> str:
 # ---- the stages -------------------------------------------------------------------------------
 
 
-def _world(ws, recipe, resume, progress):
+def _world(ws, recipe, resume, progress, hashes):
     from .world import generate_world
 
     # Without --force a complete log of the same spec and sensor is kept (docs/cluster.md).
     return generate_world(ws, recipe, force=not resume, progress=progress)
 
 
-def _accumulate(ws, recipe, resume, progress):
+def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
+    """The hash of everything the dataset of `split` is built from (see the module doc)."""
+    names = recipe.splits[split]
+    blob = {
+        "sections": recipe.section_hash("accumulate", *SHARED),
+        "max_per_class": recipe.thresholds.max_per_class,  # the dynamic filter's fit
+        "split": split,
+        "sequences": names,
+        "logs": {name: hashes.of(ws.log(name)) for name in names},
+    }
+    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+
+
+def recorded_key(path: Path) -> str | None:
+    """The `inputs_key` a dataset was built with (None: none recorded, or unreadable)."""
+    try:
+        meta = json.loads((Path(path) / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return None
+    key = (meta.get("attributes") or {}).get(KEY_ATTR) if isinstance(meta, dict) else None
+    return key if isinstance(key, str) else None
+
+
+def _accumulate(ws, recipe, resume, progress, hashes):
+    """Build the splits whose dataset is missing or was built from other inputs; record the
+    key in each one built. Returns the splits built."""
+    import zarr
+
     from .accumulate import accumulate
 
-    return accumulate(ws, recipe, progress=progress)
+    keys = {split: split_key(ws, recipe, split, hashes) for split in recipe.splits}
+    stale = [s for s in recipe.splits if not resume or recorded_key(ws.dataset(s)) != keys[s]]
+    if not ws.odometry.is_file():
+        stale = list(recipe.splits)
+    if stale:
+        accumulate(ws, recipe, splits=stale, progress=progress)
+        for split in stale:  # after the store is complete: an interruption rebuilds it
+            zarr.open_group(str(ws.dataset(split)), mode="r+").attrs[KEY_ATTR] = keys[split]
+    return stale
 
 
-def _thresholds(ws, recipe, resume, progress):
+def _thresholds(ws, recipe, resume, progress, hashes):
     from .thresholds import fit_thresholds
 
     return fit_thresholds(ws, recipe, progress=progress)
 
 
-def _train(ws, recipe, resume, progress):
+def _train(ws, recipe, resume, progress, hashes):
     from .model.train import train
 
     return train(ws, recipe, resume=resume, progress=progress)
 
 
-def _benchmark(ws, recipe, resume, progress):
+def _benchmark(ws, recipe, resume, progress, hashes):
     from .benchmark import benchmark
 
     return benchmark(ws, recipe, progress=progress)
@@ -127,6 +173,7 @@ def _eval_datasets(ws, recipe) -> list[Path]:
 
 
 SHARED = ("seed", "taxonomy", "embeddings")
+KEY_ATTR = "inputs_key"  # the dataset attribute holding its split_key
 
 STAGES: list[Stage] = [
     Stage(
@@ -190,12 +237,12 @@ def _read(path: Path) -> dict | None:
     return data if isinstance(data, dict) and data.get("format") == STAMP_FORMAT else None
 
 
-def is_current(stage: Stage, ws, recipe) -> bool:
+def is_current(stage: Stage, ws, recipe, hashes: ContentHashes | None = None) -> bool:
     """Whether the stage's last complete run still matches recipe, inputs and outputs."""
     stamp = _read(stamps_dir(ws) / f"{stage.name}.json")
     if stamp is None:
         return False
-    state = stage.state(ws, recipe)
+    state = stage.state(ws, recipe, hashes or content_hashes(ws))
     if any(fp == "missing" for fp in state["outputs"].values()):
         return False
     return all(stamp.get(k) == state[k] for k in ("sections", "inputs", "outputs"))
@@ -207,6 +254,11 @@ def _write_stamp(path: Path, data: dict) -> None:
     write_json(path, {"format": STAMP_FORMAT, **data})
 
 
+def content_hashes(ws) -> ContentHashes:
+    """The workspace's content hashes, with their cache in the stamps folder."""
+    return ContentHashes(stamps_dir(ws) / "content.json")
+
+
 # ---- run --------------------------------------------------------------------------------------
 
 
@@ -216,6 +268,7 @@ class StageResult:
     status: str  # "ran" | "skipped" | "disabled"
     seconds: float = 0.0
     resumed: bool = False
+    splits: list[str] | None = None  # accumulate: the splits it built
 
 
 def run(
@@ -241,16 +294,18 @@ def run(
     if only:
         stages = [s for s in stages if s.name in only]
     results = []
+    hashes = content_hashes(ws)
     for stage in stages:
         if not stage.enabled(ws, recipe):
             log(f"[dim]{stage.name}: not needed (logs were imported)[/]")
             results.append(StageResult(stage.name, "disabled"))
             continue
-        if not force and is_current(stage, ws, recipe):
+        if not force and is_current(stage, ws, recipe, hashes):
+            hashes.save()
             log(f"[dim]{stage.name}: up to date, skipped[/]")
             results.append(StageResult(stage.name, "skipped"))
             continue
-        before = stage.state(ws, recipe)
+        before = stage.state(ws, recipe, hashes)
         started = stamps_dir(ws) / f"{stage.name}.started.json"
         resume = not force  # keep complete per-sequence work (logs, a model's checkpoint)
         if stage.name == "train":
@@ -270,9 +325,9 @@ def run(
         verb = "resuming" if resumed else "running"
         log(f"[bold]{stage.name}[/]: {verb} `bevbuild {stage.command}`")
         t0 = time.perf_counter()
-        stage.run(ws, recipe, resume, progress)
+        made = stage.run(ws, recipe, resume, progress, hashes)
         seconds = time.perf_counter() - t0
-        after = stage.state(ws, recipe)
+        after = stage.state(ws, recipe, hashes)
         _write_stamp(
             stamps_dir(ws) / f"{stage.name}.json",
             {
@@ -283,6 +338,9 @@ def run(
             },
         )
         started.unlink(missing_ok=True)
-        log(f"{stage.name}: done in {seconds:.1f} s")
-        results.append(StageResult(stage.name, "ran", seconds, resumed))
+        hashes.save()
+        splits = made if stage.name == "accumulate" else None
+        built = f" (splits built: {', '.join(splits) or 'none'})" if splits is not None else ""
+        log(f"{stage.name}: done in {seconds:.1f} s{built}")
+        results.append(StageResult(stage.name, "ran", seconds, resumed, splits))
     return results

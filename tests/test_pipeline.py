@@ -85,16 +85,24 @@ def test_an_interrupted_stage_leaves_no_stamp_and_runs_again(ws, monkeypatch):
     assert _run(ws, recipe) == {"thresholds": "skipped"}
 
 
-def test_fingerprint_follows_size_and_mtime_of_every_file(tmp_path):
+def test_content_hashes_follow_the_bytes_not_the_mtimes(tmp_path):
+    import hashlib
+
+    from bevbuild.content import ContentHashes
+
     d = tmp_path / "store"
     (d / "a").mkdir(parents=True)
     (d / "a" / "chunk").write_bytes(b"12345")
     (d / "zarr.json").write_text("{}")
-    first = pipeline.fingerprint(d)
-    assert pipeline.fingerprint(d) == first
-    os.utime(d / "a" / "chunk", ns=(1, 2))
-    assert pipeline.fingerprint(d) != first
-    assert pipeline.fingerprint(tmp_path / "nothing") == "missing"
+    hashes = ContentHashes(tmp_path / "cache.json")
+    first = hashes.of(d)
+    assert hashes.of(d / "a" / "chunk") == hashlib.sha256(b"12345").hexdigest()[:16]
+    hashes.save()
+    os.utime(d / "a" / "chunk", ns=(1, 2))  # touched: same bytes, same hash
+    assert ContentHashes(tmp_path / "cache.json").of(d) == first
+    (d / "a" / "chunk").write_bytes(b"12346")  # same size, other bytes
+    assert ContentHashes(tmp_path / "cache.json").of(d) != first
+    assert ContentHashes().of(tmp_path / "nothing") == "missing"
 
 
 def test_stages_are_the_pipeline_in_order_and_bad_names_are_errors(ws, capsys):
@@ -210,10 +218,11 @@ def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(t
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "stages run: world, accumulate, thresholds, train, benchmark" in out
-    assert "urban: IoU (%) best of n, model 'tiny'" in out  # the table, printed at the end
+    assert "urban: IoU (%) best of n" in out  # the table, printed at the end
     report = tmp_path / "ws" / "reports" / "tiny" / "results.json"
     first = json.loads(report.read_text())
-    assert set(first["splits"]["urban"]["methods"]) == {"hvae", "present", "nearest"}
+    methods = set(first["splits"]["urban"]["methods"])
+    assert {"present", "nearest"} < methods and len(methods) == 3  # and the model
     assert main(args) == 0
     assert "stages run: none" in capsys.readouterr().out
     # New thresholds change the benchmark's input, not the model's.

@@ -1,0 +1,90 @@
+"""Per-split reruns: `bevbuild run` keys each output by the content of what it depends on,
+so adding an evaluation split builds that split's dataset and reruns the benchmark only,
+and touching a file reruns nothing (issue 18, item 11)."""
+
+from __future__ import annotations
+
+import copy
+import os
+
+from bevbuild import pipeline
+from bevbuild.recipe import parse_recipe
+from bevbuild.workspace import Workspace
+
+TINY = {
+    "name": "tiny-reruns",
+    "splits": {"train": ["t-a"], "urban": ["t-e"]},
+    "world": {
+        "sensor": {"channels": 16, "azimuth_steps": 256, "max_range_m": 30.0},
+        "sequences": [
+            {"name": "t-a", "scenario": "town", "seed": 1, "frames": 60},
+            {"name": "t-e", "scenario": "town", "seed": 101, "frames": 50},
+            {"name": "t-f", "scenario": "town", "seed": 102, "frames": 50},
+        ],
+    },
+    "accumulate": {
+        "poses": "gt",
+        "grid_size": 16,
+        "resolution_m": 2.0,
+        "past_horizon_m": 5.0,
+        "future_horizon_m": 10.0,
+        "spacing_m": 2.0,
+        "augment": {"copies": 1},
+    },
+    "model": {"name": "tiny", "config": "tiny"},
+    "train": {"steps": 2},
+    "benchmark": {"samples": 2, "figures": 0},
+}
+
+
+def _run(ws, data):
+    results = pipeline.run(ws, parse_recipe(data, "<tiny-reruns>"), progress=False)
+    return {r.stage: (r.status, r.splits) for r in results}
+
+
+def _stamp(path):
+    """Every file's (relative path, mtime) under `path`: whether anything was rewritten."""
+    return sorted((str(p.relative_to(path)), p.stat().st_mtime_ns) for p in path.rglob("*"))
+
+
+def test_adding_an_evaluation_split_builds_only_that_split_and_the_benchmark(tmp_path):
+    ws = Workspace(tmp_path / "ws")
+    first = _run(ws, TINY)
+    assert first["accumulate"] == ("ran", ["train", "urban"])
+    assert {s: st for s, (st, _) in first.items()} == dict.fromkeys(pipeline.STAGE_NAMES, "ran")
+    kept = {name: _stamp(ws.dataset(name)) for name in ("train", "urban")}
+    model, thresholds = _stamp(ws.model("tiny")), ws.thresholds.stat().st_mtime_ns
+
+    more = copy.deepcopy(TINY)
+    more["splits"]["second"] = ["t-f"]
+    again = _run(ws, more)
+    assert again["accumulate"] == ("ran", ["second"])
+    assert {s: st for s, (st, _) in again.items()} == {
+        "world": "skipped",  # its section did not change: t-f was already generated
+        "accumulate": "ran",
+        "thresholds": "skipped",
+        "train": "skipped",
+        "benchmark": "ran",
+    }
+    assert {name: _stamp(ws.dataset(name)) for name in ("train", "urban")} == kept
+    assert _stamp(ws.model("tiny")) == model and ws.thresholds.stat().st_mtime_ns == thresholds
+    assert ws.dataset("second").is_dir()
+    assert pipeline.recorded_key(ws.dataset("second")) is not None
+    import json
+
+    report = json.loads((ws.report("tiny") / "results.json").read_text())
+    assert set(report["splits"]) == {"urban", "second"}
+
+    # Touching a log changes its mtime, not its content: nothing reruns.
+    log = ws.log("t-e") / "points.parquet"
+    os.utime(log, ns=(1, 1))
+    assert {s: st for s, (st, _) in _run(ws, more).items()} == dict.fromkeys(
+        pipeline.STAGE_NAMES, "skipped"
+    )
+    # A changed log rebuilds the splits that read it, and what depends on them.
+    changed = copy.deepcopy(more)
+    changed["world"]["sequences"][1]["frames"] = 45  # t-e, in `urban`
+    result = _run(ws, changed)
+    assert result["accumulate"] == ("ran", ["urban"])
+    assert result["thresholds"][0] == "skipped" and result["train"][0] == "skipped"
+    assert result["benchmark"][0] == "ran"
