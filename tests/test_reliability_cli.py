@@ -1,0 +1,24 @@
+"""What the CLI prints reaches a log whole: rich tables are not cut at 80 columns when the
+output is not a terminal (issue 18, "Also")."""
+
+from __future__ import annotations
+
+from rich.table import Table
+
+from bevbuild.commands import console
+
+
+def test_a_wide_table_reaches_a_log_whole(capsys):
+    cells = [f"{v:.2f}" for v in (94.33, 92.75, 21.02, 22.99, 51.39, 60.49, 34.91, 44.36)]
+    table = Table(title="urban: IoU (%) best of n")
+    for name in ("query", "mask", *(f"n = {2**i}" for i in range(6)), "present", "nearest"):
+        table.add_column(name, justify="right")
+    table.add_row("road marking", "Unobs.", *cells)
+    console().print(table)  # capsys: stdout is not a terminal
+    out = capsys.readouterr().out
+    width = max(len(line) for line in out.splitlines())
+    assert width > 80  # the table needs more than a terminal's default
+    assert "…" not in out
+    row = next(line for line in out.splitlines() if "road marking" in line)
+    assert [c.strip() for c in row.strip("│ ").split("│")][2:] == cells
+    assert "nearest" in out and "n = 32" in out
