@@ -1,14 +1,15 @@
-"""Speed of `bevbuild benchmark`: scoring draws in the head's width channels (HeadDraws)
-against scoring the whole D-channel maps, on a workspace's trained model and datasets.
+"""Speed of `bevbuild benchmark` (protocol 2): scoring the trained model's draws through the
+protocol's optional `sample_head` fast path (HeadDraws: scores in the head's width channels)
+against scoring its whole D-channel maps (`sample`), on a workspace's model and datasets.
 
     .venv/bin/python benchmarks/bench_benchmark.py                      # ./workspace (make demo)
     .venv/bin/python benchmarks/bench_benchmark.py --workspace W --pipeline quickstart \\
         --split highway --maps 8 --samples 32
 
-Both paths score the same draws (the same seed) of the same maps with `score_split`; the
-script prints seconds per scored map for each, their ratio, the largest difference of the
-mIoU tables (zero unless a similarity lies within float rounding of its threshold), and the
-model's full-map sampling latency.
+Both paths score the same draws (the same seed) of the same maps with `score_split`, the
+baselines beside them; the script prints seconds per scored map for each, their ratio, the
+largest difference of the mIoU tables (zero unless a similarity lies within float rounding of
+its threshold), and the model's sampling latency (one map alone, and N draws batched).
 """
 
 from __future__ import annotations
@@ -19,8 +20,12 @@ import time
 
 import torch
 
-from bevbuild import benchmark as bm
+from bevbuild.benchmark import predictors
+from bevbuild.benchmark.scoring import Method, predictor_method, sampling_latency, score_split
+from bevbuild.benchmark.split import SplitReader, evenly_spaced
+from bevbuild.benchmark.stage import read_inputs
 from bevbuild.model import load_predictor
+from bevbuild.model.predictor import HVAEPredictor
 from bevbuild.recipe import load_recipe
 from bevbuild.workspace import Workspace
 
@@ -40,41 +45,47 @@ def main() -> None:
 
     recipe = load_recipe(args.pipeline)
     ws = Workspace(args.workspace)
-    inputs = bm._inputs(ws, recipe, list(recipe.benchmark.queries))
-    predictor = load_predictor(ws.model(recipe.model.name), device="cpu")
-    pairs = bm._open_pairs(ws.dataset(args.split), predictor.downsample)
-    table = bm._table(pairs)
-    indices = bm.evenly_spaced(len(pairs), args.maps)
-    variants = {
-        "head (HeadDraws)": lambda inp, _x, n: bm.HeadDraws(*predictor.sample_features(inp, n)),
-        "whole maps": lambda inp, _x, n: predictor.sample(inp, n),
-    }
+    inputs = read_inputs(ws, recipe, list(recipe.benchmark.queries))
+    model = HVAEPredictor(load_predictor(ws.model(recipe.model.name), device="cpu"))
+    reader = SplitReader(ws.dataset(args.split))
+    indices = evenly_spaced(len(reader), args.maps)
+    f = model.downsample
+    whole = Method("hvae", lambda _i, x, _s, n: model.sample(x, n), f)
+    variants = {"head (sample_head)": predictor_method("hvae", model), "whole maps": whole}
+    baselines = [predictor_method(b, predictors.baseline(b)) for b in predictors.BASELINES]
     seconds, miou = {}, {}
+    for method in variants.values():  # warm-up: first calls allocate and open the stores
+        score_split(reader, [method], inputs.queries, args.samples, indices[:1])
     for name, method in variants.items():
         torch.manual_seed(recipe.seed)
         t0 = time.perf_counter()
-        summary, _ = bm.score_split(
-            pairs,
-            {"hvae": (method, False)},
-            inputs,
-            args.samples,
-            table=table,
-            model_input=bm._model_input(predictor, pairs),
-            indices=indices,
-        )
+        summary, _, _ = score_split(reader, [method], inputs.queries, args.samples, indices)
         seconds[name] = (time.perf_counter() - t0) / len(indices)
         miou[name] = summary["hvae"]["miou"]
-    head, whole = seconds.values()
-    print(f"\n{args.split}: {len(indices)} maps, N = {args.samples}, model {predictor.config.name}")
+    t0 = time.perf_counter()
+    score_split(reader, baselines, inputs.queries, args.samples, indices)
+    base_s = (time.perf_counter() - t0) / len(indices)
+    head, whole_s = seconds.values()
+    print(f"\n{args.split}: {len(indices)} maps, N = {args.samples}, downsample {f}")
     print("| scoring | s per map (N draws, scored) | ratio to whole maps |")
     print("| --- | --- | --- |")
     for name, s in seconds.items():
-        print(f"| {name} | {s:.3f} | {s / whole:.2f} |")
+        print(f"| {name} | {s:.3f} | {s / whole_s:.2f} |")
+    print(f"| baselines (present, nearest), one draw each | {base_s:.3f} | |")
     a, b = miou.values()
-    diff = max(abs(x - y) for m in ("all", "unobs") for x, y in zip(a[m], b[m], strict=True))
+    diff = max(
+        abs(x - y)
+        for m in ("all", "unobs")
+        for x, y in zip(a[m], b[m], strict=True)
+        if x is not None and y is not None
+    )
     print(f"largest mIoU difference between the two: {diff:.4f} points")
-    latency = bm.sampling_latency(predictor, pairs, indices[:2], args.samples, "cpu")
-    print(f"sampling latency (whole maps, batched N = {args.samples}): {latency:.4f} s per map")
+    xs = [reader.sample(i, [f], "cpu")[2][f] for i in indices[:2]]
+    lat = sampling_latency(model, xs, args.samples, "cpu")
+    print(
+        f"sampling latency: {lat['one_map']:.4f} s for one map alone,"
+        f" {lat['batched_per_map']:.4f} s per map batched (N = {args.samples})"
+    )
 
 
 if __name__ == "__main__":
