@@ -326,14 +326,18 @@ class LogReader:
 def _row_groups_by_frame(pf: pq.ParquetFile, where: Path) -> dict[int, int]:
     """frame -> row group, from the row-group statistics (written by LogWriter)."""
     out: dict[int, int] = {}
+    last = None
     col = pf.schema_arrow.get_field_index("frame")
     for rg in range(pf.metadata.num_row_groups):
         stats = pf.metadata.row_group(rg).column(col).statistics
         if stats is None or not stats.has_min_max or stats.min != stats.max:
             raise BevbuildError(f"row group {rg} does not hold exactly one frame", where)
-        if int(stats.min) in out:
-            raise BevbuildError(f"frame {int(stats.min)} is in two row groups", where)
-        out[int(stats.min)] = rg
+        frame = int(stats.min)
+        if frame in out:
+            raise BevbuildError(f"frame {frame} is in two row groups", where)
+        if last is not None and frame < last:
+            raise BevbuildError(f"points not sorted by frame: frame {frame} after {last}", where)
+        out[frame], last = rg, frame
     return out
 
 

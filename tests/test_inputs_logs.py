@@ -48,6 +48,18 @@ def _label_type(log):
     inputs_rewrite_points(log, change)
 
 
+def _points_out_of_order(log):
+    # the row groups of frames 1 and 2 swapped: points no longer sorted by frame
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(log / "points.parquet")
+    frames = table.column("frame").to_numpy()
+    order = [0, 2, 1, *range(3, int(frames.max()) + 1)]
+    with pq.ParquetWriter(log / "points.parquet", table.schema) as writer:
+        for f in order:
+            writer.write_table(table.filter(pa.compute.equal(table.column("frame"), f)))
+
+
 def _meta(key, value):
     def change(log):
         meta = json.loads((log / "meta.json").read_text())
@@ -82,6 +94,11 @@ BAD_LOGS = {
         _frames_value("frame", 3, 2),
         "frames.parquet",
         "frames not sorted and unique: frame 2 after 2",
+    ),
+    "points out of order": (
+        _points_out_of_order,
+        "points.parquet",
+        "points not sorted by frame: frame 1 after 2",
     ),
     "non-rigid pose": (
         _frames_value("pose", 4, _shear),
