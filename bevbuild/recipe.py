@@ -137,9 +137,7 @@ class BenchmarkConfig(Section):
     splits: list[str] | None = None  # evaluation splits to score; default every non-train split
     figures: int = Field(4, ge=0)  # qualitative examples per split
     max_samples: int | None = Field(None, gt=0)  # score this many per split, evenly spaced
-    # the predictor scored (module:attr, an entry point of bevbuild.predictors, or a
-    # baseline); unset: the workspace's trained model ([model] name)
-    predictor: str | None = None
+    predictor: str | None = None  # module:attr, entry point or baseline; unset: the model
 
 
 class Recipe(Section):
