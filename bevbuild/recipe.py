@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import tomllib
 from pathlib import Path
 from typing import Literal, get_args
@@ -29,6 +30,7 @@ from .resources import pipelines_dir
 # Ray is up to date for `bevbuild run` where the same one built locally is.
 RUN_ONLY = {"world": ("executor", "ray_address"), "accumulate": ("executor", "ray_address")}
 
+SEQUENCE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"  # a folder name: no path, nothing hidden
 MAX_GRID = 1 << 15  # cells per side; what fits in memory is checked before accumulating
 
 PAPER_QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
@@ -64,7 +66,7 @@ SCENARIOS: tuple[str, ...] = get_args(Scenario)
 
 
 class SequenceSpec(Section):
-    name: str = Field(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]*$")  # folder under WORKSPACE/logs/
+    name: str = Field(pattern=SEQUENCE_NAME)  # folder under WORKSPACE/logs/
     scenario: Scenario = "town"  # one of SCENARIOS (docs/world.md)
     seed: int = 0  # world seed: same seed, same bytes
     frames: int = Field(300, gt=0)  # sweeps at the sensor rate
@@ -167,6 +169,12 @@ class Recipe(Section):
         for split, names in splits.items():
             if not names:
                 raise ValueError(f"split {split!r} lists no sequence (a split needs at least one)")
+            odd = [n for n in names if not re.match(SEQUENCE_NAME, n)]
+            if odd:
+                raise ValueError(
+                    f"split {split!r} names sequence {odd[0]!r}, not a folder name under "
+                    "logs/ (letters, digits, '.', '_', '-')"
+                )
             twice = sorted({n for n in names if names.count(n) > 1})
             if twice:
                 raise ValueError(f"split {split!r} lists sequence {twice[0]!r} twice")

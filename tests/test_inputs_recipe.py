@@ -31,6 +31,7 @@ def _one_line(capsys, rc) -> str:
         ({"splits": {"eval": ["a", "b", "a"]}}, "splits", "split 'eval' lists sequence 'a' twice"),
         ({"splits": {"train": ["a"], "eval": []}}, "splits", "split 'eval' lists no sequence"),
         ({"splits": {"train": ["a"], "eval": ["a"]}}, "splits", "'a' is in both"),
+        ({"splits": {"eval": ["../../etc"]}}, "splits", "'../../etc', not a folder name"),
     ],
 )
 def test_recipe_bounds_are_one_line_naming_the_key(tmp_path, capsys, change, key, message):
