@@ -575,7 +575,7 @@ def test_the_hvae_predictor_reads_dense_maps_as_its_counts_input(bench_trained):
     assert torch.allclose(a, b, atol=1e-4)
 
 
-def test_textwrap_example_in_the_docs_runs(scored_ws, tmp_path, monkeypatch, capsys):
+def test_the_worked_example_of_the_docs_is_scored_from_the_cli(scored_ws, tmp_path, monkeypatch):
     """The worked example of docs/benchmarking-your-model.md, as written there."""
     from pathlib import Path
 
@@ -592,3 +592,18 @@ def test_textwrap_example_in_the_docs_runs(scored_ws, tmp_path, monkeypatch, cap
     assert main(["-w", str(ws.root), "-p", recipe, "benchmark", "--predictor", spec]) == 0
     results = json.loads((ws.report("mypkg.world_model-Blur") / "results.json").read_text())
     assert results["splits"]["urban"]["methods"][spec]["miou"]["all"][0] is not None
+
+
+def test_export_inputs_errors_are_one_line(scored_ws, tmp_path, capsys):
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = _recipe_file(tmp_path)
+    base = ["-w", str(ws.root), "-p", recipe, "export-inputs"]
+    assert main([*base, "--split", "nosuch", str(tmp_path / "x.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert "no dataset for split 'nosuch'" in err and len(err.strip().splitlines()) == 1
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert main([*base, "--split", "urban", str(blocker / "x.zarr")]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write here" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x.zarr").exists()

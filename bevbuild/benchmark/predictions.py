@@ -14,6 +14,7 @@ model working f times coarser) and `sample_id` (S,) int64, in any order.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,12 @@ def export_inputs(ws, recipe, split: str, out: Path, progress: bool = True) -> P
     reader = SplitReader(path)
     ids = benchmark_indices(len(reader), recipe)
     g_, d = reader.grid_size, reader.dim
+    try:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BevbuildError(f"cannot write here ({exc.strerror})", out) from None
+    if not os.access(Path(out).parent, os.W_OK):
+        raise BevbuildError("cannot write here (its folder is not writable)", out)
     with atomic_dir(out) as tmp:
         root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
         root.attrs.update(
