@@ -122,8 +122,6 @@ def recorded_key(path: Path) -> str | None:
 def _accumulate(ws, recipe, resume, progress, hashes):
     """Build the splits whose dataset is missing or was built from other inputs; record the
     key in each one built. Returns the splits built."""
-    import zarr
-
     from .accumulate import accumulate
 
     keys = {split: split_key(ws, recipe, split, hashes) for split in recipe.splits}
@@ -132,9 +130,20 @@ def _accumulate(ws, recipe, resume, progress, hashes):
         stale = list(recipe.splits)
     if stale:
         accumulate(ws, recipe, splits=stale, progress=progress)
-        for split in stale:  # after the store is complete: an interruption rebuilds it
-            zarr.open_group(str(ws.dataset(split)), mode="r+").attrs[KEY_ATTR] = keys[split]
+        record_keys(ws, recipe, stale, hashes)
     return stale
+
+
+def record_keys(ws, recipe, splits: list[str], hashes: ContentHashes | None = None) -> None:
+    """Record in each of `splits`' datasets, just built from the recipe, its split_key (after
+    the store is complete: an interruption before leaves it unkeyed, so it is rebuilt)."""
+    import zarr
+
+    hashes = hashes or content_hashes(ws)
+    for split in splits:
+        key = split_key(ws, recipe, split, hashes)
+        zarr.open_group(str(ws.dataset(split)), mode="r+").attrs[KEY_ATTR] = key
+    hashes.save()
 
 
 def _thresholds(ws, recipe, resume, progress, hashes):

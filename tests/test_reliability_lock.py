@@ -140,6 +140,7 @@ def test_a_workspace_that_is_a_file_is_one_line_error(tmp_path, recipe, capsys):
         (["generate-world", "-q"], "logs"),
         (["fit-thresholds"], "figures"),
         (["train", "-q"], "models"),
+        (["benchmark"], "reports"),
         (["run"], "bev"),
     ],
 )

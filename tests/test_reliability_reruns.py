@@ -88,3 +88,13 @@ def test_adding_an_evaluation_split_builds_only_that_split_and_the_benchmark(tmp
     assert result["accumulate"] == ("ran", ["urban"])
     assert result["thresholds"][0] == "skipped" and result["train"][0] == "skipped"
     assert result["benchmark"][0] == "ran"
+
+    # `bevbuild accumulate` alone records the same keys: the next run builds no split again.
+    import tomli_w
+
+    from bevbuild.cli import main
+
+    recipe = tmp_path / "changed.toml"
+    recipe.write_text(tomli_w.dumps(changed))
+    assert main(["-w", str(ws.root), "-p", str(recipe), "accumulate"]) == 0
+    assert _run(ws, changed)["accumulate"] in (("skipped", None), ("ran", []))

@@ -76,5 +76,9 @@ def register(app: typer.Typer) -> None:
             ray_address=ray_address,
             progress=True,
         )
+        if poses in (None, recipe.accumulate.poses):  # built as `bevbuild run` would build it
+            from ..pipeline import record_keys
+
+            record_keys(ws, recipe, list(result["splits"]))
         total = sum(s["samples"] for s in result["splits"].values())
         typer.echo(f"{ws.bev}: {total} samples in {len(result['splits'])} split(s)")
