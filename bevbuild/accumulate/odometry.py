@@ -102,14 +102,25 @@ class KissOdometry:
 
 
 class Open3dOdometry:
-    """Frame-to-frame point-to-plane ICP (Open3D), the paper's method (eq. 4-6)."""
+    """Point-to-plane ICP (Open3D), the paper's method (eq. 4-6), against a local map.
+
+    Each sweep (voxel-downsampled, normals from its own points) is registered against the
+    union of the last MAP_SWEEPS registered sweeps, downsampled again, starting from the
+    constant-velocity prediction, with a Tukey kernel against the moving traffic. Frame to
+    frame, as the paper did, it drifted 2.2-3.0 % on the quickstart towns: each sweep's
+    ring pattern on curved and sloping surfaces biased each step a little, in the same way.
+    """
+
+    MAP_SWEEPS = 10
 
     def __init__(self, max_range: float, voxel: float | None = None):
+        from collections import deque
+
         from ..open3d_loader import open3d
 
         self.o3d = open3d()
         self.voxel = voxel or max(0.2, max_range / 320.0)
-        self.prev = None
+        self.map: deque = deque(maxlen=self.MAP_SWEEPS)  # (points, normals), world frame
         self.pose = np.eye(4)
         self.delta = np.eye(4)
 
@@ -118,26 +129,39 @@ class Open3dOdometry:
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
         pc = pc.voxel_down_sample(self.voxel)
         pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3 * self.voxel, max_nn=20))
+        pc.orient_normals_towards_camera_location(np.zeros(3))
         return pc
+
+    def _local_map(self):
+        o3d = self.o3d
+        points = np.concatenate([p for p, _ in self.map])
+        normals = np.concatenate([n for _, n in self.map])
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        pc.normals = o3d.utility.Vector3dVector(normals)
+        return pc.voxel_down_sample(self.voxel)
 
     def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
         reg = self.o3d.pipelines.registration
         cloud = self._cloud(xyz)
-        if self.prev is not None and len(cloud.points) >= 10 and len(self.prev.points) >= 10:
+        pose = self.pose @ self.delta  # constant velocity
+        if self.map and len(cloud.points) >= 10:
             result = reg.registration_icp(
                 cloud,
-                self.prev,
+                self._local_map(),
                 4 * self.voxel,
-                self.delta,
-                reg.TransformationEstimationPointToPlane(),
+                pose,
+                reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=2 * self.voxel)),
                 reg.ICPConvergenceCriteria(max_iteration=30),
             )
-            self.delta = np.asarray(result.transformation)
-            self.pose = self.pose @ self.delta
-        elif self.prev is not None:
-            self.pose = self.pose @ self.delta
-        self.prev = cloud
-        return self.pose.copy()
+            pose = np.asarray(result.transformation)
+        self.delta = np.linalg.inv(self.pose) @ pose
+        self.pose = pose
+        if len(cloud.points):
+            rot, shift = pose[:3, :3], pose[:3, 3]
+            self.map.append(
+                (np.asarray(cloud.points) @ rot.T + shift, np.asarray(cloud.normals) @ rot.T)
+            )
+        return pose.copy()
 
 
 def make_odometry(
@@ -145,7 +169,7 @@ def make_odometry(
 ):
     if method == "kiss-icp":
         return KissOdometry(max_range, threads, deskew=bool(deskew_period))
-    if method == "open3d":  # frame-to-frame as the paper: raw sweeps are registered as they are
+    if method == "open3d":  # raw sweeps are registered as they are
         return Open3dOdometry(max_range)
     raise ValueError(f"no odometry {method!r}")
 
@@ -166,7 +190,7 @@ def estimate_poses(
     without `select`, or for a sweep where it keeps every point (labels that mark nothing as
     ground), Patchwork++ removes the ground. With `deskew_period` (s, the sweep
     period) raw sweeps are motion-compensated by their point times (KISS-ICP; Open3D ICP
-    registers sweeps as they are, frame to frame, as the paper did). `on_frame(frame)` is
+    registers sweeps as they are, as the paper did, against its local map). `on_frame(frame)` is
     called for each, after registration. `threads`: KISS-ICP's registration threads; 1 (the
     default) gives the same poses to the last bit on every run, 0 (all cores) does not: its
     multi-threaded reductions add up in a varying order (poses differ by up to ~1e-14)."""

@@ -623,11 +623,29 @@ class WorldBuilder:
             v, t, _ = boxes(cx, cy, lo, hi, length + 2 * proud, width + 2 * proud, yaw)
             self.mb.add(v, t, BUILDING, inst)
 
+    def off_road(self, xy: np.ndarray) -> np.ndarray:
+        """(...) bool: points (..., 2) on no road (outside the world counts as off road)."""
+        i, j, ok = self.occ._ij(xy[..., 0], xy[..., 1])
+        out = np.ones(i.shape, dtype=bool)
+        out[ok] = ~self.road_grid[i[ok], j[ok]]
+        return out
+
     def vertical_run(
-        self, edge: Edge, d, z0, z1, label, post_every=0.0, s0=None, s1=None, post=(0.1, 0.0)
+        self,
+        edge: Edge,
+        d,
+        z0,
+        z1,
+        label,
+        post_every=0.0,
+        s0=None,
+        s1=None,
+        post=(0.1, 0.0),
+        off_road=True,
     ):
         """A fence, wall or rail along an edge, RUN_THICKNESS[label] thick, with posts every
-        `post_every` metres; post = (size, offset outward of the run's centre line)."""
+        `post_every` metres; post = (size, offset outward of the run's centre line). With
+        `off_road` the run is cut where it would cross a road (a ramp leaving the edge)."""
         s0 = edge.s0 if s0 is None else s0
         s1 = edge.s1 if s1 is None else s1
         s = self._clip_s(edge.lane, s0, s1)
@@ -635,13 +653,21 @@ class WorldBuilder:
             return
         inst = self.mb.new_instances(1)
         lat = edge.side * (edge.offset + d)
-        slab = wall_slab(self.ground, edge.lane, s, lat, z0, z1, RUN_THICKNESS[label])
-        self.mb.add(*slab, label, inst)
-        xy, h = lane_points(edge.lane, s, lat)
+        half = RUN_THICKNESS[label] / 2
+        free = np.ones(len(s), dtype=bool)
+        if off_road:
+            for side in (-1, 1):
+                free &= self.off_road(lane_points(edge.lane, s, lat + side * (half + 0.2))[0])
+        for a, b in _runs(free):
+            if b - a >= 2:
+                slab = wall_slab(self.ground, edge.lane, s[a:b], lat, z0, z1, 2 * half)
+                self.mb.add(*slab, label, inst)
+        xy, h = lane_points(edge.lane, s[free], lat)
         self.occ.mark(xy[:, 0], xy[:, 1])
         if post_every > 0:
             size, offset = post
             ps = np.arange(s[0], s[-1], post_every)
+            ps = ps[free[np.clip(np.searchsorted(s, ps), 0, len(s) - 1)]]
             (pxy), ph = lane_points(edge.lane, ps, lat + edge.side * offset)
             pz = self.ground.height(pxy[:, 0], pxy[:, 1])
             v, t, _ = boxes(pxy[:, 0], pxy[:, 1], pz - 0.1, pz + z1 + 0.05, size, size, ph)
@@ -891,10 +917,11 @@ class WorldBuilder:
         median_lights = bool(rng.random() < 0.7)
         for e in [e for e in lay.edges if e.kind == "median"]:
             if lay.median_wall:
-                self.vertical_run(e, 0.0, 0.0, 0.9, WALL)
+                self.vertical_run(e, 0.0, 0.0, 0.9, WALL, off_road=False)
             else:
                 for d in (-0.7, 0.7):  # posts on the median side of each beam
-                    self.vertical_run(e, d, 0.5, 0.81, GUARD_RAIL, 2.0, post=(0.15, -d / 3.5))
+                    post = (0.15, -d / 3.5)
+                    self.vertical_run(e, d, 0.5, 0.81, GUARD_RAIL, 2.0, post=post, off_road=False)
             s = self._clip_s(e.lane, e.s0, e.s1)
             if s is not None and median_lights:
                 ps = np.arange(s[0] + 10, s[-1], 48.0)
@@ -918,14 +945,21 @@ class WorldBuilder:
         if s is None:
             return
         phase = float(rng.uniform(0, 50))
-        xy, _ = self.edge_points(e, np.arange(s[0] + phase, s[-1], 50.0), rail_d + 0.4)
+        xy, _ = self._off_road_points(e, np.arange(s[0] + phase, s[-1], 50.0), rail_d + 0.4)
         self.poles(xy[:, 0], xy[:, 1], 1.0, radius=0.08)
-        xy, h = self.edge_points(e, np.arange(s[0] + phase + 25, s[-1], 100.0), rail_d + 0.6)
+        ps = np.arange(s[0] + phase + 25, s[-1], 100.0)
+        xy, h = self._off_road_points(e, ps, rail_d + 0.6)
         self.signs(xy[:, 0], xy[:, 1], h, rng, height=1.3)
         if lights:
             ps = np.arange(s[0] + float(rng.uniform(0, 40)), s[-1], float(rng.uniform(38, 55)))
-            xy, h = self.edge_points(e, ps, rail_d + 1.2)
+            xy, h = self._off_road_points(e, ps, rail_d + 1.2)
             self.street_lights(xy[:, 0], xy[:, 1], h - e.side * np.pi / 2, 10.0)
+
+    def _off_road_points(self, e: Edge, s, d):
+        """edge_points, less those on a road."""
+        xy, h = self.edge_points(e, s, d)
+        keep = self.off_road(xy)
+        return xy[keep], np.asarray(h)[keep]
 
     def _spans(self, rng) -> None:
         """Sign gantries (legs beside both carriageways and in the median, a beam with boards
@@ -1043,6 +1077,7 @@ class WorldBuilder:
         self.markings()
         if not self.layout.edges and self.layout.style != "town":
             self.layout.edges = self.verge_edges()
+        self.road_grid = self.occ.grid.copy()  # the roads alone, before any object
         if self.layout.style == "town":
             self.town()
         elif self.layout.style == "highway":
