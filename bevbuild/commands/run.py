@@ -38,9 +38,11 @@ def register(app: typer.Typer) -> None:
         """Run every stage in order: generate-world, accumulate, fit-thresholds, train,
         benchmark; then print the benchmark table.
 
-        A stage whose recipe sections and inputs are unchanged since its last complete run
-        is skipped (stamps in WORKSPACE/.stamps/), so a rerun after an interruption resumes,
-        and an interrupted training continues from its last checkpoint.
+        A stage whose recipe sections and inputs (by content) are unchanged since its last
+        complete run is skipped (stamps in WORKSPACE/.stamps/), so a rerun after an
+        interruption resumes, and an interrupted training continues from its last
+        checkpoint. Datasets are rebuilt per split: adding an evaluation split builds that
+        split and reruns the benchmark only (docs/reliability.md).
 
         [bold]Examples[/bold]
 
