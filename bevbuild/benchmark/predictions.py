@@ -84,7 +84,8 @@ def export_inputs(ws, recipe, split: str, out: Path, progress: bool = True) -> P
             ids, np.int64
         )
         for row, i in enumerate(ids):
-            present[row] = reader.full[i][0].permute(1, 2, 0).numpy().astype(np.float16)
+            x = reader.sample(i, [1], "cpu")[0][0]
+            present[row] = x.permute(1, 2, 0).numpy().astype(np.float16)
     return Path(out)
 
 

@@ -209,7 +209,8 @@ def score_split(
         target = torch.einsum("bdhw,qd->bqhw", xs, q_emb) > tau[None, :, None, None]
         truth = {m: truth_counts(target, masks[m]) for m in MASKS}
         cells = {m: masks[m].sum(dim=(-2, -1)) for m in MASKS}
-        sums = {f: torch.cat([sum_pool(xs * masks[m][:, None], f) for m in MASKS]) for f in factors}
+        masked = torch.cat([xs * masks[m][:, None] for m in MASKS])  # (2, D, H, W)
+        sums = {f: sum_pool(masked, f) for f in factors}
         example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
         for method in methods:
             f = method.downsample

@@ -39,25 +39,26 @@ def content_hash(path: str | Path) -> str:
 class SplitReader:
     """`sample(i, factors, device)` -> x, x* (1, D, H, W) and {f: x pooled by f}.
 
-    Pooling is the dataset's own (`BevDataset(downsample=f)`): class counts (or embeddings,
-    for a dense store) summed over f x f blocks, then normalised."""
+    Each sample's stored maps are read once and converted with torch. Pooling is the
+    dataset's own (as `BevDataset(downsample=f)`): class counts (or embeddings, for a dense
+    store) summed over f x f blocks, then normalised; a pooled cell is observed when any of
+    its cells is."""
 
     def __init__(self, path: str | Path):
-        from ..dataset import BevDataset
+        from ..dataset import open_dataset
 
         self.path = Path(path)
-        self.full = BevDataset(self.path, downsample=1, mode="dense")
-        self.attrs = dict(self.full.attrs)
-        self.dim = self.full.dim
-        self.grid_size = self.full.grid_size
-        self.embedding_table = (
-            self.full.embedding_table if self.attrs.get("mode") == "counts" else None
-        )
-        self._pooled: dict[int, object] = {}
+        self.store = open_dataset(self.path)
+        self.attrs = dict(self.store.attrs)
+        self.dim = self.store.dim
+        self.grid_size = self.store.grid_size
+        self.counts = self.store.mode == "counts"
+        table = torch.from_numpy(np.asarray(self.store.embedding_table, np.float32))
+        self.embedding_table = table if self.counts else None
         self._hash: str | None = None
 
     def __len__(self) -> int:
-        return len(self.full)
+        return len(self.store)
 
     def check_downsample(self, f: int, name: str) -> None:
         if f < 1 or self.grid_size % f:
@@ -67,17 +68,20 @@ class SplitReader:
                 self.path,
             )
 
-    def pooled_present(self, i: int, f: int) -> torch.Tensor:
-        from ..dataset import BevDataset
-
-        if f not in self._pooled:
-            self._pooled[f] = BevDataset(self.path, downsample=f, mode="dense")
-        return self._pooled[f][i][0]
+    def _dense(self, raw: torch.Tensor, f: int = 1) -> torch.Tensor:
+        """(H, W, C|D) stored map -> (1, D, H/f, W/f) unit vectors, zero where unobserved."""
+        h, w, k = raw.shape
+        if f > 1:
+            raw = raw.reshape(h // f, f, w // f, f, k).sum(dim=(1, 3))
+        emb = raw @ self.embedding_table.to(raw.device) if self.counts else raw
+        return torch.nn.functional.normalize(emb, dim=-1).permute(2, 0, 1)[None]
 
     def sample(self, i: int, factors, device) -> tuple[torch.Tensor, torch.Tensor, dict]:
-        present, future = self.full[i]
-        x, xs = present[None].to(device), future[None].to(device)
-        pooled = {f: x if f == 1 else self.pooled_present(i, f)[None].to(device) for f in factors}
+        present, future = (
+            torch.from_numpy(np.asarray(m, np.float32)).to(device) for m in self.store.raw_maps(i)
+        )
+        x, xs = self._dense(present).contiguous(), self._dense(future)  # x goes to predictors
+        pooled = {f: x if f == 1 else self._dense(present, f).contiguous() for f in factors}
         return x, xs, pooled
 
     @property
