@@ -4,6 +4,11 @@ Patchwork++ (Lee et al., RA-L 2022; PyPI `pypatchworkpp`) fits the ground zone b
 concentric polar grid around the sensor, so it follows slopes and kerbs, where the plane
 z = -mount_height of `odometry.non_ground` lets a rising road through. It runs on points in
 the sensor frame with the sensor's height above the ground; each sweep is handled on its own.
+
+Alone it left a fifth of a flat synthetic street's ground in some sweeps (patches that come
+and go from sweep to sweep), and KISS-ICP on them drifted by 65 %; so a point must also clear
+the sensor's ground plane by `odometry.GROUND_CLEARANCE_M` (2.1 % with both tests; 2.0 % with
+the plane alone, which lets a rising road through on sloping worlds).
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ import os
 import sys
 
 import numpy as np
+
+from .odometry import non_ground
 
 
 @contextlib.contextmanager
@@ -34,12 +41,14 @@ def _quiet_stdout():
 
 
 class PatchworkGround:
-    """`mask(xyz)`: (N,) bool, True for the points Patchwork++ does not call ground."""
+    """`mask(xyz)`: (N,) bool, True for the points Patchwork++ does not call ground and that
+    lie above the sensor's ground plane by the clearance."""
 
     def __init__(self, mount_height: float, max_range: float):
         import pypatchworkpp
 
         params = pypatchworkpp.Parameters()
+        self.mount_height = float(mount_height)
         params.sensor_height = float(mount_height)
         params.max_range = float(max_range)
         params.min_range = 0.5
@@ -53,4 +62,5 @@ class PatchworkGround:
         if len(xyz):
             self._pw.estimateGround(np.ascontiguousarray(xyz, dtype=np.float64))
             keep[np.asarray(self._pw.getNongroundIndices(), dtype=np.int64)] = True
+            keep &= non_ground(xyz, self.mount_height)
         return keep
