@@ -319,13 +319,15 @@ def run(
         resume = not force  # keep complete per-sequence work (logs, a model's checkpoint)
         if stage.name == "train":
             # Continue an interrupted training run of the same recipe on the same data.
-            from .model.checkpoint import resumable
+            # (Only the interrupted run's own checkpoint: a finished model there may be of
+            # the recipe before, and a changed recipe trains afresh.)
+            from .model.checkpoint import staging_dir
 
             prev = _read(started)
             resume = (
                 not force
                 and prev is not None
-                and resumable(ws.model(recipe.model.name)) is not None
+                and (staging_dir(ws.model(recipe.model.name)) / "checkpoint.pt").is_file()
                 and all(prev.get(k) == before[k] for k in ("sections", "inputs"))
             )
         _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})

@@ -142,16 +142,16 @@ def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
     ws, _, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")
     longer = bench_model_recipe(train={"steps": 7})
-    real_update, calls = train_module.EMA.update, {"n": 0}
+    real_forward, calls = train_module._Objective.forward, {"n": 0}
 
-    def interrupt_in_step_2(self):
+    def interrupt_in_step_2(self, *args):
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
-        return real_update(self)
+        return real_forward(self, *args)
 
     old_step = json.loads((ws.model("tiny") / "model.json").read_text())["step"]
-    monkeypatch.setattr(train_module.EMA, "update", interrupt_in_step_2)
+    monkeypatch.setattr(train_module._Objective, "forward", interrupt_in_step_2)
     with pytest.raises(KeyboardInterrupt):
         pipeline.run(ws, longer, only=LATER, progress=False)
     monkeypatch.undo()

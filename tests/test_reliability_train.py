@@ -170,3 +170,64 @@ def test_ctrl_c_prints_how_to_go_on_and_exits_130(tmp_path, model_workspace, cap
     monkeypatch.setattr(train_module.EMA, "update", interrupt)
     assert main([*args, "train", "--steps", "3", "-q"]) == 130
     assert capsys.readouterr().err.strip() == "interrupted; rerun to resume"
+
+
+def _uninterrupted(tmp_path, ds, steps, seed):
+    out = fit(tmp_path / "whole", TINY, ds, steps=steps, progress=False, seed=seed)
+    return torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
+
+
+def test_a_real_sigint_mid_step_is_honoured_after_the_step_and_resumes_exactly(
+    tmp_path, monkeypatch
+):
+    import os
+    import signal
+
+    import bevbuild.model.train as train_module
+
+    ds = model_pairs(4, 16, seed=2)
+    real_update, calls = train_module.EMA.update, {"n": 0}
+
+    def sigint_in_step_3(self):
+        calls["n"] += 1
+        if calls["n"] == 3:  # half-way through the update of step 3
+            os.kill(os.getpid(), signal.SIGINT)
+        return real_update(self)
+
+    monkeypatch.setattr(train_module.EMA, "update", sigint_in_step_3)
+    out = tmp_path / "m"
+    with pytest.raises(KeyboardInterrupt):
+        fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=100)
+    monkeypatch.undo()
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    staged = torch.load(staging_dir(out) / "checkpoint.pt", weights_only=True)
+    assert staged["step"] == 3  # step 3 completed, then training stopped
+    assert not out.exists()  # no finished model: nothing was published
+    fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=100, resume=True)
+    got = torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
+    assert got == _uninterrupted(tmp_path, ds, 6, 7)
+
+
+def test_an_interrupt_inside_an_update_keeps_the_last_checkpoint(tmp_path, monkeypatch):
+    """A second Ctrl-C (or any interrupt) while the weights are half-updated must not save
+    them as a complete step: the last checkpoint stays, and the resume is still exact."""
+    import bevbuild.model.train as train_module
+
+    ds = model_pairs(4, 16, seed=2)
+    real_update, calls = train_module.EMA.update, {"n": 0}
+
+    def interrupt_in_step_3(self):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_update(self)
+
+    monkeypatch.setattr(train_module.EMA, "update", interrupt_in_step_3)
+    out = tmp_path / "m"
+    with pytest.raises(KeyboardInterrupt):
+        fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=2)
+    monkeypatch.undo()
+    assert torch.load(staging_dir(out) / "checkpoint.pt", weights_only=True)["step"] == 2
+    fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=2, resume=True)
+    got = torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
+    assert got == _uninterrupted(tmp_path, ds, 6, 7)

@@ -31,6 +31,8 @@ import json
 import math
 import os
 import random
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -255,10 +257,14 @@ def _step_seed(seed: int, step: int) -> int:
     return int(np.random.SeedSequence([seed, step, 0x2015E]).generate_state(1, np.uint64)[0])
 
 
-def _agree(procs: Processes, dev, terms, grad_norm: float, stop: bool):
+STOP_TIME, STOP_CTRL_C = 1, 2  # why training stops after this step (0: it does not)
+
+
+def _agree(procs: Processes, dev, terms, grad_norm: float, stop: int):
     """What every process must agree on after a step, in one collective: the loss terms of
     the whole batch (the mean of the processes' slice means), and rank 0's gradient norm and
-    stop decision (the norms are equal anyway: DDP all-reduced the gradients)."""
+    stop decision (0, STOP_TIME or STOP_CTRL_C; the norms are equal anyway: DDP all-reduced
+    the gradients)."""
     if not procs.distributed:
         return terms.as_floats(), grad_norm, stop
     values = torch.stack([v.detach().double() for v in vars(terms).values()]) / procs.world
@@ -266,7 +272,7 @@ def _agree(procs: Processes, dev, terms, grad_norm: float, stop: bool):
     packed = torch.cat([values.to(dev), torch.tensor(mine, dtype=torch.float64, device=dev)])
     dist.all_reduce(packed)
     out = packed.tolist()
-    return dict(zip(vars(terms), out[:-2], strict=True)), out[-2], out[-1] > 0
+    return dict(zip(vars(terms), out[:-2], strict=True)), out[-2], round(out[-1])
 
 
 def _same_start(procs: Processes, step: int, path: Path) -> None:
@@ -579,9 +585,11 @@ def _fit(
     averager = EMA(ema, model, cfg.ema_rate)
     run_start = time.monotonic()
     t_last = run_start
-    stop = False
+    stop = 0
+    mutating = False  # between opt.step() and the step's count: weights half-way updated
     # Rank 0 keeps the log; the other processes write nowhere.
     log = open(log_path if main else os.devnull, "a")  # noqa: SIM115 (closed in finally)
+    ctrl_c = _CtrlCBetweenSteps()
     try:
         batches = iter(loader)
         while state.step < target and not stop:
@@ -603,14 +611,18 @@ def _fit(
             # The whole batch's loss terms; rank 0's gradient norm and time-budget decision,
             # so that every process skips, and stops, at the same step.
             values, grad_norm, stop = _agree(
-                procs, dev, terms, grad_norm, time.monotonic() >= deadline
+                procs, dev, terms, grad_norm, ctrl_c.stop_code(deadline)
             )
             loss_ok = math.isfinite(values["loss"])
             skipped = not (loss_ok and math.isfinite(grad_norm) and grad_norm < cfg.skip_threshold)
+            mutating = True
             if not skipped:
                 opt.step()
                 averager.update()
             state.step += 1
+            mutating = False
+            if ctrl_c.asked and not procs.distributed:  # (under DDP: agreed on the next step)
+                stop = STOP_CTRL_C
             state.skipped += int(skipped)
             now = time.monotonic()
             state.elapsed_s += now - t_last
@@ -639,13 +651,17 @@ def _fit(
             if state.step % checkpoint_every == 0:
                 log.flush()
                 save()
+        if stop == STOP_CTRL_C:  # Ctrl-C, honoured once the step was complete: not finished
+            raise KeyboardInterrupt
     except KeyboardInterrupt:
-        # Keep what was done: the last completed step is a valid place to resume from.
+        # Keep what was done: the last completed step is a valid place to resume from (not
+        # a step whose update was cut half-way: then the last checkpoint stays).
         log.flush()
-        if state.step:
+        if state.step and not mutating:
             save()
         raise
     finally:
+        ctrl_c.restore()
         log.close()
         torch.set_num_threads(threads_before)
         if bar is not None:
@@ -657,6 +673,34 @@ def _fit(
     if procs.distributed:  # every process returns once rank 0's files are complete
         dist.barrier(device_ids=[dev.index] if dev.type == "cuda" else None)
     return model_dir
+
+
+class _CtrlCBetweenSteps:
+    """While training: the first Ctrl-C (SIGINT) is noted and honoured after the current
+    step, so the checkpoint saved is that of a complete step; a second one interrupts at
+    once. Only in the main thread, where Python delivers signals."""
+
+    def __init__(self):
+        self.asked = False
+        self._previous = None
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._note)
+
+    def _note(self, signum, frame) -> None:
+        if self.asked:
+            raise KeyboardInterrupt
+        self.asked = True
+
+    def stop_code(self, deadline: float) -> int:
+        """Whether to stop after this step, and why (see _agree)."""
+        if self.asked:
+            return STOP_CTRL_C
+        return STOP_TIME if time.monotonic() >= deadline else 0
+
+    def restore(self) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
 
 
 def _trained_as(config: dict) -> dict:
