@@ -94,11 +94,11 @@ def test_ctrl_c_in_a_fresh_run_leaves_the_old_model_and_the_rerun_resumes(tmp_pa
     ]  # fmt: skip
 
 
-def test_resume_without_a_checkpoint_is_refused(tmp_path):
-    with pytest.raises(BevbuildError, match="no checkpoint to resume from") as err:
-        fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=2, progress=False, resume=True)
-    assert "\n" not in str(err.value)
-    assert not (tmp_path / "m").exists()
+def test_resume_without_a_checkpoint_says_so_and_starts_from_step_0(tmp_path, capsys):
+    out = fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=2, progress=False, resume=True)
+    err = capsys.readouterr().err.strip()
+    assert err == f"warning: {out}: no checkpoint to resume from; training from step 0"
+    assert json.loads((out / "model.json").read_text())["step"] == 2
 
 
 def _cli_workspace(tmp_path, model_workspace):
@@ -118,9 +118,11 @@ def _one_line_error(capsys) -> str:
 
 
 def test_cli_resume_without_a_checkpoint_says_so(tmp_path, model_workspace, capsys):
-    _, args = _cli_workspace(tmp_path, model_workspace)
-    assert main([*args, "train", "--steps", "2", "--resume", "-q"]) == 2
-    assert "no checkpoint to resume from" in _one_line_error(capsys)
+    ws, args = _cli_workspace(tmp_path, model_workspace)
+    assert main([*args, "train", "--steps", "2", "--resume", "-q"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"warning: {ws / 'models' / 'hvae'}: no checkpoint to resume from; training"
+                   " from step 0"]  # fmt: skip
 
 
 def _damage(path, edit):

@@ -28,7 +28,12 @@ def register(app: typer.Typer) -> None:
             typer.Option("--minutes", min=0.01, help="Stop this run after this much wall time."),
         ] = None,
         resume: Annotated[
-            bool, typer.Option("--resume", help="Continue from the model's checkpoint exactly.")
+            bool,
+            typer.Option(
+                "--resume",
+                help="Continue exactly from the checkpoint (an interrupted run's, else the"
+                " model's); without one, say so and start from step 0.",
+            ),
         ] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
         workspace: WorkspaceOpt = None,

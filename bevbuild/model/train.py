@@ -32,6 +32,7 @@ import math
 import os
 import random
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -442,10 +443,9 @@ def _fit(
     # (model/checkpoint.py): until then the old model stays whole.
     work = staging_dir(model_dir)
     source = resumable(model_dir) if resume else None
-    if resume and source is None:
-        raise BevbuildError(
-            "no checkpoint to resume from; train without --resume to start afresh", model_dir
-        )
+    if resume and source is None and main:  # said, not refused: a requeued job starts so
+        print(f"warning: {model_dir}: no checkpoint to resume from; training from step 0",
+              file=sys.stderr)  # fmt: skip
     if main:
         if source is None or source.parent != work:
             remove(work)  # a fresh run, or one going on from the finished model
