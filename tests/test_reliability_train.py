@@ -233,3 +233,32 @@ def test_an_interrupt_inside_an_update_keeps_the_last_checkpoint(tmp_path, monke
     fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=2, resume=True)
     got = torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
     assert got == _uninterrupted(tmp_path, ds, 6, 7)
+
+
+def test_sigint_to_a_training_process_says_so_exits_130_and_keeps_the_model(
+    tmp_path, model_workspace
+):
+    """A real `bevbuild train` process, a real SIGINT: one line, exit 130, the finished
+    model untouched, the interrupted run's checkpoint staged for `--resume`."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ws, args = _cli_workspace(tmp_path, model_workspace)
+    assert main([*args, "train", "--steps", "2", "-q"]) == 0
+    model = ws / "models" / "hvae"
+    before = _digest(model)
+    cli = [sys.executable, "-m", "bevbuild.cli", *args, "train", "--steps", "100000", "-q"]
+    proc = subprocess.Popen(cli, stderr=subprocess.PIPE, text=True)
+    log = staging_dir(model) / "log.jsonl"
+    deadline = time.monotonic() + 240
+    while not (log.is_file() and log.stat().st_size) and time.monotonic() < deadline:
+        time.sleep(0.2)  # wait until it trains (the log is flushed at each checkpoint)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=240)
+    assert proc.returncode == 130
+    assert err.strip() == "interrupted; rerun to resume"
+    assert _digest(model) == before
+    staged = torch.load(staging_dir(model) / "checkpoint.pt", weights_only=True)
+    assert staged["step"] >= 3  # past the first checkpoint (every 3 steps), where it flushed
