@@ -21,8 +21,9 @@ from torchmetrics.classification import BinaryJaccardIndex
 
 from bevbuild import benchmark as bm
 from bevbuild.baselines import nearest
-from bevbuild.benchmark.split import content_hash, evenly_spaced
+from bevbuild.benchmark.split import evenly_spaced
 from bevbuild.cli import main
+from bevbuild.content import ContentHashes
 from bevbuild.taxonomy import Taxonomy
 from bevbuild.thresholds import fit_thresholds
 
@@ -273,7 +274,7 @@ def test_predictions_store_round_trip_equals_the_predictor(scored_ws, tmp_path, 
     assert main([*args, "export-inputs", "--split", "urban", str(tmp_path / "in.zarr")]) == 0
     inputs = zarr.open_group(str(tmp_path / "in.zarr"), mode="r")
     assert inputs.attrs["format"] == "bevbuild-inputs/1"
-    assert inputs.attrs["dataset_fingerprint"] == content_hash(ws.dataset("urban"))
+    assert inputs.attrs["dataset_fingerprint"] == ContentHashes().of(ws.dataset("urban"))
     ids = inputs["sample_id"][:]
     assert ids.tolist() == evenly_spaced(5, 4)
     # The third party: float16 x in, float16 draws out (S, N, H, W, D), ids in another order.
@@ -303,7 +304,7 @@ def test_predictions_store_round_trip_equals_the_predictor(scored_ws, tmp_path, 
 def test_validate_names_what_is_wrong_with_a_predictions_store(scored_ws, tmp_path, capsys):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = _recipe_file(tmp_path)
-    fingerprint = content_hash(ws.dataset("urban"))
+    fingerprint = ContentHashes().of(ws.dataset("urban"))
 
     def store(name, shape=(5, 2, 16, 16, 384), ids=range(5), fp=fingerprint):
         root = zarr.open_group(str(tmp_path / name), mode="w", zarr_format=3)
@@ -466,7 +467,7 @@ def test_results_json_identifies_what_was_scored(bench_trained):
     assert identity["train_limit"] == {"steps": 6, "minutes": None}
     assert results["hashes"]["thresholds"] == thresholds_hash(ws.thresholds)
     assert results["hashes"]["datasets"]["urban"] == {
-        "content_hash": content_hash(ws.dataset("urban")),
+        "content_hash": ContentHashes().of(ws.dataset("urban")),
         "recipe_hash": "fixture",
         "samples": 3,
     }

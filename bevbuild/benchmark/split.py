@@ -1,10 +1,9 @@
 """One evaluation split as the benchmark reads it: dense x and x* at the dataset's resolution,
-x pooled for each predictor's `downsample`, the sample set, and what identifies the split."""
+x pooled for each predictor's `downsample`, the sample set, and what identifies the split
+(its content hash, `bevbuild.content`)."""
 
 from __future__ import annotations
 
-import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
@@ -18,22 +17,6 @@ def evenly_spaced(n: int, limit: int | None) -> list[int]:
     if limit is None or limit >= n:
         return list(range(n))
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, limit)})
-
-
-def content_hash(path: str | Path) -> str:
-    """A short sha256 of a store's contents: every file's relative path and bytes, in order.
-    Unlike the stage stamps (sizes and mtimes) it names what was scored, on any machine."""
-    path = Path(path)
-    h = hashlib.sha256()
-    for root, dirs, files in os.walk(path):
-        dirs.sort()
-        for name in sorted(files):
-            p = Path(root, name)
-            h.update(f"{p.relative_to(path).as_posix()}\0{p.stat().st_size}\0".encode())
-            with open(p, "rb") as f:
-                for block in iter(lambda f=f: f.read(1 << 20), b""):
-                    h.update(block)
-    return h.hexdigest()[:16]
 
 
 class SplitReader:
@@ -93,5 +76,7 @@ class SplitReader:
     @property
     def content_hash(self) -> str:
         if self._hash is None:
-            self._hash = content_hash(self.path)
+            from ..content import ContentHashes
+
+            self._hash = ContentHashes().of(self.path)  # what `bevbuild run` keys stages by
         return self._hash
