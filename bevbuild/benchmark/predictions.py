@@ -183,7 +183,7 @@ class StoredPredictions:
             return torch.from_numpy(block).permute(0, 3, 1, 2)[None]
 
         f = grid_size // int(draws.shape[2])
-        return Method(self.name, draw, downsample=f, deterministic=n == 1, timed=False)
+        return Method(self.name, draw, downsample=f, deterministic=n == 1)
 
 
 def validate_predictions(path: Path, ws, recipe) -> list[str]:

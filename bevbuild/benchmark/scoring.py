@@ -20,7 +20,15 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import BevbuildError
-from ..metrics import MASKS, BestOfNIoU, MeanCosine, best_of_n_values, mean_iou, truth_counts
+from ..metrics import (
+    MASKS,
+    BestOfNIoU,
+    MeanCosine,
+    best_of_n_values,
+    mean_iou,
+    present_queries,
+    truth_counts,
+)
 
 MAP_BUDGET_BYTES = 256 * 2**20  # drawn maps held at once (float32)
 
@@ -111,7 +119,6 @@ class Method:
     draw: Draw
     downsample: int = 1
     deterministic: bool = False
-    timed: bool = True  # whether draw time is sampling time (not for stored predictions)
 
 
 def predictor_method(name: str, predictor) -> Method:
@@ -247,16 +254,18 @@ def score_split(
             examples.append(example)
         if progress_bar is not None:
             progress_bar.advance(task)
-    absent = {}
-    if methods:
-        ref = scores[methods[0].name].iou
-        from ..metrics import present_queries
-
-        for m in MASKS:
-            present = present_queries(ref.counts(m)[2]) if indices else None
-            absent[m] = [
-                q for k, q in enumerate(queries.names) if present is None or not present[k]
-            ]
+    # Presence depends on the ground truth only: the same for every method.
+    truth_of = scores[methods[0].name].iou.counts if methods else None
+    absent = {
+        m: [
+            q
+            for q, present in zip(queries.names, present_queries(truth_of(m)[2]), strict=True)
+            if not present
+        ]
+        if truth_of is not None
+        else list(queries.names)
+        for m in MASKS
+    }
     return {name: s.summary() for name, s in scores.items()}, examples, absent
 
 

@@ -120,9 +120,8 @@ def choose(ws, recipe, *, model=None, predictor=None, predictions=None, device="
 
 def _check_fits(scored: Scored, reader: SplitReader, f: int) -> None:
     """A predictor that states its `dim` or `grid_size` is checked before any draw."""
-    p = scored.predictor
-    dim = getattr(getattr(p, "predictor", p), "dim", None)
-    grid = getattr(getattr(p, "predictor", p), "grid_size", None)
+    dim = getattr(scored.predictor, "dim", None)
+    grid = getattr(scored.predictor, "grid_size", None)
     if isinstance(dim, int) and dim != reader.dim:
         raise BevbuildError(
             f"dataset embeddings are {reader.dim}-d, predictor {scored.name!r} reads {dim}-d",

@@ -118,6 +118,8 @@ class HVAEPredictor:
         self.predictor = predictor
         self.device = predictor.device
         self.downsample = predictor.downsample
+        self.dim = predictor.dim  # checked against the dataset before any draw
+        self.grid_size = predictor.grid_size  # after pooling by `downsample`
         self.model = predictor.model
 
     def _check(self, x: Tensor) -> None:
