@@ -608,3 +608,13 @@ def test_export_inputs_errors_are_one_line(scored_ws, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "cannot write here" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x.zarr").exists()
+
+
+def test_the_recipe_names_the_predictor(scored_ws, tmp_path, roll_module):
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = bench_recipe(benchmark={"samples": 2, "figures": 0, "predictor": "rollmod:RollFine"})
+    results = bm.benchmark(ws, recipe, progress=False)
+    assert results["model"] == "rollmod:RollFine"
+    assert set(results["splits"]["urban"]["methods"]) == {"rollmod:RollFine", "present", "nearest"}
+    # The command line wins over the recipe.
+    assert bm.benchmark(ws, recipe, predictor="nearest", progress=False)["model"] == "nearest"
