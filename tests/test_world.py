@@ -547,3 +547,83 @@ def test_a_failure_midway_leaves_nothing_half_written(tmp_path, monkeypatch):
     assert ws.sequences() == ["a"]  # the finished one is complete, the other absent
     assert validate_log(ws.log("a")) == []
     assert sorted(p.name for p in ws.logs.iterdir()) == ["a"]
+
+
+# ---- what a car can do, and a world with thickness (#15) ------------------------------------
+
+
+def _yaw_rate_and_lateral_accel(poses: np.ndarray, rate_hz: float = 10.0):
+    yaw = np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0]))
+    yaw_rate = np.abs(np.diff(yaw)) * rate_hz
+    speed = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1) * rate_hz
+    return yaw_rate, yaw_rate * speed
+
+
+def test_the_ego_turns_and_changes_lanes_within_what_a_car_can_do(town_log):
+    """docs/world.md: yaw rate at most 0.7 rad/s, lateral acceleration at most 4 m/s² (from
+    the logged ground-truth poses; the ground's slope tilts the heading a little)."""
+    from bevbuild.world.ground import Ground
+    from bevbuild.world.roads import build_layout
+    from bevbuild.world.traffic import Traffic
+
+    yaw_rate, lateral = _yaw_rate_and_lateral_accel(LogReader(town_log).poses)
+    assert yaw_rate.max() < 0.7 * 1.05 and lateral.max() < 4.0 * 1.05
+    assert yaw_rate.max() > 0.3  # it does turn at junctions
+    # a highway, where highway-env's lane changes asked for 30 m/s²: every vehicle, traffic too
+    layout = build_layout("highway", 5, 25.0, 120.0)
+    traffic = Traffic(layout, Ground(5), 5, 10.0, 80.0)
+    states = [traffic.step()[0] for _ in range(250)]
+    ids = set.intersection(*(set(s["id"].tolist()) for s in states[:60]))
+    assert ids  # some vehicles stay in view for 6 s
+    for vid in sorted(ids):
+        rows = [(s["x"][s["id"] == vid][0], s["y"][s["id"] == vid][0], s["yaw"][s["id"] == vid][0])
+                for s in states[:60]]  # fmt: skip
+        x, y, yaw = np.array(rows).T
+        rate = np.abs(np.diff(np.unwrap(yaw))) * 10.0
+        speed = np.hypot(np.diff(x), np.diff(y)) * 10.0
+        assert rate.max() < 0.7 + 1e-6 and (rate * speed).max() < 4.0 * 1.05, vid
+    ego = np.array([s["ego"] for s in states])
+    rate = np.abs(np.diff(np.unwrap(ego[:, 2]))) * 10.0
+    speed = np.hypot(*np.diff(ego[:, :2], axis=0).T) * 10.0
+    assert (rate * speed).max() < 4.0 * 1.05 and speed.mean() > 15.0
+
+
+def _up_facing(mesh, label: int) -> np.ndarray:
+    tri = mesh.vertices[mesh.triangles[mesh.label == label]].astype(np.float64)
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    area = np.linalg.norm(normal, axis=1)
+    return np.abs(normal[:, 2]) > 0.95 * area, area / 2
+
+
+def test_highways_carry_structure_and_runs_have_thickness():
+    """A highway's static world has delineators, lights, signs and a gantry or an overpass;
+    its guard rails and walls are slabs (their tops have area: about length × thickness)."""
+    from bevbuild.world.ground import Ground
+    from bevbuild.world.roads import build_layout
+    from bevbuild.world.scene import (
+        BRIDGE,
+        GUARD_RAIL,
+        POLE,
+        RUN_THICKNESS,
+        TRAFFIC_SIGN,
+        WALL,
+        build_static_world,
+    )
+
+    for seed in (5, 102):
+        layout = build_layout("highway", seed, 60.0, 120.0)
+        mesh = build_static_world(layout, Ground(seed), seed)
+        poles = np.unique(mesh.instance[mesh.label == POLE])
+        signs = np.unique(mesh.instance[mesh.label == TRAFFIC_SIGN])
+        length = sum(e.s1 - e.s0 for e in layout.edges if e.kind == "shoulder")
+        assert len(poles) > length / 50  # at least the delineators, one per 50 m a side
+        assert len(signs) > length / 100  # at least the marker signs
+        spans = np.unique(mesh.instance[np.isin(mesh.label, [BRIDGE, TRAFFIC_SIGN])])
+        assert len(spans) > len(signs) - length / 90  # gantry boards or overpasses too
+        up, area = _up_facing(mesh, GUARD_RAIL)
+        # the beams' tops (posts add a little): 2 rails a shoulder edge, 0.1 m thick
+        top = area[up].sum()
+        assert top > 0.95 * length * RUN_THICKNESS[GUARD_RAIL]
+        if (mesh.label == WALL).any():
+            up, area = _up_facing(mesh, WALL)
+            assert area[up].sum() > 0

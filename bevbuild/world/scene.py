@@ -655,9 +655,10 @@ class WorldBuilder:
         lat = edge.side * (edge.offset + d)
         half = RUN_THICKNESS[label] / 2
         free = np.ones(len(s), dtype=bool)
-        if off_road:
-            for side in (-1, 1):
-                free &= self.off_road(lane_points(edge.lane, s, lat + side * (half + 0.2))[0])
+        if off_road:  # on a road at its centre line and 1 m further out: it crosses one (the
+            # raster's cells reach past the edge of the road the run follows)
+            free = self.off_road(lane_points(edge.lane, s, lat)[0])
+            free |= self.off_road(lane_points(edge.lane, s, lat + edge.side * 1.0)[0])
         for a, b in _runs(free):
             if b - a >= 2:
                 slab = wall_slab(self.ground, edge.lane, s[a:b], lat, z0, z1, 2 * half)
