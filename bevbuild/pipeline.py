@@ -34,7 +34,7 @@ from pathlib import Path
 from .content import ContentHashes
 from .errors import BevbuildError
 
-STAMP_FORMAT = "bevbuild-stamp/1"
+STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
 
 
 def fingerprint(path: Path) -> str:
