@@ -177,6 +177,13 @@ def _world_enabled(ws, recipe) -> bool:
     return bool(recipe.world.sequences) or not ws.sequences()
 
 
+def output_folders(ws, recipe) -> list[Path]:
+    """The folders `bevbuild run` writes into, checked writable before any work; logs/ only
+    when the world stage builds logs (imported logs may sit on a read-only disk)."""
+    folders = [ws.root, ws.bev, ws.figures, ws.root / "models", ws.root / "reports"]
+    return ([ws.logs] if _world_enabled(ws, recipe) else []) + folders
+
+
 def _eval_datasets(ws, recipe) -> list[Path]:
     return [ws.dataset(s) for s in (recipe.benchmark.splits or recipe.eval_splits())]
 

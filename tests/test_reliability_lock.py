@@ -197,6 +197,17 @@ def test_a_read_only_workspace_fails_at_once_in_one_line(ws, recipe):
     assert done.returncode == 0, done.stderr
 
 
+def test_run_on_imported_logs_of_a_read_only_disk(ws, recipe):
+    """Imported logs may sit on a read-only disk: `run` does not need logs/ writable when it
+    generates no world (and still refuses a workspace it cannot write)."""
+    (ws.logs / "train-seq").mkdir(parents=True)
+    (ws.logs / "train-seq" / "meta.json").write_text("{}")  # an imported sequence's marker
+    args = ["-w", str(ws.root), "-p", recipe, "run", "--from", "thresholds", "--until"]
+    done = _read_only_run(ws.logs, [*args, "thresholds"])
+    assert done.returncode == 0, done.stderr
+    assert ws.thresholds.is_file()
+
+
 def test_check_writable_probes_and_leaves_nothing(tmp_path):
     lock.check_writable(tmp_path / "a" / "b", tmp_path)
     assert list(tmp_path.iterdir()) == []

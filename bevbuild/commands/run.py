@@ -55,10 +55,10 @@ def register(app: typer.Typer) -> None:
         import json
 
         from ..lock import hold
-        from ..pipeline import run
+        from ..pipeline import output_folders, run
 
         ws, recipe = resolve(ctx, workspace, pipeline)
-        hold(ctx, ws, ws.logs, ws.bev, ws.figures, ws.root / "models", ws.root / "reports")
+        hold(ctx, ws, *output_folders(ws, recipe))  # one writer; writable (bevbuild/lock.py)
         out = console()
         out.print(f"pipeline {recipe.name!r} ({recipe.source}) in {ws.root}")
         results = run(ws, recipe, force=force, start=start, until=until, log=out.print)
