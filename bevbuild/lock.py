@@ -63,18 +63,35 @@ def _is_stale(holder: dict | None, age_s: float) -> bool:
     return started is not None and _start_time(pid) not in (None, started)
 
 
-def _read(path: Path) -> tuple[dict | None, float]:
+def _read(path: Path) -> tuple[dict | None, float, str | None]:
+    """(the holder, the lock's age in seconds, its text); age -1 when there is no lock."""
     try:
         text, age = path.read_text(), time.time() - path.stat().st_mtime
     except FileNotFoundError:
-        return None, -1.0
-    except OSError:
-        return None, 0.0
+        return None, -1.0, None
+    except (OSError, UnicodeDecodeError):
+        return None, 0.0, None
     try:
         holder = json.loads(text)
     except ValueError:
-        return None, age
-    return (holder if isinstance(holder, dict) else None), age
+        return None, age, text
+    return (holder if isinstance(holder, dict) else None), age, text
+
+
+def _take_stale(path: Path, seen: str | None) -> None:
+    """Remove the stale lock whose text was `seen`, and only it: it is renamed aside first,
+    and put back when it turns out to be a fresh lock another process took meanwhile."""
+    aside = path.with_name(f"{path.name}.stale-{os.getpid()}")
+    try:
+        os.rename(path, aside)
+    except FileNotFoundError:
+        return
+    try:
+        if aside.read_text() != seen:
+            with contextlib.suppress(OSError):  # taken again meanwhile, or no hard links
+                os.link(aside, path)
+    finally:
+        aside.unlink(missing_ok=True)
 
 
 def _check_root(root: Path) -> None:
@@ -106,11 +123,11 @@ def acquire(root: str | Path) -> Path:
         try:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
-            holder, age = _read(path)
+            holder, age, seen = _read(path)
             if age < 0:  # released meanwhile
                 continue
             if not _is_stale(holder, age):
-                who = f"PID {holder['pid']}" if holder else "another process"
+                who = f"PID {holder.get('pid')}" if holder else "another process"
                 what = f" on {holder.get('host')} (`{holder.get('command')}`, since" \
                     f" {holder.get('since')})" if holder else ""  # fmt: skip
                 raise BevbuildError(
@@ -118,8 +135,7 @@ def acquire(root: str | Path) -> Path:
                     f" {path} if no such process runs",
                     root,
                 ) from None
-            with contextlib.suppress(FileNotFoundError):
-                path.unlink()
+            _take_stale(path, seen)
             continue
         except OSError as exc:
             raise BevbuildError(f"the workspace is not writable ({exc.strerror})", root) from None
@@ -137,7 +153,7 @@ def release(path: Path) -> None:
         _held[path] = count - 1
         return
     _held.pop(path, None)
-    holder, _ = _read(path)
+    holder, _, _ = _read(path)
     if holder is not None and holder.get("pid") == os.getpid():
         with contextlib.suppress(FileNotFoundError):
             path.unlink()
