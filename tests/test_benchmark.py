@@ -294,10 +294,8 @@ def test_predictions_store_round_trip_equals_the_predictor(scored_ws, tmp_path, 
     live = json.loads((ws.report("rollmod-RollFine") / "results.json").read_text())
     a = stored["splits"]["urban"]["methods"]["roll-offline"]
     b = live["splits"]["urban"]["methods"]["rollmod:RollFine"]
-    for q in QUERIES:  # float16 maps: equal up to a cell's rounding at τ
-        for mask in ("all", "unobs"):
-            for u, v in zip(a["iou"][q][mask], b["iou"][q][mask], strict=True):
-                assert (u is None) == (v is None) and (u is None or abs(u - v) < 0.5)
+    # float16 maps could flip a cell lying within rounding of τ; on these scenes none does.
+    assert a["iou"] == b["iou"] and a["miou"] == b["miou"]
     assert stored["splits"]["urban"]["samples"] == 4
 
 
