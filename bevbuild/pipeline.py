@@ -230,12 +230,19 @@ STAGES: list[Stage] = [
         "benchmark",
         ("benchmark", "model", *SHARED),
         lambda ws, r: [ws.thresholds, ws.model(r.model.name), *_eval_datasets(ws, r)],
-        lambda ws, r: [ws.report(r.model.name)],
+        lambda ws, r: [ws.report(_report_name(r))],
         _benchmark,
     ),
 ]
 
 STAGE_NAMES = [s.name for s in STAGES]
+
+
+def _report_name(recipe) -> str:
+    """The reports/ folder of the predictor the recipe scores (its model when none is named)."""
+    from .benchmark.predictors import report_name
+
+    return report_name(recipe.benchmark.predictor or recipe.model.name)
 
 
 # ---- stamps -----------------------------------------------------------------------------------

@@ -616,3 +616,17 @@ def test_the_recipe_names_the_predictor(scored_ws, tmp_path, roll_module):
     assert set(results["splits"]["urban"]["methods"]) == {"rollmod:RollFine", "present", "nearest"}
     # The command line wins over the recipe.
     assert bm.benchmark(ws, recipe, predictor="nearest", progress=False)["model"] == "nearest"
+
+
+def test_run_expects_the_report_of_the_predictor_it_scores(scored_ws, tmp_path, roll_module):
+    """`bevbuild run` keys the benchmark stage by the report the named predictor writes, so a
+    rerun with `[benchmark] predictor` set finds it and skips the stage."""
+    from bevbuild.pipeline import STAGES
+
+    ws = _ws_copy(scored_ws, tmp_path)
+    stage = next(s for s in STAGES if s.name == "benchmark")
+    recipe = bench_recipe(benchmark={"samples": 2, "figures": 0, "predictor": "rollmod:RollFine"})
+    bm.benchmark(ws, recipe, progress=False)
+    (expected,) = stage.outputs(ws, recipe)
+    assert (expected / "results.json").is_file()
+    assert stage.outputs(ws, bench_recipe())[0] == ws.report("hvae")
