@@ -8,9 +8,10 @@ moves with the sensor). Ground is semantic where the log has it: the classes tha
 of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*). Where
 labels do not say (an import without labels: every point `unlabeled`, so the semantic test
 keeps every point of a sweep; or a taxonomy without ground classes), Patchwork++ finds the
-ground geometrically, and a point must also clear the plane below (`ground_removal.py`). Both follow slopes and keep the base of every
-wall; on a sloping generated town the plane test z = -mount_height (`non_ground`) let the
-rising road through and KISS-ICP drifted (21 % against 0.6 %).
+ground geometrically, and a point must also clear the plane below (`ground_removal.py`).
+Both follow slopes and keep the base of every wall; on a sloping generated town the plane
+test z = -mount_height (`non_ground`) alone let the rising road through and KISS-ICP drifted
+(21 % against 0.6 %).
 
 Errors against ground truth:
 - ATE: root mean square of the translation differences after the rigid (rotation and
