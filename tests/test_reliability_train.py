@@ -158,7 +158,10 @@ def test_cli_damaged_checkpoint_is_one_line_error(tmp_path, model_workspace, cap
     with pytest.raises(BevbuildError) as err:
         load_predictor(ws / "models" / "hvae")
     message = one_line(str(err.value))
-    assert "\n" not in message and ("damaged checkpoint" in message or "fit" in message)
+    assert "\n" not in message and expected in message
+    if damage != "no config":  # the summary of load_weights, not torch's report cut short
+        assert "checkpoint's EMA weights do not fit the model's config: " in message
+        assert "missing" in message or "reshaped" in message
 
 
 def test_ctrl_c_prints_how_to_go_on_and_exits_130(tmp_path, model_workspace, capsys, monkeypatch):

@@ -14,8 +14,9 @@ import torch
 from torch import Tensor
 
 from ..errors import BevbuildError
+from .checkpoint import load_checkpoint, load_weights
 from .config import ModelConfig
-from .train import autocast, load_checkpoint, pick_device
+from .train import autocast, pick_device
 from .vdvae import HVAE
 
 
@@ -178,10 +179,7 @@ def load_predictor(model_dir: str | Path, device: str = "auto") -> Predictor:
     cfg = ModelConfig.from_dict(ckpt["config"])
     table = ckpt["ema"].get("embedding_table")
     model = HVAE(cfg, table)
-    try:
-        model.load_state_dict(ckpt["ema"])
-    except RuntimeError as exc:
-        raise BevbuildError(f"checkpoint does not fit its config ({exc})", model_dir) from None
+    load_weights(model, ckpt["ema"], model_dir / "checkpoint.pt", "checkpoint's EMA weights")
     dev = pick_device(device)
     torch.set_flush_denormal(True)  # subnormal floats are 10x slower on a CPU (see train.py)
     # The checkpoint is the truth; model.json is its readable summary.
