@@ -15,6 +15,8 @@ import json
 import os
 from pathlib import Path
 
+from .hashing import SHORT_HEX, short
+
 MISSING = "missing"
 FORMAT = "bevbuild-content-cache/1"
 
@@ -22,6 +24,27 @@ FORMAT = "bevbuild-content-cache/1"
 def _file_digest(path: Path) -> str:
     with open(path, "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def fingerprint(path: str | Path) -> str:
+    """A cheap identity of what is at `path` (relative paths, sizes and mtimes of its files),
+    for what only has to notice a change within one interrupted run (accumulate's
+    `bev/.partial/`); the stages themselves are keyed by content (`ContentHashes`)."""
+    path = Path(path)
+    if not path.exists():
+        return MISSING
+    h = hashlib.sha256()
+    if path.is_file():
+        st = path.stat()
+        h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
+        return short(h)
+    for root, dirs, files in os.walk(path):
+        dirs.sort()
+        for name in sorted(files):
+            p = Path(root, name)
+            st = p.stat()
+            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    return short(h)
 
 
 class ContentHashes:
@@ -57,14 +80,14 @@ class ContentHashes:
         if not path.exists():
             return MISSING
         if path.is_file():
-            return self._file(path)[:16]
+            return self._file(path)[:SHORT_HEX]
         h = hashlib.sha256()
         for root, dirs, files in os.walk(path):
             dirs.sort()
             for name in sorted(files):
                 p = Path(root, name)
                 h.update(f"{p.relative_to(path)}\0{self._file(p)}\n".encode())
-        return h.hexdigest()[:16]
+        return short(h)
 
     def save(self) -> None:
         """Write the cache (entries of files that no longer exist are dropped)."""

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .cell_embedding import counts_to_embedding, gram, l2_normalise, normalised_counts
 from .errors import BevbuildError
 
 FORMAT = "bevbuild-bev/1"
@@ -333,8 +334,6 @@ class BevStore:
     def embeddings(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """(present, future) (H, W, D) float32 cell embeddings, zero where unobserved."""
         if self.mode == "counts":
-            from .accumulate.bev import counts_to_embedding
-
             p, f = self.counts(i)
             return counts_to_embedding(p, self.embedding_table), counts_to_embedding(
                 f, self.embedding_table
@@ -413,7 +412,7 @@ def _make_torch_dataset():
             self.downsample = int(downsample)
             self.attrs = store.attrs
             self._table = store.embedding_table.astype(np.float32)
-            self._gram = self._table @ self._table.T
+            self._gram = gram(self._table)
             self.embedding_table = torch.from_numpy(self._table.copy())
             self.dim = int(self._table.shape[1])
             self.num_classes = int(self._table.shape[0])
@@ -438,14 +437,11 @@ def _make_torch_dataset():
 
         def _convert(self, m: np.ndarray) -> np.ndarray:
             if self.mode == "counts":
-                # |counts @ E| from the C x C Gram matrix: the D-dim map is never formed.
-                sq = np.einsum("hwc,hwc->hw", m @ self._gram, m)[..., None]
-                norm = np.sqrt(np.maximum(sq, 0.0))
-                out = np.divide(m, norm, out=np.zeros_like(m), where=norm > 0)
+                out = normalised_counts(m, self._gram)  # the D-dim map is never formed
+            elif self.attrs.get("mode") == "counts":
+                out = counts_to_embedding(m, self._table)
             else:
-                emb = m @ self._table if self.attrs.get("mode") == "counts" else m
-                norm = np.linalg.norm(emb, axis=-1, keepdims=True)
-                out = np.divide(emb, norm, out=np.zeros_like(emb), where=norm > 0)
+                out = l2_normalise(m)
             return np.ascontiguousarray(out.transpose(2, 0, 1))
 
         def __getitem__(self, i: int):

@@ -23,9 +23,7 @@ the logs.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,29 +31,9 @@ from pathlib import Path
 
 from .content import ContentHashes
 from .errors import BevbuildError
+from .hashing import short_hash
 
 STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
-
-
-def fingerprint(path: Path) -> str:
-    """A cheap identity of what is at `path` (relative paths, sizes and mtimes of its files),
-    for what only has to notice a change within one interrupted run (accumulate's
-    `bev/.partial/`); the stages themselves are keyed by content (bevbuild/content.py)."""
-    path = Path(path)
-    if not path.exists():
-        return "missing"
-    h = hashlib.sha256()
-    if path.is_file():
-        st = path.stat()
-        h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
-        return h.hexdigest()[:16]
-    for root, dirs, files in os.walk(path):
-        dirs.sort()
-        for name in sorted(files):
-            p = Path(root, name)
-            st = p.stat()
-            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -106,7 +84,7 @@ def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
         "sequences": names,
         "logs": {name: hashes.of(ws.log(name)) for name in names},
     }
-    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()[:16]
+    return short_hash(json.dumps(blob, sort_keys=True))
 
 
 def recorded_key(path: Path) -> str | None:

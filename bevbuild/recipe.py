@@ -6,7 +6,6 @@ that a stage reads is hashed into that stage's output, so `bevbuild run` knows w
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 import tomllib
@@ -24,6 +23,7 @@ from pydantic import (
 
 from .errors import BevbuildError
 from .executor import Executor
+from .hashing import short_hash
 from .resources import pipelines_dir
 
 # How a stage runs, not what it makes: left out of the section hashes, so a dataset built on
@@ -202,7 +202,7 @@ class Recipe(Section):
                 data.get(section, {}).pop(key, None)
         picked = {k: data.get(k) for k in sections} if sections else data
         blob = json.dumps(picked, sort_keys=True, separators=(",", ":")).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return short_hash(blob)
 
     def write_resolved(self, directory: str | Path, name: str = "recipe.toml") -> Path:
         """Write the recipe with every default filled in, so the run can be repeated exactly."""

@@ -9,7 +9,6 @@ style names match their spaced forms.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import tomllib
@@ -19,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .cell_embedding import l2_normalise
 from .errors import BevbuildError
+from .hashing import short_hash
 from .resources import taxonomy_dir
 
 DEFAULT_MODEL = "all-MiniLM-L6-v2"
@@ -29,17 +30,12 @@ def normalise_term(term: str) -> str:
     return re.sub(r"[^0-9a-z]", "", term.lower())
 
 
-def l2_normalise(v: np.ndarray, axis: int = -1) -> np.ndarray:
-    norm = np.linalg.norm(v, axis=axis, keepdims=True)
-    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
-
-
 def model_slug(model: str) -> str:
     return re.sub(r"[^0-9A-Za-z.-]+", "_", Path(model).name or model)
 
 
 def terms_hash(terms: list[str]) -> str:
-    return hashlib.sha256("\n".join(terms).encode()).hexdigest()[:16]
+    return short_hash("\n".join(terms))
 
 
 def load_sentence_model(model: str = DEFAULT_MODEL):

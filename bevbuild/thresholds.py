@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .cell_embedding import embedding_norm, gram
+
 
 @dataclass(frozen=True)
 class ThresholdFit:
@@ -144,8 +146,7 @@ def cell_statistics(
     total = c.sum(axis=1, dtype=np.int64)
     cells = np.flatnonzero(total > 0)
     c = c[cells].astype(np.float32)
-    gram = table @ table.T
-    norm = np.sqrt(np.maximum(np.einsum("nc,nc->n", c @ gram, c), 1e-12))
+    norm = embedding_norm(c, gram(table), floor=1e-12)
     sim = (c @ (table @ queries.T)) / norm[:, None]
     share = (c @ members.astype(np.float32)) / total[cells, None]
     return np.clip(sim, -1.0, 1.0), share, cells

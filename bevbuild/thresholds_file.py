@@ -8,7 +8,6 @@ reasons. Other keys (w, b, fit quality, counts) are kept as they are.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 from typing import Annotated
@@ -16,6 +15,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import BevbuildError
+from .hashing import short_hash
 
 Tau = Annotated[float, Field(strict=True, ge=-1.0, le=1.0, allow_inf_nan=False)]
 
@@ -75,4 +75,4 @@ def read_thresholds(path: str | Path) -> Thresholds:
 
 def thresholds_hash(path: str | Path) -> str:
     """A short sha256 of the file's bytes, as results.json records it."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+    return short_hash(Path(path).read_bytes())

@@ -251,10 +251,3 @@ def to_uint16(counts: np.ndarray) -> tuple[np.ndarray, int]:
         return counts.astype(np.uint16), 0
     over = int(np.count_nonzero(counts > COUNT_MAX))
     return np.minimum(counts, COUNT_MAX).astype(np.uint16), over
-
-
-def counts_to_embedding(counts: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """(..., C) counts -> (..., D) normalise(counts @ E); zero where nothing was observed."""
-    emb = counts.astype(np.float32) @ table.astype(np.float32)
-    norm = np.linalg.norm(emb, axis=-1, keepdims=True)
-    return np.divide(emb, norm, out=np.zeros_like(emb), where=norm > 0)

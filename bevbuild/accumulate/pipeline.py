@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from ..hashing import short
 from . import augment as aug
 from .bev import (
     FineMap,
@@ -534,14 +535,14 @@ def digest(obj: Any) -> str:
             h.update(repr(o).encode() + b",")
 
     feed(obj)
-    return h.hexdigest()[:16]
+    return short(h)
 
 
 def _log_identity(job: dict) -> dict:
     """The job without where it writes or how many threads it uses, plus the identity of
     its log (sizes and mtimes of its files) and of the software."""
     from .. import __version__
-    from ..pipeline import fingerprint
+    from ..content import fingerprint
 
     kept = {k: v for k, v in job.items() if k not in ("store", "threads")}
     return {"job": kept, "log": fingerprint(Path(job["log"])), "version": __version__}

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..cell_embedding import counts_to_embedding
 from ..errors import BevbuildError
 
 
@@ -56,8 +57,11 @@ class SplitReader:
         h, w, k = raw.shape
         if f > 1:
             raw = raw.reshape(h // f, f, w // f, f, k).sum(dim=(1, 3))
-        emb = raw @ self.embedding_table.to(raw.device) if self.counts else raw
-        return torch.nn.functional.normalize(emb, dim=-1).permute(2, 0, 1)[None]
+        if self.counts:
+            emb = counts_to_embedding(raw, self.embedding_table)
+        else:
+            emb = torch.nn.functional.normalize(raw, dim=-1)
+        return emb.permute(2, 0, 1)[None]
 
     def sample(self, i: int, factors, device) -> tuple[torch.Tensor, torch.Tensor, dict]:
         present, future = (

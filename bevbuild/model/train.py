@@ -46,6 +46,7 @@ import torch.distributed as dist
 from .. import __version__
 from ..atomic import atomic_file, remove, replace_dir, write_json, write_text
 from ..errors import BevbuildError
+from ..hashing import short, short_hash
 from .checkpoint import CHECKPOINT_FORMAT, load_checkpoint, load_weights, resumable, staging_dir
 from .config import ModelConfig, get_config
 from .vdvae import HVAE, BatchNoise
@@ -327,7 +328,7 @@ def state_hash(state: dict[str, torch.Tensor]) -> str:
         h.update(key.encode())
         h.update(str(t.dtype).encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
-    return h.hexdigest()[:16]
+    return short(h)
 
 
 # ---- training ---------------------------------------------------------------------------------
@@ -762,7 +763,7 @@ def dataset_fingerprint(path: Path, dataset) -> str:
          dataset.dim, dataset.mode],
         default=str,
     )  # fmt: skip
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+    return short_hash(blob)
 
 
 def train(
