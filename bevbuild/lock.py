@@ -100,7 +100,9 @@ def _check_root(root: Path) -> None:
     try:
         root.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise BevbuildError(f"cannot create the workspace ({exc.strerror})", root) from None
+        raise BevbuildError(
+            f"cannot write here: cannot create the workspace ({exc.strerror})", root
+        ) from None
 
 
 def acquire(root: str | Path) -> Path:

@@ -31,8 +31,8 @@ RECIPE = {
             {"name": n, "scenario": sc, "seed": seed, "frames": f} for n, sc, seed, f in SEQUENCES
         ],
     },
-    # gt poses: KISS-ICP's own threads add in varying order (poses differ by 1e-15 m from run
-    # to run, even locally), which would make "the same dataset" a matter of luck
+    # gt poses keep this test about the executor; KISS-ICP's own byte-equality across runs
+    # (one registration thread per sequence) is tests/test_odometry.py's
     "accumulate": {
         "poses": "gt",
         "grid_size": 16,

@@ -139,7 +139,7 @@ def odometry_task(job: dict[str, Any], report: Report | None = None) -> dict[str
             job["method"],
             rng_max,
             mount,
-            threads=job.get("threads", 0),
+            threads=job.get("threads", 1),  # one thread: deterministic poses
             deskew_period=out["period_s"] if out["deskew"] else None,
             select=select,
             on_frame=count,

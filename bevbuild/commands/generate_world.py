@@ -85,7 +85,6 @@ def register(app: typer.Typer) -> None:
         from ..world.generate import default_sequences
 
         ws, recipe = resolve(ctx, workspace, pipeline)
-        hold(ctx, ws, ws.logs)  # one writer per workspace (bevbuild/lock.py)
         if scenario is not None and scenario not in SCENARIOS:
             raise BevbuildError(
                 f"unknown scenario {scenario!r} (known: {', '.join(SCENARIOS)})", "--scenario"
@@ -111,6 +110,7 @@ def register(app: typer.Typer) -> None:
             specs = [s.model_copy(update={"frames": frames}) for s in specs]
         if ray_address is not None and executor is None:
             executor = "ray"
+        hold(ctx, ws, ws.logs)  # one writer per workspace (bevbuild/lock.py), after the checks
         run(
             ws,
             recipe,
