@@ -19,7 +19,6 @@ normalise(counts @ E). docs/formats.md is the full description.
 
 from __future__ import annotations
 
-import contextlib
 import sys
 from pathlib import Path
 from typing import Any
@@ -554,17 +553,14 @@ def validate_dataset(path: str | Path, max_problems: int = 50, progress: bool = 
     if len(problems) >= max_problems:
         return problems
 
-    bar = contextlib.nullcontext(None)
-    if progress and n and sys.stdout.isatty():  # (a bar in a log file is noise)
-        from .progress import progress as progress_bar
+    from .progress import bar
 
-        bar = progress_bar(transient=True)
-    with bar as shown:
-        task = shown.add_task(f"reading {path.name}", total=n) if shown is not None else None
+    # (a bar in a log file is noise)
+    with bar(bool(progress and n and sys.stdout.isatty()), transient=True) as shown:
+        task = shown.add_task(f"reading {path.name}", total=n)
         for i in range(n):
             p, f = read(p_name, arrays[p_name], i), read(f_name, arrays[f_name], i)
-            if shown is not None:
-                shown.advance(task)
+            shown.advance(task)
             if len(problems) >= max_problems:
                 break
             if p is None or f is None:

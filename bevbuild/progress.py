@@ -1,4 +1,9 @@
-"""Progress bars for long work (rich), quiet when output is not a terminal."""
+"""Progress bars for long work (rich): the one facade every stage uses.
+
+`bar(enabled)` is a rich `Progress` when enabled and otherwise a quiet stand-in with the
+same methods (`add_task`, `advance`, `update`, `start`, `stop`, a context manager), so
+callers never branch on whether progress is shown.
+"""
 
 from __future__ import annotations
 
@@ -21,3 +26,33 @@ def progress(transient: bool = False) -> Progress:
         TimeRemainingColumn(),
         transient=transient,
     )
+
+
+class Quiet:
+    """A progress bar that shows nothing."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    def add_task(self, *args, **kwargs) -> int:
+        return 0
+
+    def advance(self, *args, **kwargs) -> None:
+        pass
+
+    def update(self, *args, **kwargs) -> None:
+        pass
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+def bar(enabled: bool = True, transient: bool = False) -> Progress | Quiet:
+    """A progress bar when `enabled`, else one that shows nothing."""
+    return progress(transient=transient) if enabled else Quiet()

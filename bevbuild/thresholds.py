@@ -210,7 +210,9 @@ def fit_thresholds(
     hist = np.zeros((len(queries), 2, HIST_BINS), np.int64)  # [query, member?, bin]
     totals = np.zeros((len(queries), 2), np.int64)
     n = len(store)
-    bar = _progress(progress)
+    from .progress import bar as progress_bar
+
+    bar = progress_bar(progress, transient=True)
     with bar:
         task = bar.add_task(f"thresholds on {split}", total=n)
         for i in range(n):
@@ -267,24 +269,6 @@ def fit_thresholds(
     write_histograms(ws.figures / "thresholds", queries, hist, fitted)
     write_json(ws.thresholds, result)
     return result
-
-
-def _progress(enabled: bool):
-    import contextlib
-
-    from .progress import progress
-
-    if enabled:
-        return progress(transient=True)
-
-    class _Quiet(contextlib.nullcontext):
-        def add_task(self, *a, **k):
-            return 0
-
-        def advance(self, *a, **k):
-            pass
-
-    return _Quiet()
 
 
 def query_slug(query: str) -> str:

@@ -159,7 +159,7 @@ def benchmark(
     """Score one predictor and the baselines on every evaluation split (protocol 2); write
     ws.report(<name>) and return results.json."""
     from .. import __version__
-    from ..thresholds import _progress
+    from ..progress import bar as progress_bar
     from .report import write_report
 
     cfg = recipe.benchmark
@@ -194,7 +194,7 @@ def benchmark(
     }
     figures: dict[str, list[dict]] = {}
     table = None
-    bar = _progress(progress)
+    bar = progress_bar(progress, transient=True)
     with bar:
         for split, path in inputs.splits.items():
             reader = SplitReader(path)

@@ -119,6 +119,8 @@ def import_logs(
     n_points = 0
     n_unknown = 0
     positions = []
+    from ..progress import bar as progress_bar
+
     with contextlib.ExitStack() as stack:
         writer = stack.enter_context(
             LogWriter(
@@ -130,7 +132,8 @@ def import_logs(
                 extra={"import": provenance},
             )
         )
-        advance = _progress_bar(stack, f"import {name}", len(source)) if progress else None
+        bar = stack.enter_context(progress_bar(progress))
+        task = bar.add_task(f"import {name}", total=len(source))
         for i in range(len(source)):
             frame = source[i]
             label, unknown = map_labels(frame.label, taxonomy, policy, unlabeled, frame.label_file)
@@ -147,8 +150,7 @@ def import_logs(
             n_unknown += unknown
             if frame.pose is not None:
                 positions.append(frame.pose[:3, 3].copy())
-            if advance is not None:
-                advance()
+            bar.advance(task)
         if n_unknown:
             note = (
                 f"{Path(src) / ('labels' if fmt == 'semantickitti' else '')}: {n_unknown} point(s) "
@@ -176,11 +178,3 @@ def import_logs(
         "seconds": time.perf_counter() - started,
         "warnings": notes,
     }
-
-
-def _progress_bar(stack: contextlib.ExitStack, description: str, total: int):
-    from ..progress import progress
-
-    bar = stack.enter_context(progress())
-    task = bar.add_task(description, total=total)
-    return lambda: bar.advance(task)

@@ -642,7 +642,7 @@ def _fit(
             log.write(json.dumps(record) + "\n")
             if state.step % log_every == 0:
                 log.flush()
-            if bar is not None and (state.step % log_every == 0 or state.step >= target):
+            if state.step % log_every == 0 or state.step >= target:
                 bar.update(
                     task,
                     completed=state.step,
@@ -665,8 +665,7 @@ def _fit(
         ctrl_c.restore()
         log.close()
         torch.set_num_threads(threads_before)
-        if bar is not None:
-            bar.stop()
+        bar.stop()
     if saved_at != state.step or not ckpt_path.exists():  # (a no-op but on rank 0)
         save()
     if main:  # complete: the new model replaces the old one in one rename
@@ -744,11 +743,9 @@ def _model_json(
 
 
 def _progress(enabled: bool, target: float, start: int):
-    if not enabled:
-        return None, None
-    from ..progress import progress
+    from ..progress import bar as progress_bar
 
-    bar = progress()
+    bar = progress_bar(enabled)
     total = None if math.isinf(target) else int(target)
     task = bar.add_task("train", total=total, completed=start)
     bar.start()
