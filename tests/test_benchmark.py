@@ -608,6 +608,46 @@ def test_export_inputs_errors_are_one_line(scored_ws, tmp_path, capsys):
     assert not (tmp_path / "x.zarr").exists()
 
 
+def test_export_inputs_keeps_an_existing_out_unless_forced_and_takes_no_lock(
+    scored_ws, tmp_path, capsys
+):
+    import subprocess
+    import sys
+
+    ws = _ws_copy(scored_ws, tmp_path)
+    base = ["-w", str(ws.root), "-p", _recipe_file(tmp_path), "export-inputs", "--split", "urban"]
+    out = tmp_path / "in.zarr"
+    # A writer holds the workspace: export-inputs only reads it, so it still runs.
+    code = (
+        "import sys, time; from bevbuild.lock import acquire; acquire(sys.argv[1]);"
+        " print('held', flush=True); time.sleep(120)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code, str(ws.root)], stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        assert main([*base, str(out)]) == 0
+    finally:
+        holder.kill()
+        holder.wait()
+    capsys.readouterr()
+    before = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    assert main([*base, str(out)]) == 2  # an existing OUT is refused, untouched
+    err = capsys.readouterr().err
+    assert "already exists" in err and "--force" in err and len(err.strip().splitlines()) == 1
+    assert {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+    zarr.open_group(str(out), mode="r+").attrs["split"] = "stale"
+    assert main([*base, "--force", str(out)]) == 0  # replaced, whole
+    assert zarr.open_group(str(out), mode="r").attrs["split"] == "urban"
+    assert not list(tmp_path.glob(".in.zarr.tmp-*"))
+    # --force never deletes a folder that is not a zarr store (a user's data).
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    assert main([*base, "--force", str(mine)]) == 2
+    assert "not a zarr store" in capsys.readouterr().err
+    assert (mine / "notes.txt").read_text() == "keep"
+
+
 def test_the_recipe_names_the_predictor(scored_ws, tmp_path, roll_module):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = bench_recipe(benchmark={"samples": 2, "figures": 0, "predictor": "rollmod:RollFine"})

@@ -47,12 +47,20 @@ def benchmark_indices(n: int, recipe) -> list[int]:
     return evenly_spaced(n, recipe.benchmark.max_samples)
 
 
-def export_inputs(ws, recipe, split: str, out: Path, progress: bool = True) -> Path:
-    """Write the x maps of `split` (the samples the benchmark scores) to `out`, atomically."""
+def export_inputs(
+    ws, recipe, split: str, out: Path, progress: bool = True, force: bool = False
+) -> Path:
+    """Write the x maps of `split` (the samples the benchmark scores) to `out`, atomically;
+    an existing `out` is refused unless `force` (then replaced once the new one is whole)."""
     import zarr
 
     from ..atomic import atomic_dir
 
+    out = Path(out)
+    if (out.exists() or out.is_symlink()) and not force:
+        raise BevbuildError("already exists; give another path, or --force to replace it", out)
+    if force and out.is_dir() and not (out / "zarr.json").is_file():
+        raise BevbuildError("exists and is not a zarr store; not replaced, give another path", out)
     path = ws.dataset(split)
     if not path.exists():
         raise BevbuildError(f"no dataset for split {split!r}; run `bevbuild accumulate`", path)

@@ -19,6 +19,9 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         out: Annotated[Path, typer.Argument(help="The bevbuild-inputs/1 zarr store to write.")],
         split: Annotated[str, typer.Option("--split", help="The evaluation split.")],
+        force: Annotated[
+            bool, typer.Option("--force", help="Replace OUT if it exists (else refused).")
+        ] = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
@@ -27,7 +30,8 @@ def register(app: typer.Typer) -> None:
 
         Draw from them with any tool, write a bevbuild-pred/1 store and score it with
         `bevbuild benchmark --predictions PRED.zarr`; `bevbuild validate PRED.zarr` checks
-        it first.
+        it first. It only reads the workspace (no lock); OUT is written to a temporary
+        sibling and renamed when complete, and an existing OUT is kept unless --force.
 
         [bold]Examples[/bold]
 
@@ -36,5 +40,5 @@ def register(app: typer.Typer) -> None:
         from ..benchmark.predictions import export_inputs
 
         ws, recipe = resolve(ctx, workspace, pipeline)
-        path = export_inputs(ws, recipe, split, out)
+        path = export_inputs(ws, recipe, split, out, force=force)
         typer.echo(f"wrote {path}")
