@@ -313,13 +313,13 @@ def run(
             # Continue an interrupted training run of the same recipe on the same data.
             # (Only the interrupted run's own checkpoint: a finished model there may be of
             # the recipe before, and a changed recipe trains afresh.)
-            from .model.checkpoint import staging_dir
+            from .model.checkpoint import checkpoint_path, staging_dir
 
             prev = _read(started)
             resume = (
                 not force
                 and prev is not None
-                and (staging_dir(ws.model(recipe.model.name)) / "checkpoint.pt").is_file()
+                and checkpoint_path(staging_dir(ws.model(recipe.model.name))).is_file()
                 and all(prev.get(k) == before[k] for k in ("sections", "inputs"))
             )
         _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})

@@ -87,11 +87,12 @@ class Scored:
 
 
 def _workspace_model(ws, recipe, model: str | None, device: str) -> Scored:
+    from ..model.checkpoint import checkpoint_path
     from ..model.predictor import HVAEPredictor, load_predictor
 
     name = model or recipe.model.name
     model_dir = ws.model(name)
-    if not (model_dir / "checkpoint.pt").is_file():
+    if not checkpoint_path(model_dir).is_file():
         raise BevbuildError(f"no trained model {name!r}; run `bevbuild train`", model_dir)
     predictor = HVAEPredictor(load_predictor(model_dir, device=device))
     desc = P.describe(predictor, name)

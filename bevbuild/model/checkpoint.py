@@ -16,6 +16,7 @@ import torch
 from ..errors import BevbuildError
 
 CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
+CHECKPOINT = "checkpoint.pt"  # its name in a model folder (and in the staging folder)
 # What every checkpoint holds, and the type of each (a damaged one names what it lacks).
 REQUIRED = {
     "config": dict,
@@ -85,9 +86,14 @@ def staging_dir(model_dir: Path) -> Path:
     return model_dir.with_name(f".{model_dir.name}.partial")
 
 
+def checkpoint_path(model_dir: Path) -> Path:
+    """The checkpoint of the model (or staging) folder `model_dir`."""
+    return Path(model_dir) / CHECKPOINT
+
+
 def resumable(model_dir: Path) -> Path | None:
     """The checkpoint a resume continues from: an unfinished run's, else the model's own."""
-    for path in (staging_dir(model_dir) / "checkpoint.pt", Path(model_dir) / "checkpoint.pt"):
+    for path in (checkpoint_path(staging_dir(model_dir)), checkpoint_path(model_dir)):
         if path.is_file():
             return path
     return None

@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from ..errors import BevbuildError
-from .checkpoint import load_checkpoint, load_weights
+from .checkpoint import checkpoint_path, load_checkpoint, load_weights
 from .config import ModelConfig
 from .train import autocast, pick_device
 from .vdvae import HVAE
@@ -171,7 +171,7 @@ def load_predictor(model_dir: str | Path, device: str = "auto") -> Predictor:
     meta_path = model_dir / "model.json"
     if not meta_path.is_file():
         raise BevbuildError("no trained model here (model.json); run `bevbuild train`", model_dir)
-    ckpt = load_checkpoint(model_dir / "checkpoint.pt")
+    ckpt = load_checkpoint(checkpoint_path(model_dir))
     try:
         meta = json.loads(meta_path.read_text())
     except json.JSONDecodeError as exc:
@@ -179,7 +179,7 @@ def load_predictor(model_dir: str | Path, device: str = "auto") -> Predictor:
     cfg = ModelConfig.from_dict(ckpt["config"])
     table = ckpt["ema"].get("embedding_table")
     model = HVAE(cfg, table)
-    load_weights(model, ckpt["ema"], model_dir / "checkpoint.pt", "checkpoint's EMA weights")
+    load_weights(model, ckpt["ema"], checkpoint_path(model_dir), "checkpoint's EMA weights")
     dev = pick_device(device)
     torch.set_flush_denormal(True)  # subnormal floats are 10x slower on a CPU (see train.py)
     # The checkpoint is the truth; model.json is its readable summary.

@@ -47,7 +47,14 @@ from .. import __version__
 from ..atomic import atomic_file, remove, replace_dir, write_json, write_text
 from ..errors import BevbuildError
 from ..hashing import short, short_hash
-from .checkpoint import CHECKPOINT_FORMAT, load_checkpoint, load_weights, resumable, staging_dir
+from .checkpoint import (
+    CHECKPOINT_FORMAT,
+    checkpoint_path,
+    load_checkpoint,
+    load_weights,
+    resumable,
+    staging_dir,
+)
 from .config import ModelConfig, get_config
 from .vdvae import HVAE, BatchNoise
 
@@ -451,7 +458,7 @@ def _fit(
         if source is None or source.parent != work:
             remove(work)  # a fresh run, or one going on from the finished model
         work.mkdir(parents=True, exist_ok=True)
-    ckpt_path = work / "checkpoint.pt"
+    ckpt_path = checkpoint_path(work)
     log_path = work / "log.jsonl"
     table = dataset.embedding_table if dataset.mode == "counts" else None
     info = {
