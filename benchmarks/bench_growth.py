@@ -1,4 +1,4 @@
-"""How cost grows with size (issue 9). Results: benchmarks/README.md, "How cost grows".
+"""How cost grows with size. Results: benchmarks/README.md, "How cost grows".
 
     .venv/bin/python benchmarks/bench_growth.py [--frames 100 200 400 800] [--grids 64 128 256 512]
 

@@ -1,4 +1,4 @@
-"""generate-world speed and memory (issue 3). Results: benchmarks/README.md.
+"""generate-world speed and memory. Results: benchmarks/README.md.
 
     .venv/bin/python benchmarks/bench_world.py speed [--frames 200] [--rounds 3]
     .venv/bin/python benchmarks/bench_world.py memory [--short 200] [--long 2000]

@@ -1,7 +1,7 @@
 """Model configurations of the reference HVAE: `paper`, `small` and `tiny`.
 
 A config is a frozen dataclass; each field's comment is its documentation (docs/model.md
-lists them). `paper` is the authors' `ov_bev256` configuration as DESIGN.md records it;
+lists them). `paper` is the authors' `ov_bev256` configuration (docs/model.md, "Configs");
 `small` is sized for the quickstart on a 2-core CPU; `tiny` is for tests.
 
 Block strings follow VDVAE: the encoder string is a comma list of `NxK` (K residual blocks at
@@ -191,7 +191,7 @@ class ModelConfig:
         return dataclasses.replace(self, **changes)
 
 
-# The authors' ov_bev256 configuration (DESIGN.md, "Reference HVAE").
+# The authors' ov_bev256 configuration (docs/model.md, "Configs").
 PAPER = ModelConfig(
     name="paper",
     image_size=256,

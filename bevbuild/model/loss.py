@@ -1,4 +1,4 @@
-"""The training objective (paper eqs. 28-32, DESIGN.md "Reference HVAE").
+"""The training objective (paper eqs. 28-32; docs/model.md, "Loss").
 
 Per map: the masked mean over cells observed in x* of the cosine distance 1 - cos(x̂, x*)
 (eq. 31: the negative log-likelihood of a unit-variance Gaussian on the sphere, up to a
