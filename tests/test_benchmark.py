@@ -299,6 +299,44 @@ def test_predictions_store_round_trip_equals_the_predictor(scored_ws, tmp_path, 
     assert stored["splits"]["urban"]["samples"] == 4
 
 
+def test_a_store_of_one_of_the_evaluation_splits_is_scored_on_it(scored_ws, tmp_path, capsys):
+    """The documented flow (export-inputs --split urban, draws for urban, validate,
+    benchmark --predictions) on a recipe with two evaluation splits scores urban; draws
+    equal to x score exactly the `present` baseline."""
+    from _fixtures_bench import bench_scene_counts, bench_write_dataset
+
+    ws = _ws_copy(scored_ws, tmp_path)
+    p, f = bench_scene_counts(3, 16, seed=7)
+    bench_write_dataset(ws.dataset("highway"), p, f, split="highway")
+    splits = {"train": ["train-seq"], "urban": ["urban-seq"], "highway": ["highway-seq"]}
+    bench_recipe(splits=splits, benchmark={"samples": 4, "figures": 0}).write_resolved(tmp_path)
+    args = ["-w", str(ws.root), "-p", str(tmp_path / "recipe.toml")]
+    assert main([*args, "export-inputs", "--split", "urban", str(tmp_path / "in.zarr")]) == 0
+    inputs = zarr.open_group(str(tmp_path / "in.zarr"), mode="r")
+
+    def store(name, group):
+        root = zarr.open_group(str(tmp_path / name), mode="w", zarr_format=3)
+        root.attrs.update({"format": "bevbuild-pred/1", "name": "copy-x"})
+        g = root.create_group(group)
+        g.attrs["dataset_fingerprint"] = inputs.attrs["dataset_fingerprint"]
+        g.create_array("draws", data=inputs["present"][:][:, None])  # N = 1: x itself
+        g.create_array("sample_id", data=inputs["sample_id"][:])
+        return str(tmp_path / name)
+
+    good = store("pred.zarr", "urban")
+    assert main([*args, "validate", good]) == 0
+    assert main([*args, "benchmark", "--predictions", good]) == 0
+    results = json.loads((ws.report("copy-x") / "results.json").read_text())
+    assert list(results["splits"]) == ["urban"]
+    methods = results["splits"]["urban"]["methods"]
+    assert methods["copy-x"]["miou"]["all"] == methods["present"]["miou"]["all"]
+    capsys.readouterr()
+    assert main([*args, "benchmark", "--predictions", store("train.zarr", "train")]) == 2
+    err = capsys.readouterr().err
+    assert "split 'train' is not an evaluation split of the recipe (urban, highway)" in err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_validate_names_what_is_wrong_with_a_predictions_store(scored_ws, tmp_path, capsys):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = _recipe_file(tmp_path)
@@ -492,7 +530,8 @@ def test_benchmark_command_prints_the_summary_and_max_samples_subsets(
     rc = main(["-w", str(ws.root), "-p", str(recipe), "benchmark", "--samples", "2"])
     out = capsys.readouterr().out
     assert rc == 0
-    assert "at n = 1 against the baselines" in out and "urban: IoU (%) best of n" in out
+    assert "at n = 1 against the baselines; best-of-N beside it" in out  # as table.md says
+    assert "urban: IoU (%) best of n" in out
     results = json.loads((ws.report("tiny") / "results.json").read_text())
     assert results["samples"] == 2 and results["n_values"] == [1, 2]  # --samples wins
     split = results["splits"]["urban"]

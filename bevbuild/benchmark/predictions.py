@@ -116,6 +116,22 @@ class StoredPredictions:
     def splits(self) -> list[str]:
         return sorted(name for name, _ in self.root.groups())
 
+    def scored_splits(self, splits: dict) -> dict:
+        """The evaluation splits of `splits` (name -> dataset) this store holds draws for: it
+        may hold some of them (a model run on one split); a group for a split that is not an
+        evaluation split of the recipe is an error."""
+        held = self.splits()
+        other = [s for s in held if s not in splits]
+        if other:
+            raise BevbuildError(
+                f"split {other[0]!r} is not an evaluation split of the recipe"
+                f" ({', '.join(splits)})",
+                self.path,
+            )
+        if not held:
+            raise BevbuildError("no split group", self.path)
+        return {s: path for s, path in splits.items() if s in held}
+
     def problems(self, split: str, reader: SplitReader, indices: list[int]) -> list[str]:
         """Every problem of one split's predictions against its dataset, one line each."""
         where = f"{self.path}: split {split!r}"

@@ -170,7 +170,9 @@ def rich_tables(results: dict) -> list:
     n_values = results["n_values"]
     model = results["model"]
     out = []
-    summary = Table(title=f"mIoU (%): {model!r} at n = 1 against the baselines; best-of-N beside")
+    summary = Table(
+        title=f"mIoU (%): {model!r} at n = 1 against the baselines; best-of-N beside it"
+    )
     for k, name in enumerate(_summary_head(results)):
         summary.add_column(name, justify="left" if k < 2 else "right")
     for split, label, *vals in summary_rows(results):

@@ -170,6 +170,8 @@ def benchmark(
     inputs = read_inputs(ws, recipe, list(cfg.queries))
     scored = choose(ws, recipe, model=model, predictor=predictor, predictions=predictions,
                     device=device)  # fmt: skip
+    if scored.store is not None:  # a store is scored on the evaluation splits it holds
+        inputs.splits = scored.store.scored_splits(inputs.splits)
     dev = scored.device
     from ..metrics import best_of_n_values
 
