@@ -519,6 +519,20 @@ def test_results_json_identifies_what_was_scored(bench_trained):
     assert (report / "recipe.toml").is_file()
 
 
+def test_results_json_records_the_limit_the_model_was_trained_to(bench_trained, tmp_path):
+    """Not the recipe's [train] limit: a model trained further from the CLI says so."""
+    ws, recipe, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    recipe.write_resolved(tmp_path)
+    args = ["-w", str(ws.root), "-p", str(tmp_path / "recipe.toml")]
+    assert main([*args, "train", "--steps", "8", "--resume", "-q"]) == 0
+    model_json = json.loads((ws.model("tiny") / "model.json").read_text())
+    assert model_json["train_limit"] == {"steps": 8, "minutes": None}
+    results = bm.benchmark(ws, recipe, samples=1, progress=False)  # recipe: steps = 6
+    identity = results["predictor"]["identity"]
+    assert identity["step"] == 8 and identity["train_limit"] == {"steps": 8, "minutes": None}
+
+
 def test_benchmark_command_prints_the_summary_and_max_samples_subsets(
     bench_trained, tmp_path, capsys
 ):

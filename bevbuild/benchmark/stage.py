@@ -96,7 +96,6 @@ def _workspace_model(ws, recipe, model: str | None, device: str) -> Scored:
         raise BevbuildError(f"no trained model {name!r}; run `bevbuild train`", model_dir)
     predictor = HVAEPredictor(load_predictor(model_dir, device=device))
     desc = P.describe(predictor, name)
-    desc["identity"]["train_limit"] = {"steps": recipe.train.steps, "minutes": recipe.train.minutes}
     return Scored(name, predictor, desc, torch.device(predictor.device))
 
 

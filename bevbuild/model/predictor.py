@@ -162,6 +162,8 @@ class HVAEPredictor:
             "checkpoint_hash": p.model_hash,
             "step": p.step,
             "train_minutes": p.meta.get("train_minutes"),
+            # the limit the model was trained to (None: a model.json from before it was kept)
+            "train_limit": p.meta.get("train_limit"),
         }
 
 

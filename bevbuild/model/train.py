@@ -527,6 +527,7 @@ def _fit(
 
     if steps is None and minutes is None:
         steps = cfg.iterations
+    limit = {"steps": steps, "minutes": minutes}  # what this run trained to (model.json)
     target = steps if steps is not None else math.inf
     deadline = time.monotonic() + minutes * 60 if minutes is not None else math.inf
 
@@ -557,7 +558,9 @@ def _fit(
         }
         with atomic_file(ckpt_path, "wb") as f:
             torch.save(blob, f)
-        write_json(work / "model.json", _model_json(cfg, info, state, model_hash, seed, dev, procs))
+        write_json(
+            work / "model.json", _model_json(cfg, info, state, model_hash, seed, dev, procs, limit)
+        )
         from .curves import plot_curves
 
         title = f"{cfg.name} on {info['samples']} maps"
@@ -730,7 +733,7 @@ def _one_thread_worker(_worker_id: int) -> None:
 
 
 def _model_json(
-    cfg, info, state: TrainState, model_hash: str, seed: int, dev, procs: Processes
+    cfg, info, state: TrainState, model_hash: str, seed: int, dev, procs: Processes, limit: dict
 ) -> dict:
     return {
         "format": MODEL_FORMAT,
@@ -740,6 +743,7 @@ def _model_json(
         "skipped": state.skipped,
         "skip_rate": round(state.skipped / state.step, 5) if state.step else 0.0,
         "train_minutes": round(state.elapsed_s / 60, 3),
+        "train_limit": limit,
         "last": state.last,
         "model_hash": model_hash,
         "seed": seed,
