@@ -26,6 +26,15 @@ def _file_digest(path: Path) -> str:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
+def _files(folder: Path):
+    """(relative path, path) of every file below `folder`, in a fixed order."""
+    for root, dirs, files in os.walk(folder):
+        dirs.sort()
+        for name in sorted(files):
+            p = Path(root, name)
+            yield p.relative_to(folder), p
+
+
 def fingerprint(path: str | Path) -> str:
     """A cheap identity of what is at `path` (relative paths, sizes and mtimes of its files),
     for what only has to notice a change within one interrupted run (accumulate's
@@ -38,12 +47,9 @@ def fingerprint(path: str | Path) -> str:
         st = path.stat()
         h.update(f"{st.st_size}:{st.st_mtime_ns}".encode())
         return short(h)
-    for root, dirs, files in os.walk(path):
-        dirs.sort()
-        for name in sorted(files):
-            p = Path(root, name)
-            st = p.stat()
-            h.update(f"{p.relative_to(path)}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
+    for rel, p in _files(path):
+        st = p.stat()
+        h.update(f"{rel}\0{st.st_size}\0{st.st_mtime_ns}\n".encode())
     return short(h)
 
 
@@ -82,11 +88,8 @@ class ContentHashes:
         if path.is_file():
             return self._file(path)[:SHORT_HEX]
         h = hashlib.sha256()
-        for root, dirs, files in os.walk(path):
-            dirs.sort()
-            for name in sorted(files):
-                p = Path(root, name)
-                h.update(f"{p.relative_to(path)}\0{self._file(p)}\n".encode())
+        for rel, p in _files(path):
+            h.update(f"{rel}\0{self._file(p)}\n".encode())
         return short(h)
 
     def save(self) -> None:
