@@ -208,7 +208,7 @@ STAGES: list[Stage] = [
         "benchmark",
         ("benchmark", "model", *SHARED),
         lambda ws, r: [ws.thresholds, ws.model(r.model.name), *_eval_datasets(ws, r)],
-        lambda ws, r: [ws.report(_report_name(r))],
+        lambda ws, r: [report_folder(ws, r)],
         _benchmark,
     ),
 ]
@@ -216,11 +216,12 @@ STAGES: list[Stage] = [
 STAGE_NAMES = [s.name for s in STAGES]
 
 
-def _report_name(recipe) -> str:
-    """The reports/ folder of the predictor the recipe scores (its model when none is named)."""
+def report_folder(ws, recipe) -> Path:
+    """The reports/ folder of the predictor the recipe scores (its model when none is named):
+    what the benchmark stage writes and `bevbuild run` prints."""
     from .benchmark.predictors import report_name
 
-    return report_name(recipe.benchmark.predictor or recipe.model.name)
+    return ws.report(report_name(recipe.benchmark.predictor or recipe.model.name))
 
 
 # ---- stamps -----------------------------------------------------------------------------------

@@ -711,6 +711,23 @@ def test_the_recipe_names_the_predictor(scored_ws, tmp_path, roll_module):
     assert bm.benchmark(ws, recipe, predictor="nearest", progress=False)["model"] == "nearest"
 
 
+def test_run_prints_the_report_of_the_predictor_it_scored(
+    bench_trained, tmp_path, roll_module, capsys
+):
+    """`bevbuild run` with `[benchmark] predictor` prints that predictor's table, not the
+    trained model's, when the stage runs and when a rerun skips it."""
+    ws, _, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    benchmark = {"samples": 2, "figures": 0, "predictor": "rollmod:RollFine"}
+    bench_model_recipe(benchmark=benchmark).write_resolved(tmp_path)
+    args = ["-w", str(ws.root), "-p", str(tmp_path / "recipe.toml"), "run", "--from", "benchmark"]
+    for _ in range(2):  # the stage runs, then it is up to date
+        assert main(args) == 0
+        out = capsys.readouterr().out
+        assert "'rollmod:RollFine' at n = 1 against the baselines" in out
+        assert f"report: {ws.report('rollmod-RollFine')}/" in out and "'tiny'" not in out
+
+
 def test_run_expects_the_report_of_the_predictor_it_scores(scored_ws, tmp_path, roll_module):
     """`bevbuild run` keys the benchmark stage by the report the named predictor writes, so a
     rerun with `[benchmark] predictor` set finds it and skips the stage."""

@@ -55,7 +55,7 @@ def register(app: typer.Typer) -> None:
         import json
 
         from ..lock import hold
-        from ..pipeline import output_folders, run
+        from ..pipeline import output_folders, report_folder, run
 
         ws, recipe = resolve(ctx, workspace, pipeline)
         hold(ctx, ws, *output_folders(ws, recipe))  # one writer; writable (bevbuild/lock.py)
@@ -65,7 +65,7 @@ def register(app: typer.Typer) -> None:
         total = sum(r.seconds for r in results)
         ran = [r.stage for r in results if r.status == "ran"]
         out.print(f"stages run: {', '.join(ran) or 'none'} ({total:.0f} s)")
-        report = ws.report(recipe.model.name) / "results.json"
+        report = report_folder(ws, recipe) / "results.json"  # the predictor it scored
         if report.is_file() and (until is None or until == "benchmark"):
             from ..benchmark import rich_tables
 
