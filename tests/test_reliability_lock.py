@@ -158,6 +158,20 @@ def test_an_output_folder_that_is_a_file_fails_before_the_work(
     assert target.read_text() == "in the way"
 
 
+def test_show_into_a_figures_file_or_onto_a_folder_is_one_line_error(ws, recipe, capsys):
+    """show takes no lock but writes a PNG: a `figures` that is a file, or --out naming a
+    folder, is one line (it was a FileExistsError traceback)."""
+    (ws.root / "figures").write_text("in the way")
+    assert main(["-w", str(ws.root), "-p", recipe, "show", str(ws.dataset("urban"))]) == 2
+    assert "figures: cannot write here: the output folder is a file" in _one_line_error(capsys)
+    folder = ws.root / "pngs"
+    folder.mkdir()
+    args = ["-w", str(ws.root), "show", str(ws.dataset("urban")), "-o", str(folder)]
+    assert main(args) == 2
+    assert "pngs: is a folder; give the PNG's path" in _one_line_error(capsys)
+    assert list(folder.iterdir()) == []
+
+
 def _read_only_run(root: Path, args: list[str]) -> subprocess.CompletedProcess:
     """`bevbuild ARGS` with `root` on a read-only file system. As root (for whom permission
     bits do not apply) the folder is bind-mounted read-only in a private mount namespace, so

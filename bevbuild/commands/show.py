@@ -186,6 +186,7 @@ def register(app: typer.Typer) -> None:
         """
         from ..dataset import open_dataset
         from ..errors import BevbuildError
+        from ..lock import check_writable
 
         ws, _ = resolve(ctx, workspace, pipeline)
         store = open_dataset(dataset)
@@ -195,5 +196,8 @@ def register(app: typer.Typer) -> None:
             )
         index %= len(store)
         target = out or ws.figures / f"{dataset.stem}-{index}.png"
+        if target.is_dir():
+            raise BevbuildError("is a folder; give the PNG's path (--out FILE.png)", target)
+        check_writable(target.parent)  # before the drawing: one line, not a traceback
         written = render(store, index, target, query, ws)
         typer.echo(f"{written}")
