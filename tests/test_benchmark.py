@@ -337,6 +337,32 @@ def test_a_store_of_one_of_the_evaluation_splits_is_scored_on_it(scored_ws, tmp_
     assert len(err.strip().splitlines()) == 1
 
 
+def test_a_store_named_dot_dot_writes_its_report_inside_reports(scored_ws, tmp_path):
+    """A store's `name` attribute is anyone's text: '..' once made the report folder the
+    workspace itself (replaced by the report's temporary folder)."""
+    from bevbuild.benchmark.predictors import report_name
+
+    assert [report_name(s) for s in ("..", ".", "", "../x", ".hidden", "a:b")] == [
+        "unnamed", "unnamed", "unnamed", "-x", "hidden", "a-b"
+    ]  # fmt: skip
+    ws = _ws_copy(scored_ws, tmp_path)
+    recipe = _recipe_file(tmp_path)
+    args = ["-w", str(ws.root), "-p", recipe]
+    assert main([*args, "export-inputs", "--split", "urban", str(tmp_path / "in.zarr")]) == 0
+    inputs = zarr.open_group(str(tmp_path / "in.zarr"), mode="r")
+    root = zarr.open_group(str(tmp_path / "pred.zarr"), mode="w", zarr_format=3)
+    root.attrs.update({"format": "bevbuild-pred/1", "name": ".."})
+    g = root.create_group("urban")
+    g.attrs["dataset_fingerprint"] = inputs.attrs["dataset_fingerprint"]
+    g.create_array("draws", data=inputs["present"][:][:, None])
+    g.create_array("sample_id", data=inputs["sample_id"][:])
+    before = sorted(p.name for p in ws.root.iterdir())
+    assert main([*args, "benchmark", "--predictions", str(tmp_path / "pred.zarr")]) == 0
+    assert (ws.report("unnamed") / "results.json").is_file()
+    assert sorted(p.name for p in ws.root.iterdir()) == sorted({*before, "reports"})
+    assert ws.dataset("urban").is_dir() and ws.thresholds.is_file()
+
+
 def test_validate_names_what_is_wrong_with_a_predictions_store(scored_ws, tmp_path, capsys):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = _recipe_file(tmp_path)

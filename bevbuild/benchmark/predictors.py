@@ -128,5 +128,7 @@ def device_of(predictor):
 
 
 def report_name(spec: str) -> str:
-    """A folder name under reports/ for a predictor spec (module:attr -> module-attr)."""
-    return "".join(c if c.isalnum() or c in "._-" else "-" for c in spec)
+    """A folder name under reports/ for a predictor spec (module:attr -> module-attr): never
+    '.', '..' or hidden (a store's `name` attribute is anyone's text)."""
+    name = "".join(c if c.isalnum() or c in "._-" else "-" for c in spec).lstrip(".")
+    return name or "unnamed"
