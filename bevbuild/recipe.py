@@ -119,7 +119,7 @@ class ThresholdsConfig(Section):
 
 
 class ModelSection(Section):
-    name: str = "hvae"  # folder under WORKSPACE/models/
+    name: str = Field("hvae", pattern=SEQUENCE_NAME)  # folder under WORKSPACE/models/
     config: str = "small"  # paper | small | tiny
 
 
@@ -167,6 +167,10 @@ class Recipe(Section):
     def _splits_are_disjoint(cls, splits: dict[str, list[str]]) -> dict[str, list[str]]:
         seen: dict[str, str] = {}
         for split, names in splits.items():
+            if not re.match(SEQUENCE_NAME, split):  # bev/<split>.zarr, reports name it
+                raise ValueError(
+                    f"split {split!r} is not a folder name (letters, digits, '.', '_', '-')"
+                )
             if not names:
                 raise ValueError(f"split {split!r} lists no sequence (a split needs at least one)")
             odd = [n for n in names if not re.match(SEQUENCE_NAME, n)]

@@ -32,13 +32,15 @@ def _one_line(capsys, rc) -> str:
         ({"splits": {"train": ["a"], "eval": []}}, "splits", "split 'eval' lists no sequence"),
         ({"splits": {"train": ["a"], "eval": ["a"]}}, "splits", "'a' is in both"),
         ({"splits": {"eval": ["../../etc"]}}, "splits", "'../../etc', not a folder name"),
+        ({"splits": {"../../x": ["a"]}}, "splits", "split '../../x' is not a folder name"),
+        ({"model": {"name": ".."}}, "model.name", "should match pattern"),
     ],
 )
 def test_recipe_bounds_are_one_line_naming_the_key(tmp_path, capsys, change, key, message):
     data = acc_recipe_dict()
     for section, value in change.items():
-        if section == "splits":
-            data["splits"] = value
+        if section == "splits" or section not in data:
+            data[section] = value
         else:
             data[section].update(value)
     path = acc_write_recipe(tmp_path / "r.toml", data)
