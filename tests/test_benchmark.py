@@ -331,7 +331,10 @@ def test_a_store_of_one_of_the_evaluation_splits_is_scored_on_it(scored_ws, tmp_
     methods = results["splits"]["urban"]["methods"]
     assert methods["copy-x"]["miou"]["all"] == methods["present"]["miou"]["all"]
     capsys.readouterr()
-    assert main([*args, "benchmark", "--predictions", store("train.zarr", "train")]) == 2
+    train = store("train.zarr", "train")
+    assert main([*args, "validate", train]) == 2  # validate says what benchmark refuses
+    assert "split 'train': not an evaluation split (urban, highway)" in capsys.readouterr().err
+    assert main([*args, "benchmark", "--predictions", train]) == 2
     err = capsys.readouterr().err
     assert "split 'train' is not an evaluation split of the recipe (urban, highway)" in err
     assert len(err.strip().splitlines()) == 1
@@ -676,9 +679,11 @@ def test_export_inputs_errors_are_one_line(scored_ws, tmp_path, capsys):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = _recipe_file(tmp_path)
     base = ["-w", str(ws.root), "-p", recipe, "export-inputs"]
-    assert main([*base, "--split", "nosuch", str(tmp_path / "x.zarr")]) == 2
-    err = capsys.readouterr().err
-    assert "no dataset for split 'nosuch'" in err and len(err.strip().splitlines()) == 1
+    for split in ("nosuch", "train"):  # benchmark scores only the evaluation splits
+        assert main([*base, "--split", split, str(tmp_path / "x.zarr")]) == 2
+        err = capsys.readouterr().err
+        assert f"split {split!r} is not an evaluation split of the recipe (urban)" in err
+        assert len(err.strip().splitlines()) == 1
     blocker = tmp_path / "file"
     blocker.write_text("")
     assert main([*base, "--split", "urban", str(blocker / "x.zarr")]) == 2

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..errors import BevbuildError
-from .split import SplitReader, evenly_spaced
+from .split import SplitReader, evaluation_splits, evenly_spaced
 
 INPUTS_FORMAT = "bevbuild-inputs/1"
 PRED_FORMAT = "bevbuild-pred/1"
@@ -61,6 +61,12 @@ def export_inputs(
         raise BevbuildError("already exists; give another path, or --force to replace it", out)
     if force and out.is_dir() and not (out / "zarr.json").is_file():
         raise BevbuildError("exists and is not a zarr store; not replaced, give another path", out)
+    names = evaluation_splits(recipe)
+    if split not in names:
+        raise BevbuildError(
+            f"split {split!r} is not an evaluation split of the recipe ({', '.join(names)});"
+            " benchmark scores only those"
+        )
     path = ws.dataset(split)
     if not path.exists():
         raise BevbuildError(f"no dataset for split {split!r}; run `bevbuild accumulate`", path)
@@ -219,7 +225,11 @@ def validate_predictions(path: Path, ws, recipe) -> list[str]:
     if not store.splits():
         return [f"{path}: no split group"]
     out = []
+    names = evaluation_splits(recipe)
     for split in store.splits():
+        if split not in names:
+            out.append(f"{path}: split {split!r}: not an evaluation split ({', '.join(names)})")
+            continue
         dataset = ws.dataset(split)
         if not dataset.exists():
             out.append(f"{path}: split {split!r}: no dataset {dataset} in the workspace")

@@ -13,6 +13,11 @@ from ..cell_embedding import counts_to_embedding
 from ..errors import BevbuildError
 
 
+def evaluation_splits(recipe) -> list[str]:
+    """The splits `benchmark` scores: `[benchmark] splits`, else every split but train."""
+    return list(recipe.benchmark.splits or recipe.eval_splits())
+
+
 def evenly_spaced(n: int, limit: int | None) -> list[int]:
     """All of range(n), or `limit` indices spread evenly over it (first and last included)."""
     if limit is None or limit >= n:

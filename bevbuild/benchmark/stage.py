@@ -16,7 +16,7 @@ import torch
 from ..errors import BevbuildError
 from . import predictors as P
 from .scoring import Method, Queries, predictor_method, sampling_latency, score_split
-from .split import SplitReader, evenly_spaced
+from .split import SplitReader, evaluation_splits, evenly_spaced
 
 PROTOCOL = "bevbuild-benchmark/2"
 LATENCY_MAPS = 2  # samples whose sampling is timed per split
@@ -58,7 +58,7 @@ def read_inputs(ws, recipe, queries: list[str]) -> Inputs:
             f" taxonomy uses {tax.embedding_model!r}; rerun `bevbuild fit-thresholds`",
             ws.thresholds,
         )
-    names = recipe.benchmark.splits or recipe.eval_splits()
+    names = evaluation_splits(recipe)
     if not names:
         raise BevbuildError("the recipe has no evaluation split (a split other than train)")
     splits = {}
