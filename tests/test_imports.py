@@ -112,9 +112,8 @@ def test_the_walker_sees_imports_inside_functions_and_through_packages(tmp_path)
 
 
 # Cycles known and not yet broken. Each entry must still be a cycle (so a fixed one leaves
-# the list); none may be added. ground_removal uses odometry.non_ground, odometry makes a
-# PatchworkGround: the plane test belongs in ground_removal.py (issue #16).
-KNOWN = [["bevbuild.accumulate.ground_removal", "bevbuild.accumulate.odometry"]]
+# the list); none may be added.
+KNOWN: list[list[str]] = []
 
 
 def test_no_import_cycle_among_the_package_modules():

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from _fixtures_accumulate import acc_make_log
 
+from bevbuild.accumulate.ground_removal import non_ground
 from bevbuild.accumulate.odometry import (
     absolute_trajectory_error,
     estimate_poses,
     kitti_relative_errors,
-    non_ground,
     relative_to_first,
     trajectory_errors,
 )

@@ -2,12 +2,12 @@
 
 Patchwork++ (Lee et al., RA-L 2022; PyPI `pypatchworkpp`) fits the ground zone by zone on a
 concentric polar grid around the sensor, so it follows slopes and kerbs, where the plane
-z = -mount_height of `odometry.non_ground` lets a rising road through. It runs on points in
+z = -mount_height of `non_ground` lets a rising road through. It runs on points in
 the sensor frame with the sensor's height above the ground; each sweep is handled on its own.
 
 Alone it left a fifth of a flat synthetic street's ground in some sweeps (patches that come
 and go from sweep to sweep), and KISS-ICP on them drifted by 65 %; so a point must also clear
-the sensor's ground plane by `odometry.GROUND_CLEARANCE_M` (2.1 % with both tests; 2.0 % with
+the sensor's ground plane by `GROUND_CLEARANCE_M` (2.1 % with both tests; 2.0 % with
 the plane alone, which lets a rising road through on sloping worlds).
 """
 
@@ -19,7 +19,13 @@ import sys
 
 import numpy as np
 
-from .odometry import non_ground
+GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-ground"
+
+
+def non_ground(xyz: np.ndarray, mount_height: float) -> np.ndarray:
+    """(N,) bool: points more than GROUND_CLEARANCE_M above the sensor's ground plane, the
+    plane z = -mount_height of the sensor frame (the test for logs without semantics)."""
+    return xyz[:, 2] > GROUND_CLEARANCE_M - mount_height
 
 
 @contextlib.contextmanager

@@ -28,14 +28,6 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
-GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-ground"
-
-
-def non_ground(xyz: np.ndarray, mount_height: float) -> np.ndarray:
-    """(N,) bool: points more than GROUND_CLEARANCE_M above the sensor's ground plane, the
-    plane z = -mount_height of the sensor frame (the test for logs without semantics)."""
-    return xyz[:, 2] > GROUND_CLEARANCE_M - mount_height
-
 
 def deskew_points(xyz: np.ndarray, t: np.ndarray, delta: np.ndarray, period: float) -> np.ndarray:
     """Raw sweep -> the sensor frame of the sweep's start (its pose), for a sensor that moves
