@@ -30,6 +30,7 @@ LOCK_NAME = ".bevbuild.lock"
 YOUNG_S = 5.0  # an unreadable lock younger than this may be one being written: in use
 
 _held: dict[Path, int] = {}  # locks this process holds, with a count (re-entrant)
+_created: dict[Path, Path] = {}  # lock -> the top-most workspace folder its acquire created
 
 
 def _start_time(pid: int) -> str | None:
@@ -94,15 +95,35 @@ def _take_stale(path: Path, seen: str | None) -> None:
         aside.unlink(missing_ok=True)
 
 
-def _check_root(root: Path) -> None:
+def _check_root(root: Path) -> Path | None:
+    """Create the workspace folder if need be; the top-most folder created (None: none)."""
     if root.exists() and not root.is_dir():
         raise BevbuildError("the workspace is not a directory", root)
+    top = None
+    p = root
+    while not p.exists() and p != p.parent:
+        top, p = p, p.parent
     try:
         root.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise BevbuildError(
             f"cannot write here: cannot create the workspace ({exc.strerror})", root
         ) from None
+    return top
+
+
+def _remove_if_empty(root: Path, top: Path) -> None:
+    """Remove the folders `acquire` created, from `root` up to `top`, where still empty (a
+    command that failed before writing anything leaves no workspace behind)."""
+    folder = root
+    while True:
+        try:
+            folder.rmdir()
+        except OSError:  # not empty: the command wrote something
+            return
+        if folder == top or folder == folder.parent:
+            return
+        folder = folder.parent
 
 
 def acquire(root: str | Path) -> Path:
@@ -113,7 +134,9 @@ def acquire(root: str | Path) -> Path:
     if path in _held:
         _held[path] += 1
         return path
-    _check_root(root)
+    created = _check_root(root)
+    if created is not None:
+        _created[path] = created
     me = {
         "pid": os.getpid(),
         "host": socket.gethostname(),
@@ -159,6 +182,9 @@ def release(path: Path) -> None:
     if holder is not None and holder.get("pid") == os.getpid():
         with contextlib.suppress(FileNotFoundError):
             path.unlink()
+    top = _created.pop(path, None)
+    if top is not None:
+        _remove_if_empty(path.parent, top)
 
 
 def check_writable(*folders: str | Path) -> None:

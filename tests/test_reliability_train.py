@@ -201,10 +201,11 @@ def test_a_real_sigint_mid_step_is_honoured_after_the_step_and_resumes_exactly(
 
     monkeypatch.setattr(train_module.EMA, "update", sigint_in_step_3)
     out = tmp_path / "m"
+    before = signal.getsignal(signal.SIGINT)  # whatever earlier code in this process left
     with pytest.raises(KeyboardInterrupt):
         fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=100)
     monkeypatch.undo()
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+    assert signal.getsignal(signal.SIGINT) is before  # restored
     staged = torch.load(staging_dir(out) / "checkpoint.pt", weights_only=True)
     assert staged["step"] == 3  # step 3 completed, then training stopped
     assert not out.exists()  # no finished model: nothing was published

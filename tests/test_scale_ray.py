@@ -14,6 +14,7 @@ import tomli_w
 from bevbuild.accumulate import accumulate, accumulate_hash, pipeline
 from bevbuild.cli import main
 from bevbuild.dataset import open_dataset
+from bevbuild.pipeline import KEY_ATTR
 from bevbuild.recipe import parse_recipe
 from bevbuild.workspace import Workspace
 from bevbuild.world import generate, generate_world
@@ -92,7 +93,12 @@ def assert_same_datasets(a_root: Path, b_root: Path) -> None:
         assert "present" in names and len(a) > 0
         for name in names:
             np.testing.assert_array_equal(a.group[name][...], b.group[name][...], err_msg=name)
-        assert a.attrs == b.attrs
+        # the runner's key is recorded by the command after the stage (not by the library call)
+        assert _without(a.attrs, KEY_ATTR) == _without(b.attrs, KEY_ATTR)
+
+
+def _without(attrs, key: str) -> dict:
+    return {k: v for k, v in dict(attrs).items() if k != key}
 
 
 def one_line_error(capsys) -> str:
