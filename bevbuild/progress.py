@@ -1,4 +1,5 @@
-"""Progress bars for long work (rich): the one facade every stage uses.
+"""Progress bars for long work and the console results are printed to (rich): the one
+facade every stage uses.
 
 `bar(enabled)` is a rich `Progress` when enabled and otherwise a quiet stand-in with the
 same methods (`add_task`, `advance`, `update`, `start`, `stop`, a context manager), so
@@ -56,3 +57,19 @@ class Quiet:
 def bar(enabled: bool = True, transient: bool = False) -> Progress | Quiet:
     """A progress bar when `enabled`, else one that shows nothing."""
     return progress(transient=transient) if enabled else Quiet()
+
+
+LOG_WIDTH = 240  # columns of the console when output is not a terminal (a log, a pipe)
+
+
+def console(stderr: bool = False):
+    """The console results are printed to: a terminal's own width, or, when the output is a
+    file or a pipe, LOG_WIDTH columns, so that a wide table reaches a log whole instead of
+    being cut at 80 columns (tables take only the width they need)."""
+    import sys
+
+    from rich.console import Console
+
+    stream = sys.stderr if stderr else sys.stdout
+    wide = None if stream.isatty() else LOG_WIDTH
+    return Console(stderr=stderr, highlight=False, width=wide)

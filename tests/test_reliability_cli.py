@@ -22,3 +22,27 @@ def test_a_wide_table_reaches_a_log_whole(capsys):
     row = next(line for line in out.splitlines() if "road marking" in line)
     assert [c.strip() for c in row.strip("│ ").split("│")][2:] == cells
     assert "nearest" in out and "n = 32" in out
+
+
+def test_the_stage_tables_reach_a_log_whole(capsys):
+    """generate-world's and accumulate's own closing tables print through the same console:
+    a label histogram or an odometry row is not wrapped at 80 columns in a log."""
+    from bevbuild.world.generate import print_summary
+
+    labels = {name: 200 for name in ("road", "guard rail", "terrain", "vegetation", "fence")}
+    print_summary(
+        [
+            {
+                "sequence": "highway-eval",
+                "scenario": "highway",
+                "frames": 300,
+                "points": 1000,
+                "distance_m": 688.0,
+                "labels": labels,
+                "seconds": 6.6,
+            }
+        ]
+    )
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if "highway-eval" in line)
+    assert "road 20 guard rail 20 terrain 20 vegetation 20 fence 20" in row  # one line

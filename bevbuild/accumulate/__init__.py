@@ -514,13 +514,11 @@ class _Bars:
 
 
 def print_tables(result: dict) -> None:
-    import sys
-
-    from rich.console import Console
     from rich.table import Table
 
-    # piped output gets room for the whole table (a terminal keeps its own width)
-    console = Console(highlight=False, width=None if sys.stdout.isatty() else 120)
+    from ..progress import console as results_console
+
+    console = results_console()  # piped output gets room for the whole table
 
     def fmt(v, spec=".3f"):
         return "—" if v is None else format(v, spec)

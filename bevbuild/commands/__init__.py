@@ -62,16 +62,8 @@ def resolve(
     return Workspace(ws), recipe
 
 
-LOG_WIDTH = 240  # columns of the console when output is not a terminal (a log, a pipe)
-
-
 def console():
-    """The console commands print results to: a terminal's own width, or, when the output
-    is a file or a pipe, LOG_WIDTH columns, so that a wide table reaches a log whole instead
-    of being cut at 80 columns (tables take only the width they need)."""
-    import sys
+    """The console commands print results to (bevbuild.progress.console: whole tables in logs)."""
+    from ..progress import console as results_console
 
-    from rich.console import Console
-
-    wide = None if sys.stdout.isatty() else LOG_WIDTH
-    return Console(stderr=False, highlight=False, width=wide)
+    return results_console()

@@ -345,8 +345,9 @@ class _Progress:
 def print_summary(results: list[dict]) -> None:
     """The closing table: frames, points, distance, label histogram and seconds per sequence
     ("kept": a complete log from an earlier run)."""
-    from rich.console import Console
     from rich.table import Table
+
+    from ..progress import console
 
     table = Table(title="generate-world", title_justify="left")
     table.add_column("sequence")
@@ -365,4 +366,4 @@ def print_summary(results: list[dict]) -> None:
             r["sequence"], r["scenario"], str(r["frames"]), f"{r['points']:,}",
             f"{r['distance_m']:.0f}", hist, "kept" if r.get("kept") else f"{r['seconds']:.1f}",
         )  # fmt: skip
-    Console(highlight=False).print(table)
+    console().print(table)
