@@ -65,13 +65,7 @@ class Predictor:
         return int(self.meta["step"])
 
     def _check(self, present: Tensor) -> None:
-        want = (self.in_channels, self.grid_size, self.grid_size)
-        if present.ndim != 4 or tuple(present.shape[1:]) != want:
-            raise BevbuildError(
-                f"input of shape {tuple(present.shape)}; this model reads (B, {want[0]},"
-                f" {want[1]}, {want[2]}) {self.input_mode} maps (downsample {self.downsample})",
-                self.model_dir,
-            )
+        _check_input(present, self.in_channels, self.input_mode, self)
 
     @torch.inference_mode()
     def sample(self, present: Tensor, n: int) -> Tensor:
@@ -108,6 +102,17 @@ class Predictor:
         return out.float().to(future.device)
 
 
+def _check_input(x: Tensor, channels: int, kind: str, p: Predictor) -> None:
+    """x must be (B, channels, grid, grid): a one-line error naming the model otherwise."""
+    want = (channels, p.grid_size, p.grid_size)
+    if x.ndim != 4 or tuple(x.shape[1:]) != want:
+        raise BevbuildError(
+            f"input of shape {tuple(x.shape)}; this model reads (B, {want[0]}, {want[1]},"
+            f" {want[2]}) {kind} maps (downsample {p.downsample})",
+            p.model_dir,
+        )
+
+
 class HVAEPredictor:
     """A trained HVAE as a benchmark predictor (docs/benchmarking-your-model.md): `sample(x,
     n)` reads dense (B, D, H, W) maps at the model's resolution, whatever the model was
@@ -124,14 +129,7 @@ class HVAEPredictor:
         self.model = predictor.model
 
     def _check(self, x: Tensor) -> None:
-        p = self.predictor
-        want = (p.dim, p.grid_size, p.grid_size)
-        if x.ndim != 4 or tuple(x.shape[1:]) != want:
-            raise BevbuildError(
-                f"input of shape {tuple(x.shape)}; this model reads (B, {want[0]}, {want[1]},"
-                f" {want[2]}) dense maps (downsample {p.downsample})",
-                p.model_dir,
-            )
+        _check_input(x, self.predictor.dim, "dense", self.predictor)
 
     @torch.inference_mode()
     def sample_head(self, x: Tensor, n: int) -> tuple[Tensor, Tensor, Tensor]:
