@@ -219,6 +219,10 @@ def test_accumulate_with_kiss_icp_writes_the_same_bytes_twice(acc_workspace, tmp
         for name in ("pose", "present", "future"):
             assert a[name][:].tobytes() == b[name][:].tobytes(), (split, name)
         assert a.attrs["odometry_fallback"] == [] == b.attrs["odometry_fallback"]
+        # the whole store: its metadata too (no timing in the attributes)
+        for meta in sorted((stores[0] / f"{split}.zarr").rglob("zarr.json")):
+            twin = stores[1] / meta.relative_to(stores[0])
+            assert meta.read_bytes() == twin.read_bytes(), meta.relative_to(stores[0])
 
 
 def test_ground_truth_fallback_is_recorded_and_said_loudly(acc_workspace, tmp_path, capfd):

@@ -468,7 +468,12 @@ def _attrs(recipe, tax, cfg, split, seqs, method, entries, dynamic, mode) -> dic
         "version": __version__,
         "excluded": [s for s in seqs if entries.get(s, {}).get("used") == "excluded"],
         "odometry_fallback": odometry_fallback({s: entries[s] for s in seqs if s in entries}),
-        "odometry": {s: entries[s] for s in seqs if s in entries},
+        # without the timing (odometry.json keeps it): a seed gives byte-identical datasets
+        "odometry": {
+            s: {k: v for k, v in entries[s].items() if k != "frames_per_s"}
+            for s in seqs
+            if s in entries
+        },
         "filters": {
             "max_height_m": cfg.max_height_m,
             "height_reference": "the sensor's ground plane z = -mount_height_m (sensor frame)",
