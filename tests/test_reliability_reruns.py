@@ -7,34 +7,18 @@ from __future__ import annotations
 import copy
 import os
 
+from test_pipeline import TINY_WORLD
+
 from bevbuild import pipeline
 from bevbuild.recipe import parse_recipe
 from bevbuild.workspace import Workspace
 
-TINY = {
-    "name": "tiny-reruns",
-    "splits": {"train": ["t-a"], "urban": ["t-e"]},
-    "world": {
-        "sensor": {"channels": 16, "azimuth_steps": 256, "max_range_m": 30.0},
-        "sequences": [
-            {"name": "t-a", "scenario": "town", "seed": 1, "frames": 60},
-            {"name": "t-e", "scenario": "town", "seed": 101, "frames": 50},
-            {"name": "t-f", "scenario": "town", "seed": 102, "frames": 50},
-        ],
-    },
-    "accumulate": {
-        "poses": "gt",
-        "grid_size": 16,
-        "resolution_m": 2.0,
-        "past_horizon_m": 5.0,
-        "future_horizon_m": 10.0,
-        "spacing_m": 2.0,
-        "augment": {"copies": 1},
-    },
-    "model": {"name": "tiny", "config": "tiny"},
-    "train": {"steps": 2},
-    "benchmark": {"samples": 2, "figures": 0},
-}
+# test_pipeline's tiny world, with a third town to add as a split later
+TINY = copy.deepcopy(TINY_WORLD)
+TINY["name"] = "tiny-reruns"
+TINY["world"]["sequences"].append({"name": "t-f", "scenario": "town", "seed": 102, "frames": 50})
+TINY["train"] = {"steps": 2}
+TINY["benchmark"] = {"samples": 2, "figures": 0}
 
 
 def _run(ws, data):
