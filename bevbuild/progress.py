@@ -73,3 +73,8 @@ def console(stderr: bool = False):
     stream = sys.stderr if stderr else sys.stdout
     wide = None if stream.isatty() else LOG_WIDTH
     return Console(stderr=stderr, highlight=False, width=wide)
+
+
+def warn(message: str, colour: str = "yellow") -> None:
+    """A warning on stderr, whatever the progress setting, on one line in a log too."""
+    console(stderr=True).print(f"[bold {colour}]warning:[/] {message}")

@@ -46,3 +46,14 @@ def test_the_stage_tables_reach_a_log_whole(capsys):
     out = capsys.readouterr().out
     row = next(line for line in out.splitlines() if "highway-eval" in line)
     assert "road 20 guard rail 20 terrain 20 vegetation 20 fence 20" in row  # one line
+
+
+def test_a_long_warning_is_one_line_in_a_log(capsys):
+    from bevbuild.progress import warn
+
+    names = ", ".join(f"town-{i:03d}" for i in range(12))
+    warn(f"odometry fell back to ground-truth poses for {names}")
+    err = capsys.readouterr().err  # stderr is not a terminal
+    assert err.strip().splitlines() == [
+        f"warning: odometry fell back to ground-truth poses for {names}"
+    ]

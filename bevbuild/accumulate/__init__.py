@@ -443,12 +443,13 @@ def warn_fallback(entries: dict[str, dict]) -> None:
     names = odometry_fallback(entries)
     if not names:
         return
-    from rich.console import Console
+    from ..progress import warn
 
     worst = ", ".join(f"{n} ({entries[n]['rel_translation_pct']:.2f} %)" for n in names)
-    Console(stderr=True, highlight=False).print(
-        f"[bold red]warning:[/] odometry fell back to ground-truth poses for {len(names)} "
-        f"sequence(s): {worst}; the datasets record them in attribute `odometry_fallback`"
+    warn(
+        f"odometry fell back to ground-truth poses for {len(names)} sequence(s): {worst}; the"
+        " datasets record them in attribute `odometry_fallback`",
+        colour="red",
     )
 
 

@@ -136,12 +136,11 @@ def _check_fits(scored: Scored, reader: SplitReader, f: int) -> None:
 
 
 def _warn_fallback(split: str, sequences: list[str]) -> None:
-    from rich.console import Console
+    from ..progress import warn
 
-    Console(stderr=True, highlight=False).print(
-        f"[bold yellow]warning:[/] split {split!r}: odometry fell back to ground-truth poses"
-        f" for {', '.join(sequences)} (dataset attribute odometry_fallback); its x and x* are"
-        " not built from estimated poses"
+    warn(
+        f"split {split!r}: odometry fell back to ground-truth poses for {', '.join(sequences)}"
+        " (dataset attribute odometry_fallback); its x and x* are not built from estimated poses"
     )
 
 
