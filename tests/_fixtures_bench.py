@@ -172,13 +172,13 @@ def bench_trained(tmp_path_factory):
     """A workspace after `bevbuild run` of thresholds, train (`tiny`, 6 steps) and benchmark
     on 16x16 synthetic scenes: (ws, recipe, stage results). Tests must not write to it; copy
     it with `bench_copy_workspace`."""
-    from bevbuild import pipeline
+    from bevbuild import runner
 
     ws = bench_make_workspace(
         tmp_path_factory.mktemp("bench-trained"), train=16, evaluation=3, grid=16
     )
     recipe = bench_model_recipe()
-    results = pipeline.run(ws, recipe, only=["thresholds", "train", "benchmark"], progress=False)
+    results = runner.run(ws, recipe, only=["thresholds", "train", "benchmark"], progress=False)
     return ws, recipe, results
 
 

@@ -762,7 +762,7 @@ def test_run_prints_the_report_of_the_predictor_it_scored(
 def test_run_expects_the_report_of_the_predictor_it_scores(scored_ws, tmp_path, roll_module):
     """`bevbuild run` keys the benchmark stage by the report the named predictor writes, so a
     rerun with `[benchmark] predictor` set finds it and skips the stage."""
-    from bevbuild.pipeline import STAGES
+    from bevbuild.runner import STAGES
 
     ws = _ws_copy(scored_ws, tmp_path)
     stage = next(s for s in STAGES if s.name == "benchmark")

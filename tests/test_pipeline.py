@@ -16,7 +16,7 @@ from _fixtures_bench import (
     bench_write_dataset,
 )
 
-from bevbuild import pipeline
+from bevbuild import runner
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
 from bevbuild.model.checkpoint import staging_dir
@@ -27,7 +27,7 @@ def _statuses(results):
 
 
 def _run(ws, recipe, **kw):
-    return _statuses(pipeline.run(ws, recipe, only=["thresholds"], progress=False, **kw))
+    return _statuses(runner.run(ws, recipe, only=["thresholds"], progress=False, **kw))
 
 
 @pytest.fixture
@@ -79,7 +79,7 @@ def test_an_interrupted_stage_leaves_no_stamp_and_runs_again(ws, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         _run(ws, recipe)
     assert not ws.thresholds.exists()
-    assert not (pipeline.stamps_dir(ws) / "thresholds.json").exists()
+    assert not (runner.stamps_dir(ws) / "thresholds.json").exists()
     monkeypatch.undo()
     assert _run(ws, recipe) == {"thresholds": "ran"}
     assert _run(ws, recipe) == {"thresholds": "skipped"}
@@ -106,9 +106,9 @@ def test_content_hashes_follow_the_bytes_not_the_mtimes(tmp_path):
 
 
 def test_stages_are_the_pipeline_in_order_and_bad_names_are_errors(ws, capsys):
-    assert pipeline.STAGE_NAMES == ["world", "accumulate", "thresholds", "train", "benchmark"]
+    assert runner.STAGE_NAMES == ["world", "accumulate", "thresholds", "train", "benchmark"]
     with pytest.raises(BevbuildError, match="no stage 'nosuch'"):
-        pipeline.run(ws, bench_recipe(), until="nosuch")
+        runner.run(ws, bench_recipe(), until="nosuch")
     assert main(["-w", str(ws.root), "run", "--until", "nosuch"]) == 2
     assert "no stage 'nosuch'" in capsys.readouterr().err
 
@@ -121,12 +121,12 @@ LATER = ["thresholds", "train", "benchmark"]
 def test_a_rerun_skips_every_stage_that_is_up_to_date(bench_trained, tmp_path):
     ws, recipe, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")  # stamps hold relative paths
-    assert _statuses(pipeline.run(ws, recipe, only=LATER, progress=False)) == dict.fromkeys(
+    assert _statuses(runner.run(ws, recipe, only=LATER, progress=False)) == dict.fromkeys(
         LATER, "skipped"
     )
     # A benchmark option reruns the benchmark only.
     more = bench_model_recipe(benchmark={"samples": 2, "figures": 0})
-    assert _statuses(pipeline.run(ws, more, only=LATER, progress=False)) == {
+    assert _statuses(runner.run(ws, more, only=LATER, progress=False)) == {
         "thresholds": "skipped",
         "train": "skipped",
         "benchmark": "ran",
@@ -153,21 +153,21 @@ def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
     old_step = json.loads((ws.model("tiny") / "model.json").read_text())["step"]
     monkeypatch.setattr(train_module._Objective, "forward", interrupt_in_step_2)
     with pytest.raises(KeyboardInterrupt):
-        pipeline.run(ws, longer, only=LATER, progress=False)
+        runner.run(ws, longer, only=LATER, progress=False)
     monkeypatch.undo()
     # Ctrl-C in step 2: the staged checkpoint holds the completed step, the old model is
     # untouched, and no stamp was written.
     staged = staging_dir(ws.model("tiny"))
     assert json.loads((staged / "model.json").read_text())["step"] == 1
     assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == old_step
-    assert not (pipeline.stamps_dir(ws) / "train.json").exists()
-    results = pipeline.run(ws, longer, only=LATER, progress=False)
+    assert not (runner.stamps_dir(ws) / "train.json").exists()
+    results = runner.run(ws, longer, only=LATER, progress=False)
     assert _statuses(results) == {"thresholds": "skipped", "train": "ran", "benchmark": "ran"}
     assert [r.resumed for r in results if r.stage == "train"] == [True]
     assert json.loads((ws.model("tiny") / "model.json").read_text())["step"] == 7
     steps = [json.loads(line)["step"] for line in (ws.model("tiny") / "log.jsonl").open()]
     assert steps == list(range(1, 8))
-    assert _statuses(pipeline.run(ws, longer, only=LATER, progress=False)) == dict.fromkeys(
+    assert _statuses(runner.run(ws, longer, only=LATER, progress=False)) == dict.fromkeys(
         LATER, "skipped"
     )
 

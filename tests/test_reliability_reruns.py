@@ -9,7 +9,7 @@ import os
 
 from test_pipeline import TINY_WORLD
 
-from bevbuild import pipeline
+from bevbuild import runner
 from bevbuild.recipe import parse_recipe
 from bevbuild.workspace import Workspace
 
@@ -22,7 +22,7 @@ TINY["benchmark"] = {"samples": 2, "figures": 0}
 
 
 def _run(ws, data):
-    results = pipeline.run(ws, parse_recipe(data, "<tiny-reruns>"), progress=False)
+    results = runner.run(ws, parse_recipe(data, "<tiny-reruns>"), progress=False)
     return {r.stage: (r.status, r.splits) for r in results}
 
 
@@ -35,7 +35,7 @@ def test_adding_an_evaluation_split_builds_only_that_split_and_the_benchmark(tmp
     ws = Workspace(tmp_path / "ws")
     first = _run(ws, TINY)
     assert first["accumulate"] == ("ran", ["train", "urban"])
-    assert {s: st for s, (st, _) in first.items()} == dict.fromkeys(pipeline.STAGE_NAMES, "ran")
+    assert {s: st for s, (st, _) in first.items()} == dict.fromkeys(runner.STAGE_NAMES, "ran")
     kept = {name: _stamp(ws.dataset(name)) for name in ("train", "urban")}
     model, thresholds = _stamp(ws.model("tiny")), ws.thresholds.stat().st_mtime_ns
 
@@ -53,7 +53,7 @@ def test_adding_an_evaluation_split_builds_only_that_split_and_the_benchmark(tmp
     assert {name: _stamp(ws.dataset(name)) for name in ("train", "urban")} == kept
     assert _stamp(ws.model("tiny")) == model and ws.thresholds.stat().st_mtime_ns == thresholds
     assert ws.dataset("second").is_dir()
-    assert pipeline.recorded_key(ws.dataset("second")) is not None
+    assert runner.recorded_key(ws.dataset("second")) is not None
     import json
 
     report = json.loads((ws.report("tiny") / "results.json").read_text())
@@ -63,7 +63,7 @@ def test_adding_an_evaluation_split_builds_only_that_split_and_the_benchmark(tmp
     log = ws.log("t-e") / "points.parquet"
     os.utime(log, ns=(1, 1))
     assert {s: st for s, (st, _) in _run(ws, more).items()} == dict.fromkeys(
-        pipeline.STAGE_NAMES, "skipped"
+        runner.STAGE_NAMES, "skipped"
     )
     # A changed log rebuilds the splits that read it, and what depends on them.
     changed = copy.deepcopy(more)

@@ -14,8 +14,8 @@ import tomli_w
 from bevbuild.accumulate import accumulate, accumulate_hash, pipeline
 from bevbuild.cli import main
 from bevbuild.dataset import open_dataset
-from bevbuild.pipeline import KEY_ATTR
 from bevbuild.recipe import parse_recipe
+from bevbuild.runner import KEY_ATTR
 from bevbuild.workspace import Workspace
 from bevbuild.world import generate, generate_world
 

@@ -77,7 +77,7 @@ def register(app: typer.Typer) -> None:
             progress=True,
         )
         if poses in (None, recipe.accumulate.poses):  # built as `bevbuild run` would build it
-            from ..pipeline import record_keys
+            from ..runner import record_keys
 
             record_keys(ws, recipe, list(result["splits"]))
         total = sum(s["samples"] for s in result["splits"].values())

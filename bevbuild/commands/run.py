@@ -55,7 +55,7 @@ def register(app: typer.Typer) -> None:
         import json
 
         from ..lock import hold
-        from ..pipeline import output_folders, report_folder, run
+        from ..runner import output_folders, report_folder, run
 
         ws, recipe = resolve(ctx, workspace, pipeline)
         hold(ctx, ws, *output_folders(ws, recipe))  # one writer; writable (bevbuild/lock.py)
