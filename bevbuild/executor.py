@@ -12,17 +12,22 @@ succeed come back, then the first failure is raised. An interrupt (or a caller t
 iterating) cancels the units not yet started. `session` keeps one Ray connection over
 several `run_units` calls (a stage's phases); `progress_channel` is how units report
 progress to this process.
+
+`run_jobs` is the one task adapter the stages use: `fn(job, report)` over a list of jobs,
+with the job's progress reported to a callback in this process.
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import socket
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
 from typing import Any, Literal, get_args
 
 from .errors import BevbuildError
@@ -255,3 +260,82 @@ def progress_channel(
         queue.put(None)
         thread.join(timeout=5)
         manager.shutdown()
+
+
+# ---- jobs with progress --------------------------------------------------------------------
+
+Report = Callable[[int], None]
+_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+@dataclass(frozen=True)
+class _JobUnit:
+    """One job wherever it runs: its function, the job, its index and the progress channel
+    (None where progress cannot be reported)."""
+
+    fn: Callable[[Any, Report | None], Any]
+    job: Any
+    index: int
+    channel: Any
+
+
+def _run_job(unit: _JobUnit) -> Any:
+    channel, index = unit.channel, unit.index
+    if channel is None:
+        return unit.fn(unit.job, None)
+
+    def report(n: int) -> None:
+        channel.put((index, n))
+
+    return unit.fn(unit.job, report)
+
+
+def run_jobs(
+    fn: Callable[[Any, Report | None], Any],
+    jobs: Sequence[Any],
+    *,
+    names: Sequence[str],
+    executor: str = "local",
+    workers: int = 1,
+    ray_address: str | None = None,
+    on_progress: Callable[[int, int], None] | None = None,
+    single_thread_blas: bool = False,
+) -> Iterator[tuple[int, Any]]:
+    """Yield (index, fn(job, report)) for every job as it completes (`run_units`: in this
+    process, a spawn process pool of `workers`, or a Ray task each).
+
+    `fn` is a module-level function (picklable; Ray imports it by module path) and the jobs
+    picklable (frozen dataclasses). `report(n)` passes n (frames done, as `fn` and
+    `on_progress` agree) to `on_progress(index, n)` in this process, through
+    `progress_channel`; `report` is None without `on_progress` or where a job cannot reach
+    this process (Ray tasks: the caller counts a job's progress when it completes).
+    `names` (one per job) go into the message when a worker dies. `single_thread_blas`: a
+    local pool's workers use one BLAS thread each (OMP/OPENBLAS/MKL_NUM_THREADS=1 in the
+    environment the spawned children start with), as `workers` processes already use the
+    cores (Ray sets it for its tasks)."""
+    check_executor(executor)
+    pool = executor == "local" and not in_process(executor, workers, len(jobs))
+    limit = single_thread_blas and pool
+    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+    if limit:
+        os.environ.update({k: "1" for k in _THREAD_VARS})
+    try:
+        with progress_channel(
+            on_progress, executor=executor, workers=workers, units=len(jobs)
+        ) as channel:
+            units = [_JobUnit(fn, job, i, channel) for i, job in enumerate(jobs)]
+            yield from run_units(
+                _run_job,
+                units,
+                executor=executor,
+                workers=workers,
+                ray_address=ray_address,
+                names=names,
+            )
+    finally:
+        if limit:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v

@@ -3,6 +3,8 @@ unit does not stop the others; progress reaches this process from a pool."""
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from bevbuild.errors import BevbuildError
@@ -91,3 +93,45 @@ def test_pool_units_report_progress_to_this_process():
     assert sorted(seen) == [("a", 1), ("a", 2), ("b", 1), ("b", 2)]
     with progress_channel(print, executor="ray", workers=2, units=2) as channel:
         assert channel is None  # a remote task cannot reach this process
+
+
+def _frames(job: int, report) -> int:
+    """A job of `job` frames that reports each one."""
+    for _ in range(job):
+        if report is not None:
+            report(1)
+    return job * 10
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_run_jobs_reports_each_jobs_progress_by_index(workers):
+    from bevbuild.executor import run_jobs
+
+    seen: dict[int, int] = {}
+
+    def on_progress(index: int, n: int) -> None:
+        seen[index] = seen.get(index, 0) + n
+
+    got = dict(
+        run_jobs(_frames, [2, 3], names=["a", "b"], workers=workers, on_progress=on_progress)
+    )
+    assert got == {0: 20, 1: 30}
+    assert seen == {0: 2, 1: 3}
+    assert dict(run_jobs(_frames, [1, 4], names=["a", "b"], workers=workers)) == {0: 10, 1: 40}
+
+
+def _blas_threads(job, report) -> str | None:
+    import os
+
+    return os.environ.get("OMP_NUM_THREADS")
+
+
+def test_run_jobs_sets_one_blas_thread_for_a_pool_only_when_asked(monkeypatch):
+    from bevbuild.executor import run_jobs
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")
+    jobs, names = [0, 1], ["a", "b"]
+    assert set(dict(run_jobs(_blas_threads, jobs, names=names, workers=2)).values()) == {"7"}
+    got = dict(run_jobs(_blas_threads, jobs, names=names, workers=2, single_thread_blas=True))
+    assert set(got.values()) == {"1"}
+    assert os.environ["OMP_NUM_THREADS"] == "7"  # restored in this process
