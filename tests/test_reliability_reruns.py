@@ -7,13 +7,13 @@ from __future__ import annotations
 import copy
 import os
 
-from test_pipeline import TINY_WORLD
+from test_runner import TINY_WORLD
 
 from bevbuild import runner
 from bevbuild.recipe import parse_recipe
 from bevbuild.workspace import Workspace
 
-# test_pipeline's tiny world, with a third town to add as a split later
+# test_runner's tiny world, with a third town to add as a split later
 TINY = copy.deepcopy(TINY_WORLD)
 TINY["name"] = "tiny-reruns"
 TINY["world"]["sequences"].append({"name": "t-f", "scenario": "town", "seed": 102, "frames": 50})
