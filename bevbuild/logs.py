@@ -25,9 +25,9 @@ import pyarrow.parquet as pq
 from . import __version__, log_checks
 from .atomic import _tmp_sibling, remove
 from .errors import BevbuildError
+from .log_sources import SOURCES
 
 LOG_FORMAT = "bevbuild-log/1"
-SOURCES = ("procedural", "semantickitti", "carla")
 
 FRAMES_SCHEMA = pa.schema(
     [

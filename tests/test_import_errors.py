@@ -247,3 +247,14 @@ def test_bad_sequence_names(tmp_path, capsys, name):
     root = _kitti(tmp_path)
     rc, _, err = _run(capsys, tmp_path / "ws", root, "semantickitti", "--sequence", name)
     assert rc == 2 and "sequence name" in err and len(err.strip().splitlines()) == 1
+
+
+def test_one_registry_of_formats_names_the_readers_the_log_sources_and_the_cli_choices():
+    from bevbuild import logs
+    from bevbuild.commands.import_logs import LogFormat
+    from bevbuild.importers import FORMATS, reader_class
+
+    assert FORMATS == ("semantickitti", "carla")
+    assert all(reader_class(fmt).format == fmt for fmt in FORMATS)
+    assert logs.SOURCES == ("procedural", *FORMATS)
+    assert tuple(f.value for f in LogFormat) == FORMATS

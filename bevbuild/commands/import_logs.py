@@ -8,14 +8,14 @@ from typing import Annotated
 
 import typer
 
+from ..log_sources import FORMATS
 from . import PipelineOpt, WorkspaceOpt, console, resolve
 
 ORDER = 15
 
 
-class LogFormat(StrEnum):
-    semantickitti = "semantickitti"
-    carla = "carla"
+# The formats of the importer registry (bevbuild/log_sources.py), as Typer's choices.
+LogFormat = StrEnum("LogFormat", {fmt: fmt for fmt in FORMATS})
 
 
 def register(app: typer.Typer) -> None:

@@ -234,6 +234,8 @@ class CarlaSequence:
 
     format = "carla"
     taxonomy = "carla"
+    labels_folder = ""  # labels are in the point files
+    shipped_recipe: str | None = None  # pipelines/<this>.toml fits its labels
 
     def __init__(self, src: str | Path):
         self.src = Path(src)

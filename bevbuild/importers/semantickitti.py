@@ -78,6 +78,8 @@ class SemanticKittiSequence:
 
     format = "semantickitti"
     taxonomy = "semantickitti"
+    labels_folder = "labels"  # where label files are, for messages
+    shipped_recipe: str | None = "semantickitti"  # pipelines/<this>.toml fits its labels
 
     def __init__(self, src: str | Path):
         self.src = Path(src)
