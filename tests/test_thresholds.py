@@ -17,7 +17,7 @@ from sklearn.linear_model import LogisticRegression
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
 from bevbuild.taxonomy import Taxonomy
-from bevbuild.thresholds import _Reservoir, fit_logistic_threshold, fit_thresholds
+from bevbuild.thresholds import Reservoir, fit_logistic_threshold, fit_thresholds
 
 # CARLA rows whose three levels contain the query (Appendix A), written out by hand so the
 # test does not reuse Taxonomy.membership.
@@ -125,7 +125,7 @@ def test_reservoir_keeps_the_smallest_keys_of_the_stream():
     rng = np.random.default_rng(0)
     keys = rng.random(50_000)
     values = np.arange(50_000, dtype=np.float32)
-    res = _Reservoir(1000)
+    res = Reservoir(1000)
     for lo in range(0, 50_000, 700):
         res.add(keys[lo : lo + 700], values[lo : lo + 700])
     expected = values[np.argsort(keys)[:1000]]
