@@ -49,6 +49,21 @@ def tiny(tmp_path, scenario="racetrack", seed=5, frames=12, sensor=TINY, name=No
     return path
 
 
+def test_the_world_tags_are_the_ids_of_the_carla_table():
+    """world/tags.py, the code's one spelling of CARLA's tag ids, agrees with
+    taxonomy/carla.toml name by name (the CARLA importer reads its ground tags from there)."""
+    from bevbuild.importers import carla as carla_importer
+    from bevbuild.world import tags
+
+    names = [n for n in vars(tags) if n.isupper() and isinstance(getattr(tags, n), int)]
+    assert len(names) == 19
+    for name in names:
+        assert getattr(tags, name) == CARLA[name.lower().replace("_", " ")], name
+    assert carla_importer.GROUND_TAGS == tuple(
+        CARLA[n] for n in ("road", "sidewalk", "terrain", "road marking", "ground")
+    )
+
+
 # ---- the shared town sequence ------------------------------------------------------------
 
 
@@ -218,10 +233,11 @@ def test_moving_objects_hit_exactly_where_they_are_when_each_ray_fires():
     objects' meshes posed at that column's firing time, cast with all of its rays (no
     culling, no analytic boxes)."""
     from bevbuild.open3d_loader import open3d
+    from bevbuild.world.bodies import SIZE, vehicle_template
     from bevbuild.world.ground import Ground
     from bevbuild.world.lidar import Lidar, StaticScene
     from bevbuild.world.roads import build_layout
-    from bevbuild.world.scene import SIZE, build_static_world, vehicle_template
+    from bevbuild.world.scene import build_static_world
     from bevbuild.world.traffic import Traffic
 
     o3d = open3d()
@@ -362,7 +378,8 @@ def test_highway_env_networks_are_used_unchanged(tmp_path):
 
 
 def test_vectorised_lane_geometry_matches_highway_env():
-    from bevbuild.world.roads import build_layout, lane_points
+    from bevbuild.world.lanes import lane_points
+    from bevbuild.world.roads import build_layout
 
     layout = build_layout("town", 2, 10.0, 100.0)
     kinds = set()
@@ -379,7 +396,9 @@ def test_vectorised_lane_geometry_matches_highway_env():
 
 
 def test_town_network_has_no_dead_ends_and_the_route_is_continuous():
-    from bevbuild.world.roads import build_layout, lane_points, successors
+    from bevbuild.world.lanes import lane_points
+    from bevbuild.world.roads import build_layout
+    from bevbuild.world.routes import successors
 
     layout = build_layout("town", 4, 40.0, 120.0)
     net = layout.network
@@ -598,17 +617,11 @@ def _up_facing(mesh, label: int) -> np.ndarray:
 def test_highways_carry_structure_and_runs_have_thickness():
     """A highway's static world has delineators, lights, signs and a gantry or an overpass;
     its guard rails and walls are slabs (their tops have area: about length × thickness)."""
+    from bevbuild.world.furniture import RUN_THICKNESS
     from bevbuild.world.ground import Ground
     from bevbuild.world.roads import build_layout
-    from bevbuild.world.scene import (
-        BRIDGE,
-        GUARD_RAIL,
-        POLE,
-        RUN_THICKNESS,
-        TRAFFIC_SIGN,
-        WALL,
-        build_static_world,
-    )
+    from bevbuild.world.scene import build_static_world
+    from bevbuild.world.tags import BRIDGE, GUARD_RAIL, POLE, TRAFFIC_SIGN, WALL
 
     for seed in (5, 102):
         layout = build_layout("highway", seed, 60.0, 120.0)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BevbuildError
+from ..world.tags import GROUND_TAGS
 from .ply import read_ply
 from .source import SourceFrame, check_finite, numbered_files, sweep_time
 
@@ -57,9 +58,9 @@ CARLA_DEFAULTS = {
     "points_per_second": 56000,
 }
 DEFAULT_MOUNT_HEIGHT_M = 1.8
-# Tags whose points lie on the ground (road, sidewalk, terrain, road marking, ground): their
-# median depth below the sensor estimates the mount height when sensor.json does not give it.
-GROUND_TAGS = (1, 2, 10, 24, 25)
+# GROUND_TAGS (road, sidewalk, terrain, road marking, ground; bevbuild/world/tags.py, the one
+# spelling of CARLA's tag ids): their points' median depth below the sensor estimates the
+# mount height when sensor.json does not give it.
 
 FLIP_Y = np.diag([1.0, -1.0, 1.0, 1.0])
 

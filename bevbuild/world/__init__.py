@@ -2,7 +2,7 @@
 world labelled with CARLA's semantic tags, and a ray-cast semantic LiDAR driving through it.
 """
 
+from ..recipe import SCENARIOS
 from .generate import generate_sequence, generate_world
-from .roads import SCENARIOS
 
 __all__ = ["SCENARIOS", "generate_sequence", "generate_world"]

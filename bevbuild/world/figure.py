@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .scene import Mesh
+from .mesh import Mesh
 
 
 def topdown_labels(mesh: Mesh, extent, max_pixels: int = 1100) -> tuple[np.ndarray, float]:

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .scene import SIZE, Mesh, body_parts
+from .bodies import SIZE, body_parts
+from .mesh import Mesh
 
 MIN_RANGE_M = 0.5
-NTHREADS = int(__import__("os").environ.get("BB_NT", "0"))
 
 
 @dataclass
@@ -71,7 +71,8 @@ class StaticScene:
 
     def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(t_hit, primitive id) of (N, 6) float32 rays; inf where nothing is hit."""
-        out = self.scene.cast_rays(self.o3d.core.Tensor(rays), nthreads=NTHREADS)
+        # nthreads=0: Open3D's default, all cores
+        out = self.scene.cast_rays(self.o3d.core.Tensor(rays), nthreads=0)
         return out["t_hit"].numpy(), out["primitive_ids"].numpy()
 
 

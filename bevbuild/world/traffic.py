@@ -24,10 +24,14 @@ import numpy as np
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
+from .bodies import VEHICLE_SIZE
 from .ground import Ground
+from .lanes import lane_points, lane_radius
+from .layout import RoadLayout
 from .lidar import DynamicObjects
-from .roads import RoadLayout, lane_points, lane_radius, successors
-from .scene import BUS, CAR, CURB_HEIGHT, PEDESTRIAN, TRUCK, VEHICLE_SIZE
+from .routes import successors
+from .surfaces import CURB_HEIGHT
+from .tags import BUS, CAR, PEDESTRIAN, TRUCK
 
 LATERAL_ACCEL = 3.0  # m/s², the speed planned for curves: sqrt(a R) ...
 YAW_RATE = 0.5  # rad/s, ... and at most YAW_RATE R
