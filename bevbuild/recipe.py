@@ -1,7 +1,9 @@
 """Pipeline recipes: a TOML file per recipe, one section per stage, parsed into pydantic models.
 
-Field comments are the documentation of each option (docs/recipes.md points here). A section
-that a stage reads is hashed into that stage's output, so `bevbuild run` knows what changed.
+Each field's `description` is the one documentation of its option: docs/recipes.md is rendered
+from it, and the CLI options that set a field take it as their help (bevbuild/recipe_docs.py).
+A section that a stage reads is hashed into that stage's output, so `bevbuild run` knows what
+changed.
 """
 
 from __future__ import annotations
@@ -42,15 +44,19 @@ class Section(BaseModel):
 
 
 class SensorConfig(Section):
-    channels: int = Field(64, gt=0)  # vertical beams
-    vertical_fov_deg: tuple[float, float] = (-24.9, 2.0)  # lowest and highest beam elevation
-    azimuth_steps: int = Field(1024, gt=0)  # horizontal samples per sweep
-    max_range_m: float = Field(80.0, gt=0)  # returns beyond this are dropped
-    mount_height_m: float = Field(1.8, gt=0)  # sensor height above the ground
-    range_noise_m: float = Field(0.01, ge=0)  # std of Gaussian range noise
-    dropout: float = Field(0.0, ge=0, lt=1)  # fraction of returns dropped at random
-    rate_hz: float = Field(10.0, gt=0)  # sweeps per second
-    motion_compensated: bool = True  # points in the sweep pose's frame; false: firing time's
+    channels: int = Field(64, gt=0, description="vertical beams")
+    vertical_fov_deg: tuple[float, float] = Field(
+        (-24.9, 2.0), description="lowest and highest beam elevation"
+    )
+    azimuth_steps: int = Field(1024, gt=0, description="horizontal samples per sweep")
+    max_range_m: float = Field(80.0, gt=0, description="returns beyond this are dropped")
+    mount_height_m: float = Field(1.8, gt=0, description="sensor height above the ground")
+    range_noise_m: float = Field(0.01, ge=0, description="std of Gaussian range noise")
+    dropout: float = Field(0.0, ge=0, lt=1, description="fraction of returns dropped at random")
+    rate_hz: float = Field(10.0, gt=0, description="sweeps per second")
+    motion_compensated: bool = Field(
+        True, description="points in the sweep pose's frame; false: firing time's"
+    )
 
     @model_validator(mode="after")
     def _fov_is_ordered(self) -> SensorConfig:
@@ -64,58 +70,114 @@ class SensorConfig(Section):
 Scenario = Literal["town", "highway", "merge", "intersection", "roundabout", "racetrack", "exit"]
 SCENARIOS: tuple[str, ...] = get_args(Scenario)
 
+# How accumulate gets the poses of a log's sweeps: the one list of odometry methods
+# (accumulate's METHODS and the CLI's --poses read it).
+OdometryMethod = Literal["kiss-icp", "open3d", "gt"]
+ODOMETRY_METHODS: tuple[str, ...] = get_args(OdometryMethod)
+
 
 class SequenceSpec(Section):
-    name: str = Field(pattern=SEQUENCE_NAME)  # folder under WORKSPACE/logs/
-    scenario: Scenario = "town"  # one of SCENARIOS (docs/world.md)
-    seed: int = 0  # world seed: same seed, same bytes
-    frames: int = Field(300, gt=0)  # sweeps at the sensor rate
+    name: str = Field(pattern=SEQUENCE_NAME, description="folder under WORKSPACE/logs/")
+    scenario: Scenario = Field("town", description="one of SCENARIOS (docs/world.md)")
+    seed: int = Field(0, description="world seed: same seed, same bytes")
+    frames: int = Field(300, gt=0, description="sweeps per sequence, at the sensor rate")
 
 
 class WorldConfig(Section):
-    sensor: SensorConfig = SensorConfig()  # the LiDAR ([world.sensor])
-    sequences: list[SequenceSpec] = []  # what generate-world builds; empty = one default
-    workers: int = Field(1, ge=1)  # processes, one sequence each (ray: a local Ray's CPUs)
-    executor: Executor = "local"  # local: a process pool of `workers`; ray: a Ray task each
-    ray_address: str | None = None  # ray: a running cluster (HOST:PORT); unset: a local Ray
+    sensor: SensorConfig = Field(SensorConfig(), description="the LiDAR ([world.sensor])")
+    sequences: list[SequenceSpec] = Field(
+        [], description="what generate-world builds; empty = one default"
+    )
+    workers: int = Field(
+        1, ge=1, description="processes, one sequence each (ray: a local Ray's CPUs)"
+    )
+    executor: Executor = Field(
+        "local",
+        description="where each sequence runs: local (a process pool of workers) or ray (a Ray "
+        "task)",
+    )
+    ray_address: str | None = Field(
+        None,
+        description="a running Ray cluster, HOST:PORT, for executor ray (unset: a local Ray); its "
+        "workers need bevbuild and this workspace at the same path",
+    )
 
 
 class ImportConfig(Section):
-    unknown_labels: Literal["error", "unlabeled"] = "error"  # or map them to unlabeled (warns)
+    unknown_labels: Literal["error", "unlabeled"] = Field(
+        "error", description="or map them to unlabeled (warns)"
+    )
 
 
 class AugmentConfig(Section):
-    copies: int = Field(4, ge=0, le=1000)  # K augmented copies per training sample (0 = none)
-    rotation: bool = True  # uniform random heading
-    max_translation_m: float = Field(10.0, ge=0)  # translation within this radius
-    zoom_std: float = Field(0.1, ge=0)  # zoom = 1 + N(0, std), clipped
-    warp: bool = True  # the prior work's quadratic plane warp
+    copies: int = Field(
+        4, ge=0, le=1000, description="K augmented copies per training sample (0 = none)"
+    )
+    rotation: bool = Field(True, description="uniform random heading")
+    max_translation_m: float = Field(10.0, ge=0, description="translation within this radius")
+    zoom_std: float = Field(0.1, ge=0, description="zoom = 1 + N(0, std), clipped")
+    warp: bool = Field(True, description="the prior work's quadratic plane warp")
 
 
 class AccumulateConfig(Section):
-    poses: Literal["kiss-icp", "open3d", "gt"] = "kiss-icp"  # odometry source
-    deskew: bool | None = None  # deskew raw sweeps by point time; unset: if sensor says raw
-    grid_size: int = Field(128, gt=0, le=MAX_GRID)  # H = W cells (memory checked before a run)
-    resolution_m: float = Field(0.625, gt=0, le=100)  # metres per cell (paper: 0.3125 at 256)
-    fine_factor: int = Field(4, ge=1, le=64)  # fine world map cell = resolution_m / fine_factor
-    past_horizon_m: float = Field(20.0, ge=0, le=1e5)  # travelled distance before the present
-    future_horizon_m: float = Field(40.0, ge=0, le=1e5)  # travelled distance after the present
-    spacing_m: float = Field(5.0, gt=0, le=1e5)  # minimum travel between two samples
-    max_height_m: float = Field(2.0, gt=0, le=1e3)  # points higher above the ground are dropped
-    filter_dynamic: bool = True  # drop points sufficiently similar to `dynamic`
-    max_rel_translation_pct: float = Field(2.0, gt=0)  # odometry error bound
-    on_bad_odometry: Literal["exclude", "gt"] = "gt"  # past the bound: leave out, or use gt
-    augment: AugmentConfig = AugmentConfig()  # training-split augmentation ([accumulate.augment])
-    workers: int = Field(1, ge=1)  # processes, one sequence each (ray: a local Ray's CPUs)
-    executor: Executor = "local"  # local: a process pool of `workers`; ray: a Ray task each
-    ray_address: str | None = None  # ray: a running cluster (HOST:PORT); unset: a local Ray
+    poses: OdometryMethod = Field(
+        "kiss-icp",
+        description="odometry: kiss-icp, open3d (the paper's ICP) or gt (the log's poses)",
+    )
+    deskew: bool | None = Field(
+        None, description="deskew raw sweeps by point time; unset: if sensor says raw"
+    )
+    grid_size: int = Field(
+        128, gt=0, le=MAX_GRID, description="H = W cells (memory checked before a run)"
+    )
+    resolution_m: float = Field(
+        0.625, gt=0, le=100, description="metres per cell (paper: 0.3125 at 256)"
+    )
+    fine_factor: int = Field(
+        4, ge=1, le=64, description="fine world map cell = resolution_m / fine_factor"
+    )
+    past_horizon_m: float = Field(
+        20.0, ge=0, le=1e5, description="travelled distance before the present"
+    )
+    future_horizon_m: float = Field(
+        40.0, ge=0, le=1e5, description="travelled distance after the present"
+    )
+    spacing_m: float = Field(5.0, gt=0, le=1e5, description="minimum travel between two samples")
+    max_height_m: float = Field(
+        2.0, gt=0, le=1e3, description="points higher above the ground are dropped"
+    )
+    filter_dynamic: bool = Field(True, description="drop points sufficiently similar to `dynamic`")
+    max_rel_translation_pct: float = Field(2.0, gt=0, description="odometry error bound")
+    on_bad_odometry: Literal["exclude", "gt"] = Field(
+        "gt", description="past the bound: leave out, or use gt"
+    )
+    augment: AugmentConfig = Field(
+        AugmentConfig(), description="training-split augmentation ([accumulate.augment])"
+    )
+    workers: int = Field(
+        1, ge=1, description="processes, one sequence each (ray: a local Ray's CPUs)"
+    )
+    executor: Executor = Field(
+        "local",
+        description="where each sequence runs: local (a process pool of workers) or ray (a Ray "
+        "task)",
+    )
+    ray_address: str | None = Field(
+        None,
+        description="a running Ray cluster, HOST:PORT, for executor ray (unset: a local Ray); its "
+        "workers need bevbuild and this workspace at the same path",
+    )
 
 
 class ThresholdsConfig(Section):
-    split: str = "train"  # dataset split the thresholds are fit on
-    queries: list[str] = PAPER_QUERIES + ["dynamic"]  # queries to fit: the paper's six, dynamic
-    member_fraction: float = Field(0.5, gt=0, le=1)  # a cell is a member at this point share
-    max_per_class: int = Field(100_000, gt=0)  # positives and negatives sampled, each
+    split: str = Field("train", description="dataset split the thresholds are fit on")
+    queries: list[str] = Field(
+        PAPER_QUERIES + ["dynamic"], description="queries to fit: the paper's six, dynamic"
+    )
+    member_fraction: float = Field(
+        0.5, gt=0, le=1, description="a cell is a member at this point share"
+    )
+    max_per_class: int = Field(100_000, gt=0, description="positives and negatives sampled, each")
 
 
 class ModelSection(Section):
@@ -134,28 +196,46 @@ class TrainConfig(Section):
 
 
 class BenchmarkConfig(Section):
-    samples: int = Field(32, gt=0)  # N, best-of-N
-    queries: list[str] = PAPER_QUERIES  # query semantics scored (the paper's six)
-    splits: list[str] | None = None  # evaluation splits to score; default every non-train split
-    figures: int = Field(4, ge=0)  # qualitative examples per split
-    max_samples: int | None = Field(None, gt=0)  # score this many per split, evenly spaced
-    predictor: str | None = None  # module:attr, entry point or baseline; unset: the model
+    samples: int = Field(32, gt=0, description="N draws per map, scored best of n = 1, 2, 4, …, N")
+    queries: list[str] = Field(
+        PAPER_QUERIES, description="query semantics scored (the paper's six)"
+    )
+    splits: list[str] | None = Field(
+        None, description="evaluation splits to score; default every non-train split"
+    )
+    figures: int = Field(4, ge=0, description="qualitative examples per split")
+    max_samples: int | None = Field(
+        None, gt=0, description="score this many per split, evenly spaced"
+    )
+    predictor: str | None = Field(
+        None,
+        description="score this predictor instead of the trained model: module:attr, an entry "
+        "point of bevbuild.predictors, or a baseline (present, nearest); unset: the model",
+    )
 
 
 class Recipe(Section):
-    name: str = "unnamed"  # the recipe's name (shipped recipes: the file name)
-    description: str = ""  # one line on what the recipe builds
-    seed: int = 0  # seed of sampling, augmentation and training (worlds have their own)
-    taxonomy: str = "carla"  # a table in taxonomy/ or a path to one
-    embeddings: str | None = None  # an embeddings .npz from `taxonomy embed`; default shipped
-    splits: dict[str, list[str]] = {}  # split name -> sequence ids; `train` is augmented
-    world: WorldConfig = WorldConfig()  # generate-world
-    import_: ImportConfig = Field(ImportConfig(), alias="import")  # import-logs
-    accumulate: AccumulateConfig = AccumulateConfig()  # accumulate
-    thresholds: ThresholdsConfig = ThresholdsConfig()  # fit-thresholds
-    model: ModelSection = ModelSection()  # which model train builds and benchmark scores
-    train: TrainConfig = TrainConfig()  # train
-    benchmark: BenchmarkConfig = BenchmarkConfig()  # benchmark
+    name: str = Field("unnamed", description="the recipe's name (shipped recipes: the file name)")
+    description: str = Field("", description="one line on what the recipe builds")
+    seed: int = Field(
+        0, description="seed of sampling, augmentation and training (worlds have their own)"
+    )
+    taxonomy: str = Field("carla", description="a table in taxonomy/ or a path to one")
+    embeddings: str | None = Field(
+        None, description="an embeddings .npz from `taxonomy embed`; default shipped"
+    )
+    splits: dict[str, list[str]] = Field(
+        {}, description="split name -> sequence ids; `train` is augmented"
+    )
+    world: WorldConfig = Field(WorldConfig(), description="generate-world")
+    import_: ImportConfig = Field(ImportConfig(), alias="import", description="import-logs")
+    accumulate: AccumulateConfig = Field(AccumulateConfig(), description="accumulate")
+    thresholds: ThresholdsConfig = Field(ThresholdsConfig(), description="fit-thresholds")
+    model: ModelSection = Field(
+        ModelSection(), description="which model train builds and benchmark scores"
+    )
+    train: TrainConfig = Field(TrainConfig(), description="train")
+    benchmark: BenchmarkConfig = Field(BenchmarkConfig(), description="benchmark")
 
     model_config = ConfigDict(extra="forbid", validate_default=True, populate_by_name=True)
 

@@ -1,7 +1,8 @@
-"""docs/recipes.md, generated from the recipe models.
+"""The recipe's option documentation, rendered from the models: docs/recipes.md and CLI help.
 
-The field comments in bevbuild/recipe.py are the one source of the options' documentation:
-`python -m bevbuild.recipe_docs > docs/recipes.md` (a test keeps the two equal)."""
+Each field's pydantic `description` (bevbuild/recipe.py) is the one text of an option:
+`python -m bevbuild.recipe_docs > docs/recipes.md` renders the tables (a test keeps the two
+equal) and `help_for` gives the CLI options that set a recipe field their help."""
 
 from __future__ import annotations
 
@@ -12,8 +13,6 @@ import typing
 from pydantic import BaseModel
 
 from . import recipe as r
-
-_FIELD = re.compile(r"^\s+(\w+)\s*:.*?#\s*(.*)$")
 
 SECTIONS = [
     ("", r.Recipe, "Top level"),
@@ -32,15 +31,36 @@ SECTIONS = [
     ("train", r.TrainConfig, "train"),
     ("benchmark", r.BenchmarkConfig, "benchmark"),
 ]
+_SECTION = {prefix: cls for prefix, cls, _ in SECTIONS}
+
+# Until every field carries a `description`, a field without one falls back to its trailing
+# comment in bevbuild/recipe.py (the [model] and [train] sections).
+_COMMENT = re.compile(r"^\s+(\w+)\s*:.*?#\s*(.*)$")
 
 
 def _comments(cls: type) -> dict[str, str]:
     out: dict[str, str] = {}
     for line in inspect.getsource(cls).splitlines():
-        m = _FIELD.match(line)
+        m = _COMMENT.match(line)
         if m:
             out[m.group(1)] = m.group(2).strip()
     return out
+
+
+def description(section: str, key: str) -> str:
+    """The documentation of recipe option `key` of `section` ("" for the top level)."""
+    cls = _SECTION[section]
+    name = next(n for n, f in cls.model_fields.items() if (f.alias or n) == key)
+    text = cls.model_fields[name].description
+    return text if text is not None else _comments(cls).get(name, "")
+
+
+def help_for(section: str, key: str, *notes: str) -> str:
+    """CLI help of an option that overrides recipe option `key` of `section`: its description
+    as a sentence, then `notes` (what only the option does), then where its default comes from."""
+    text = description(section, key)
+    sentences = [text[:1].upper() + text[1:], *notes, "Default: the recipe's"]
+    return ". ".join(s.rstrip(".") for s in sentences) + "."
 
 
 def _type_name(annotation) -> str:
@@ -80,11 +100,10 @@ def render() -> str:
         "",
         intro,
         "",
-        "This page is generated from the field comments of `bevbuild/recipe.py`",
+        "This page is generated from the field descriptions of `bevbuild/recipe.py`",
         "(`python -m bevbuild.recipe_docs > docs/recipes.md`).",
     ]
     for prefix, cls, title in SECTIONS:
-        notes = _comments(cls)
         heading = f"[{prefix}]" if prefix else "top level"
         lines += ["", f"## `{heading}` — {title}" if prefix else f"## {title}", ""]
         lines += ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
@@ -92,7 +111,7 @@ def render() -> str:
             key = field.alias or name
             lines.append(
                 f"| `{key}` | {_type_name(field.annotation)} | {_default(field)} "
-                f"| {notes.get(name, '')} |"
+                f"| {description(prefix, key)} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -183,3 +183,17 @@ def test_help_shows_recipe_sections_literally(capsys, command, literal):
     assert main([command, "--help"]) == 0
     out = " ".join(capsys.readouterr().out.split())
     assert literal in out
+
+
+def test_recipe_fields_describe_themselves_and_the_cli_help_is_their_description():
+    from bevbuild import recipe as r
+    from bevbuild.recipe_docs import SECTIONS, help_for
+
+    own = [cls for _, cls, _ in SECTIONS if cls not in (r.ModelSection, r.TrainConfig)]
+    missing = [
+        f"{c.__name__}.{n}" for c in own for n, f in c.model_fields.items() if not f.description
+    ]
+    assert missing == []
+    assert r.ODOMETRY_METHODS == ("kiss-icp", "open3d", "gt")
+    assert help_for("accumulate", "poses").startswith("Odometry: kiss-icp, open3d")
+    assert help_for("accumulate", "poses").endswith(". Default: the recipe's.")

@@ -6,7 +6,16 @@ from typing import Annotated
 
 import typer
 
-from . import ExecutorOpt, PipelineOpt, RayAddressOpt, WorkspaceOpt, resolve
+from ..recipe_docs import help_for
+from . import (
+    ExecutorOpt,
+    PipelineOpt,
+    RayAddressOpt,
+    WorkersOpt,
+    WorkspaceOpt,
+    executor_choice,
+    resolve,
+)
 
 ORDER = 20
 
@@ -16,26 +25,13 @@ def register(app: typer.Typer) -> None:
     def accumulate(
         ctx: typer.Context,
         poses: Annotated[
-            str | None,
-            typer.Option(
-                "--poses",
-                help="Odometry: kiss-icp, open3d (the paper's ICP) or gt (the log's poses)."
-                " Default: the recipe's.",
-            ),
+            str | None, typer.Option("--poses", help=help_for("accumulate", "poses"))
         ] = None,
         splits: Annotated[
             str | None,
             typer.Option("--splits", help="Comma-separated splits to build (default: all)."),
         ] = None,
-        workers: Annotated[
-            int | None,
-            typer.Option(
-                "--workers",
-                min=1,
-                help="Processes, one sequence each (ray: a local Ray's CPUs). Default: the "
-                "recipe's.",
-            ),
-        ] = None,
+        workers: WorkersOpt = None,
         executor: ExecutorOpt = None,
         ray_address: RayAddressOpt = None,
         workspace: WorkspaceOpt = None,
@@ -64,15 +60,13 @@ def register(app: typer.Typer) -> None:
         ws, recipe = resolve(ctx, workspace, pipeline)
         hold(ctx, ws, ws.bev)  # one writer per workspace; bev/ writable (bevbuild/lock.py)
         names = [s.strip() for s in splits.split(",") if s.strip()] if splits else None
-        if ray_address is not None and executor is None:
-            executor = "ray"
         result = run(
             ws,
             recipe,
             poses=poses,
             splits=names,
             workers=workers,
-            executor=executor,
+            executor=executor_choice(executor, ray_address),
             ray_address=ray_address,
             progress=True,
         )

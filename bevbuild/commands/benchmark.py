@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from ..recipe_docs import help_for
 from . import PipelineOpt, WorkspaceOpt, console, resolve
 
 ORDER = 50
@@ -18,22 +19,15 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         samples: Annotated[
             int | None,
-            typer.Option("--samples", "-n", min=1, help="N draws per map (default: the recipe's)."),
+            typer.Option("--samples", "-n", min=1, help=help_for("benchmark", "samples")),
         ] = None,
         model: Annotated[
             str | None,
-            typer.Option(
-                "--model", help="Model folder under WORKSPACE/models/ (default: recipe's)."
-            ),
+            typer.Option("--model", help=help_for("model", "name")),
         ] = None,
         predictor: Annotated[
             str | None,
-            typer.Option(
-                "--predictor",
-                help="Score this predictor instead of the trained model: module:attr, an"
-                " entry point of bevbuild.predictors, or present|nearest (default: the"
-                " recipe's [benchmark] predictor).",
-            ),
+            typer.Option("--predictor", help=help_for("benchmark", "predictor")),
         ] = None,
         predictions: Annotated[
             Path | None,

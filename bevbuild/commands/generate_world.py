@@ -6,7 +6,16 @@ from typing import Annotated
 
 import typer
 
-from . import ExecutorOpt, PipelineOpt, RayAddressOpt, WorkspaceOpt, resolve
+from ..recipe_docs import help_for
+from . import (
+    ExecutorOpt,
+    PipelineOpt,
+    RayAddressOpt,
+    WorkersOpt,
+    WorkspaceOpt,
+    executor_choice,
+    resolve,
+)
 
 ORDER = 10
 
@@ -33,18 +42,13 @@ def register(app: typer.Typer) -> None:
         ] = None,
         frames: Annotated[
             int | None,
-            typer.Option("--frames", min=1, help="Sweeps per sequence (overrides the recipe)."),
+            typer.Option("--frames", min=1, help=help_for("world.sequences", "frames")),
         ] = None,
         seed: Annotated[
             int | None,
             typer.Option("--seed", help="Seed of the first new sequence; the next ones count up."),
         ] = None,
-        workers: Annotated[
-            int | None,
-            typer.Option(
-                "--workers", min=1, help="Processes, one sequence each (ray: a local Ray's CPUs)."
-            ),
-        ] = None,
+        workers: WorkersOpt = None,
         executor: ExecutorOpt = None,
         ray_address: RayAddressOpt = None,
         force: Annotated[
@@ -108,15 +112,13 @@ def register(app: typer.Typer) -> None:
                 specs = specs[:sequences]
         if frames is not None:
             specs = [s.model_copy(update={"frames": frames}) for s in specs]
-        if ray_address is not None and executor is None:
-            executor = "ray"
         hold(ctx, ws, ws.logs)  # one writer per workspace (bevbuild/lock.py), after the checks
         run(
             ws,
             recipe,
             sequences=specs,
             workers=workers,
-            executor=executor,
+            executor=executor_choice(executor, ray_address),
             ray_address=ray_address,
             force=force,
             progress=not quiet,

@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from ..log_sources import FORMATS
-from . import PipelineOpt, WorkspaceOpt, console, resolve
+from . import PipelineOpt, QuietOpt, WorkspaceOpt, console, resolve
 
 ORDER = 15
 
@@ -35,7 +35,7 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option("--sequence", "-s", help="Name under WORKSPACE/logs/ (default: SRC's)."),
         ] = None,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+        quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:

@@ -6,7 +6,7 @@ from typing import Annotated
 
 import typer
 
-from . import PipelineOpt, WorkspaceOpt, console, resolve
+from . import PipelineOpt, QuietOpt, WorkspaceOpt, console, resolve
 
 ORDER = 40
 
@@ -35,7 +35,7 @@ def register(app: typer.Typer) -> None:
                 " model's); without one, say so and start from step 0.",
             ),
         ] = False,
-        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bar.")] = False,
+        quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
