@@ -21,9 +21,10 @@ import time
 import torch
 
 from bevbuild.benchmark import predictors
-from bevbuild.benchmark.scoring import Method, predictor_method, sampling_latency, score_split
+from bevbuild.benchmark.inputs import read_inputs
+from bevbuild.benchmark.latency import split_latency
+from bevbuild.benchmark.scoring import Method, predictor_method, score_split
 from bevbuild.benchmark.split import SplitReader, evenly_spaced
-from bevbuild.benchmark.stage import read_inputs
 from bevbuild.model import load_predictor
 from bevbuild.model.predictor import HVAEPredictor
 from bevbuild.recipe import load_recipe
@@ -80,8 +81,7 @@ def main() -> None:
         if x is not None and y is not None
     )
     print(f"largest mIoU difference between the two: {diff:.4f} points")
-    xs = [reader.sample(i, [f], "cpu")[2][f] for i in indices[:2]]
-    lat = sampling_latency(model, xs, args.samples, "cpu")
+    lat = split_latency(model, reader, indices, f, args.samples, "cpu")
     print(
         f"sampling latency: {lat['one_map']:.4f} s for one map alone,"
         f" {lat['batched_per_map']:.4f} s per map batched (N = {args.samples})"

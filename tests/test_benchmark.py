@@ -202,8 +202,8 @@ def test_baselines_score_as_an_independent_protocol_2_computation(scored_ws, tmp
 def test_a_predictor_drawing_present_scores_exactly_the_present_baseline(scored_ws, tmp_path):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = bench_recipe(benchmark={"samples": 8, "figures": 0})
-    reader = bm.stage.SplitReader(ws.dataset("urban"))
-    inputs = bm.stage.read_inputs(ws, recipe, QUERIES)
+    reader = bm.split.SplitReader(ws.dataset("urban"))
+    inputs = bm.inputs.read_inputs(ws, recipe, QUERIES)
 
     def copies(_i, x, _start, k):  # n identical draws, not declared deterministic
         return x[:, None].expand(-1, k, -1, -1, -1)
@@ -632,7 +632,7 @@ def test_head_draws_score_as_the_maps_they_project_to():
     maps = draws.maps()
     assert torch.allclose(maps.norm(dim=2), torch.ones(1, n, hw, hw), atol=1e-5)
     sims, dots = draws.scores(q_emb, sums)
-    plain_sims, plain_dots = bm.scoring._plain_scores(maps, q_emb, sums)
+    plain_sims, plain_dots = bm.scoring.plain_scores(maps, q_emb, sums)
     assert torch.allclose(sims, plain_sims, atol=1e-5)
     assert torch.allclose(dots, plain_dots, atol=1e-3)
     want = torch.einsum("ndhw,mdhw->nm", maps[0], sums)

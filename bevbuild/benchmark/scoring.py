@@ -13,7 +13,6 @@ over a mask M is Σ_c x̂_c · (Σ of x* over the cells of c in M). A draw is re
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -77,7 +76,7 @@ class HeadDraws:
         return sims[None], (num * inv[:, None]).sum(dim=(-2, -1))[None]
 
 
-def _plain_scores(draws: torch.Tensor, q_emb: torch.Tensor, sums: torch.Tensor):
+def plain_scores(draws: torch.Tensor, q_emb: torch.Tensor, sums: torch.Tensor):
     """Draws (1, n, D, H, W), normalised per cell (zero cells stay zero)."""
     d = torch.nn.functional.normalize(draws[0].float(), dim=1)
     n, dim, h, w = d.shape
@@ -90,7 +89,7 @@ def _plain_scores(draws: torch.Tensor, q_emb: torch.Tensor, sums: torch.Tensor):
 def _scores(draws, q_emb, sums):
     if isinstance(draws, HeadDraws):
         return draws.scores(q_emb, sums)
-    return _plain_scores(draws, q_emb, sums)
+    return plain_scores(draws, q_emb, sums)
 
 
 def sum_pool(maps: torch.Tensor, f: int) -> torch.Tensor:
@@ -273,22 +272,3 @@ def first_map(draws, f: int) -> torch.Tensor:
     """The first draw as a (D, H, W) unit map at the dataset's resolution (CPU)."""
     m = draws.maps(1)[0, 0] if isinstance(draws, HeadDraws) else draws[0, 0].float()
     return upsample(torch.nn.functional.normalize(m, dim=0), f).cpu()
-
-
-def sampling_latency(predictor, xs: list[torch.Tensor], n: int, device) -> dict | None:
-    """Seconds per map of `predictor.sample` (whole D-channel maps, as a user draws them):
-    one map alone (n = 1) and n draws of a map in one batched call; None without maps."""
-    if not xs:
-        return None
-    cuda = torch.device(device).type == "cuda"
-
-    def timed(x, k):
-        t0 = time.perf_counter()
-        predictor.sample(x, k)
-        if cuda:
-            torch.cuda.synchronize()
-        return time.perf_counter() - t0
-
-    one = sum(timed(x, 1) for x in xs) / len(xs)
-    batched = sum(timed(x, n) for x in xs) / (len(xs) * n)
-    return {"one_map": round(one, 6), "batched_per_map": round(batched, 6), "n": n}

@@ -12,30 +12,6 @@ from . import PipelineOpt, WorkspaceOpt, resolve
 ORDER = 75
 
 
-def pca_rgb(present, future):
-    """(H, W, 3) float images of both maps: the first three principal components of their
-    observed cell embeddings (fit jointly, so colours compare), each stretched to its 1st-99th
-    percentile; unobserved cells black."""
-    import numpy as np
-
-    maps = [present, future]
-    seen = [np.linalg.norm(m, axis=-1) > 0 for m in maps]
-    cells = np.concatenate([m[s] for m, s in zip(maps, seen, strict=True)])
-    out = [np.zeros((*m.shape[:2], 3)) for m in maps]
-    if len(cells) < 2:
-        return out
-    mean = cells.mean(0)
-    _, _, vt = np.linalg.svd(cells - mean, full_matrices=False)
-    basis = vt[:3].T
-    proj = (cells - mean) @ basis
-    lo, hi = np.percentile(proj, 1, axis=0), np.percentile(proj, 99, axis=0)
-    scale = np.where(hi > lo, hi - lo, 1.0)
-    for img, m, s in zip(out, maps, seen, strict=True):
-        rgb = ((m[s] - mean) @ basis - lo) / scale
-        img[s, : rgb.shape[1]] = np.clip(rgb, 0, 1)
-    return out
-
-
 def class_image(counts_or_emb, table, colors, counts: bool):
     """(H, W, 3) image of each cell's majority class (counts) or most similar h* (dense)."""
     import numpy as np
@@ -75,6 +51,7 @@ def render(store, index: int, out: Path, query: str | None, ws) -> Path:
 
     from ..atomic import atomic_file
     from ..errors import BevbuildError
+    from ..pca_colours import pca_rgb
     from ..taxonomy import Taxonomy
 
     attrs = store.attrs

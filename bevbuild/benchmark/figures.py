@@ -1,0 +1,175 @@
+"""The benchmark's figures: best-of-n curves per split, the paper's Figure 5 (conditional
+samples and their sufficient-similarity inference) and Figure 6 (maps from the prior);
+embeddings are shown by one PCA basis per report (`bevbuild.pca_colours`)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..pca_colours import PcaBasis
+
+
+def query_colors(queries: list[str]) -> np.ndarray:
+    """(Q, 3) in [0, 1]: a query named like a taxonomy class takes its colour."""
+    import matplotlib
+
+    from ..taxonomy import Taxonomy, normalise_term
+
+    tax = Taxonomy.load("carla")
+    by_name = {normalise_term(c.name): c.color for c in tax.classes}
+    fallback = matplotlib.colormaps["tab10"]
+    out = []
+    for k, q in enumerate(queries):
+        color = by_name.get(normalise_term(q))
+        out.append(np.array(color) / 255 if color is not None else np.array(fallback(k)[:3]))
+    return np.stack(out)
+
+
+def paint_order(inputs) -> list[int]:
+    """Query indices from the broadest to the most specific: by how many training cells
+    were members (thresholds.json `observed_cells`); between equals the earlier query last."""
+    observed = inputs.thresholds.observed_cells
+    counts = [observed.get(q, {}).get("members", 0) for q in inputs.queries.names]
+    return sorted(range(len(counts)), key=lambda k: (-counts[k], -k))
+
+
+def inference_map(dense: torch.Tensor, inputs) -> np.ndarray:
+    """(H, W) index of the query each cell is shown as (-1: none), by sufficient similarity.
+
+    A cell can be a member of several queries; the most specific one is shown (the queries
+    are painted in `paint_order`, the last one painted wins).
+    """
+    q_emb = inputs.queries.embeddings
+    tau = inputs.queries.tau
+    member = torch.einsum("dhw,qd->qhw", dense.float(), q_emb) > tau[:, None, None]
+    label = torch.full(dense.shape[1:], -1, dtype=torch.int64)
+    for k in paint_order(inputs):
+        label[member[k]] = k
+    return label.numpy()
+
+
+def _label_rgb(label: np.ndarray, colors: np.ndarray, observed: np.ndarray) -> np.ndarray:
+    rgb = np.where(label[..., None] >= 0, colors[np.maximum(label, 0)], 0.85)
+    rgb[~observed] = 1.0
+    return rgb
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_curves(path: Path, split: str, res: dict, results: dict) -> None:
+    """Best-of-n IoU against n per query and mIoU, All and Unobs.; baselines as flat lines."""
+    plt = _plt()
+    n_values = results["n_values"]
+    names = [*results["queries"], "mIoU"]
+    cols = 4
+    rows = math.ceil(len(names) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), dpi=100, squeeze=False)
+    methods = res["methods"]
+    for ax, q in zip(axes.flat, names, strict=False):
+        for mask, ls in (("all", "-"), ("unobs", "--")):
+            for m, color in (
+                (results["model"], "tab:blue"),
+                ("present", "tab:gray"),
+                ("nearest", "tab:orange"),
+            ):
+                if m not in methods:
+                    continue
+                vals = methods[m]["miou" if q == "mIoU" else "iou"]
+                vals = vals[mask] if q == "mIoU" else vals[q][mask]
+                y = [np.nan if v is None else v for v in vals]
+                label = f"{m} {'All' if mask == 'all' else 'Unobs.'}"
+                marker = "o" if m == results["model"] else None
+                ax.plot(n_values, y, ls=ls, color=color, marker=marker, ms=3, label=label)
+        ax.set_xscale("log", base=2)
+        ax.set_xticks(n_values, [str(n) for n in n_values])
+        ax.set_title(q, fontsize=10)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(names) :]:
+        ax.axis("off")
+    axes.flat[0].set_ylabel("IoU (%)")
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower right", fontsize=8, ncol=2)
+    fig.suptitle(f"{split}: best-of-n IoU, model {results['model']!r}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_qualitative(
+    path: Path, split: str, examples: list[dict], basis: PcaBasis, inputs, results: dict
+) -> None:
+    """The paper's Figure 5: x, a sample x̂*, its sufficient-similarity inference, x*, and the
+    inference of x* for comparison; embeddings shown by PCA projection."""
+    plt = _plt()
+    colors = query_colors(inputs.queries.names)
+    model = results["model"]
+    has_model = model in examples[0]
+    cols = ["x (present)", "x̂* (a sample)", "inference of x̂*", "x* (future)", "inference of x*"]
+    if not has_model:
+        cols = ["x (present)", "x* (future)", "inference of x*"]
+    fig, axes = plt.subplots(
+        len(examples),
+        len(cols),
+        figsize=(2.4 * len(cols), 2.4 * len(examples) + 0.6),
+        dpi=100,
+        squeeze=False,
+    )
+    for r, ex in enumerate(examples):
+        future_seen = (ex["future"] != 0).any(dim=0).numpy()
+        images = [basis.rgb(ex["present"])]
+        if has_model:
+            sample = ex[model]
+            everywhere = np.ones_like(future_seen)
+            images += [
+                basis.rgb(sample),
+                _label_rgb(inference_map(sample, inputs), colors, everywhere),
+            ]
+        images += [
+            basis.rgb(ex["future"]),
+            _label_rgb(inference_map(ex["future"], inputs), colors, future_seen),
+        ]
+        for c, img in enumerate(images):
+            ax = axes[r, c]
+            ax.imshow(img, interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if r == 0:
+                ax.set_title(cols[c], fontsize=9)
+    from matplotlib.patches import Patch
+
+    handles = [Patch(color=colors[k], label=q) for k, q in enumerate(inputs.queries.names)]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
+    fig.suptitle(f"{split}: conditional samples (white: unobserved)", fontsize=10)
+    fig.tight_layout(rect=(0, 0.06, 1, 0.97))
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def write_unconditional(path: Path, maps: torch.Tensor, basis: PcaBasis) -> None:
+    """The paper's Figure 6: maps generated from the prior, by PCA projection."""
+    plt = _plt()
+    n = len(maps)
+    cols = min(4, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(2.4 * cols, 2.4 * rows + 0.3), dpi=100, squeeze=False
+    )
+    for ax in axes.flat:
+        ax.axis("off")
+    for ax, m in zip(axes.flat, maps, strict=False):
+        ax.imshow(basis.rgb(m), interpolation="nearest")
+    fig.suptitle("unconditional samples from the prior (temperature 0.8)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

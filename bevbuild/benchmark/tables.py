@@ -1,0 +1,168 @@
+"""The benchmark's tables, torch-free: table.md (Markdown) and the terminal's rich tables, read
+from results.json alone (the paper's Table 1 layout, and a summary of the model at n = 1
+against the baselines)."""
+
+from __future__ import annotations
+
+from .predictors import BASELINES
+
+
+def _fmt(v) -> str:
+    return "—" if v is None else f"{v:.2f}"
+
+
+def _baselines(results: dict) -> list[str]:
+    return [b for b in BASELINES if b != results["model"]]
+
+
+def table_rows(split_result: dict, queries: list[str], n_values: list[int], model: str):
+    """Rows of the paper's Table 1 layout: (label, mask, [model per n], [baselines])."""
+    methods = split_result["methods"]
+    rows = []
+    for q in [*queries, "mIoU"]:
+        for mask, label in (("all", "All"), ("unobs", "Unobs.")):
+
+            def get(m, q=q, mask=mask):
+                if m is None:
+                    return [None] * len(n_values)
+                return m["miou"][mask] if q == "mIoU" else m["iou"][q][mask]
+
+            row = get(methods.get(model))
+            base = [get(methods.get(b))[0] for b in BASELINES if b != model]
+            rows.append((q, label, row, base))
+    return rows
+
+
+def summary_rows(results: dict) -> list[tuple]:
+    """Per split and mask: mIoU of the model at n = 1, each baseline, the model at n = N and
+    the gain: deterministic baselines are one draw, so n = 1 is the fair comparison."""
+    model = results["model"]
+    rows = []
+    for split, res in results["splits"].items():
+        methods = res["methods"]
+        for mask, label in (("all", "All"), ("unobs", "Unobs.")):
+            m = methods[model]["miou"][mask]
+            base = [methods[b]["miou"][mask][0] for b in _baselines(results)]
+            gain = None if m[0] is None or m[-1] is None else m[-1] - m[0]
+            rows.append((split, label, m[0], *base, m[-1], gain))
+    return rows
+
+
+def _summary_head(results: dict) -> list[str]:
+    n = results["samples"]
+    return ["split", "mask", "model n = 1", *_baselines(results), f"model n = {n}", "gain"]
+
+
+def _absent_note(res: dict) -> str:
+    absent = res.get("absent", {})
+    parts = [f"{', '.join(v)} ({k})" for k, v in absent.items() if v]
+    if not parts:
+        return ""
+    return (
+        "Absent (no ground-truth member in any sample; left out of mIoU, shown —): "
+        + "; ".join(parts)
+        + "."
+    )
+
+
+def markdown_table(results: dict) -> str:
+    n_values = results["n_values"]
+    queries = results["queries"]
+    model = results["model"]
+    bases = _baselines(results)
+    lines = [
+        f"# Benchmark of `{model}`: best of N = {results['samples']} samples"
+        f" ({results.get('protocol', 'bevbuild-benchmark/2')})",
+        "",
+        "Pooled IoU in percent (Σ intersection / Σ union over the split) over the cells",
+        "observed in x* (All) and observed in x* but not in x (Unobs.); one draw per sample,",
+        "chosen jointly over the queries; definitions in docs/metrics.md.",
+        "",
+        "## mIoU: the model at n = 1 against the baselines, best-of-N beside it",
+        "",
+    ]
+    head = _summary_head(results)
+    lines.append("| " + " | ".join(head) + " |")
+    lines.append("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
+    for split, label, *vals in summary_rows(results):
+        gain = vals[-1]
+        cells = [*map(_fmt, vals[:-1]), "—" if gain is None else f"{gain:+.2f}"]
+        lines.append("| " + " | ".join([split, label, *cells]) + " |")
+    for split, res in results["splits"].items():
+        methods = res["methods"]
+        lines += ["", f"## {split} ({_count(res)})", ""]
+        for fallback in [res.get("odometry_fallback")] if res.get("odometry_fallback") else []:
+            lines += [f"Warning: odometry fell back to ground truth for {', '.join(fallback)}.", ""]
+        head = ["query", "mask", *[f"n = {n}" for n in n_values], *bases]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
+        for q, mask, row, base in table_rows(res, queries, n_values, model):
+            name = "" if mask != "All" else f"**{q}**" if q == "mIoU" else q
+            cells = [name, mask, *map(_fmt, row), *map(_fmt, base)]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+        note = _absent_note(res)
+        if note:
+            lines += [note, ""]
+        names = [model, *bases]
+        cos = [methods.get(m, {}).get("cosine", {}) for m in names]
+        lines.append(
+            "Mean cosine similarity (All / Unobs.): "
+            + "; ".join(
+                f"{m} {_fmt3(c.get('all'))} / {_fmt3(c.get('unobs'))}"
+                for m, c in zip(names, cos, strict=True)
+            )
+            + "."
+        )
+        lat = methods.get(model, {}).get("latency")
+        if lat is not None:
+            lines.append(
+                f"Sampling time ({results.get('device', '?')}): {lat['one_map']:.4f} s for one"
+                f" map alone; {lat['batched_per_map']:.4f} s per map drawing {lat['n']} in one"
+                " batched call."
+            )
+    return "\n".join(lines) + "\n"
+
+
+def _count(res: dict) -> str:
+    n, total = res["samples"], res.get("dataset_samples", res["samples"])
+    return f"{n} samples" if n == total else f"{n} of {total} samples, evenly spaced"
+
+
+def _fmt3(v) -> str:
+    return "—" if v is None else f"{v:.3f}"
+
+
+def rich_tables(results: dict) -> list:
+    """The summary (the model at n = 1 against the baselines) and the table of each split."""
+    from rich.table import Table
+
+    n_values = results["n_values"]
+    model = results["model"]
+    out = []
+    summary = Table(
+        title=f"mIoU (%): {model!r} at n = 1 against the baselines; best-of-N beside it"
+    )
+    for k, name in enumerate(_summary_head(results)):
+        summary.add_column(name, justify="left" if k < 2 else "right")
+    for split, label, *vals in summary_rows(results):
+        gain = vals[-1]
+        summary.add_row(
+            split, label, *map(_fmt, vals[:-1]), "—" if gain is None else f"{gain:+.2f}"
+        )
+    out.append(summary)
+    for split, res in results["splits"].items():
+        t = Table(title=f"{split}: IoU (%) best of n, {model!r} ({_count(res)})")
+        t.add_column("query")
+        t.add_column("mask")
+        for n in n_values:
+            t.add_column(str(n), justify="right")
+        for b in _baselines(results):
+            t.add_column(b, justify="right", style="dim")
+        for q, mask, row, base in table_rows(res, results["queries"], n_values, model):
+            style = "bold" if q == "mIoU" else None
+            end = mask == "Unobs."
+            label = q if mask == "All" else ""
+            t.add_row(label, mask, *map(_fmt, row), *map(_fmt, base), style=style, end_section=end)
+        out.append(t)
+    return out
