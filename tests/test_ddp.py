@@ -21,7 +21,9 @@ from _fixtures_model import model_pairs, model_recipe
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
 from bevbuild.model.config import TINY
-from bevbuild.model.train import StepBatches, _step_seed, fit
+from bevbuild.model.data import StepBatches
+from bevbuild.model.rng import step_seed
+from bevbuild.model.trainer import fit
 from bevbuild.model.vdvae import HVAE, BatchNoise
 
 pytestmark = pytest.mark.usefixtures("model_one_thread")
@@ -113,7 +115,7 @@ import torch.distributed as dist
 sys.path.insert(0, {tests!r})
 from _fixtures_model import model_pairs
 from bevbuild.model.config import TINY
-from bevbuild.model.train import fit
+from bevbuild.model.trainer import fit
 
 out, free_bits = Path(sys.argv[1]), float(sys.argv[2])
 dist.init_process_group("gloo")  # fit uses the caller's process group
@@ -133,7 +135,7 @@ def _free_bits_splitting_the_ranks(ds) -> float:
     idx = StepBatches(len(ds), 4, 3).batch(0)
     present = torch.stack([ds[i][0] for i in idx])
     future = torch.stack([ds[i][1] for i in idx])
-    gen = torch.Generator().manual_seed(_step_seed(3, 0))
+    gen = torch.Generator().manual_seed(step_seed(3, 0))
     with torch.no_grad():
         kl = model(present, future, BatchNoise(gen, 4)).kl_prior_blocks
     whole, half = kl.mean(0), kl[:2].mean(0)

@@ -325,7 +325,7 @@ def test_tiny_overfits_four_maps():
     """80 steps on four maps: the cosine distance of samples and reconstructions falls well
     below that of the untrained model."""
     from bevbuild.model.predictor import load_predictor
-    from bevbuild.model.train import fit
+    from bevbuild.model.trainer import fit
 
     ds = model_pairs(4, 16, seed=11)
     present = torch.stack([ds[i][0] for i in range(4)])

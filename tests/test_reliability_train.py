@@ -17,7 +17,8 @@ from bevbuild.errors import BevbuildError
 from bevbuild.model import load_predictor
 from bevbuild.model.checkpoint import staging_dir
 from bevbuild.model.config import TINY
-from bevbuild.model.train import fit
+from bevbuild.model.ema import EMA
+from bevbuild.model.trainer import fit
 
 pytestmark = pytest.mark.usefixtures("model_one_thread")
 
@@ -165,14 +166,12 @@ def test_cli_damaged_checkpoint_is_one_line_error(tmp_path, model_workspace, cap
 
 
 def test_ctrl_c_prints_how_to_go_on_and_exits_130(tmp_path, model_workspace, capsys, monkeypatch):
-    import bevbuild.model.train as train_module
-
     _, args = _cli_workspace(tmp_path, model_workspace)
 
     def interrupt(self):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(train_module.EMA, "update", interrupt)
+    monkeypatch.setattr(EMA, "update", interrupt)
     assert main([*args, "train", "--steps", "3", "-q"]) == 130
     assert capsys.readouterr().err.strip() == "interrupted; rerun to resume"
 
@@ -188,10 +187,8 @@ def test_a_real_sigint_mid_step_is_honoured_after_the_step_and_resumes_exactly(
     import os
     import signal
 
-    import bevbuild.model.train as train_module
-
     ds = model_pairs(4, 16, seed=2)
-    real_update, calls = train_module.EMA.update, {"n": 0}
+    real_update, calls = EMA.update, {"n": 0}
 
     def sigint_in_step_3(self):
         calls["n"] += 1
@@ -199,7 +196,7 @@ def test_a_real_sigint_mid_step_is_honoured_after_the_step_and_resumes_exactly(
             os.kill(os.getpid(), signal.SIGINT)
         return real_update(self)
 
-    monkeypatch.setattr(train_module.EMA, "update", sigint_in_step_3)
+    monkeypatch.setattr(EMA, "update", sigint_in_step_3)
     out = tmp_path / "m"
     before = signal.getsignal(signal.SIGINT)  # whatever earlier code in this process left
     with pytest.raises(KeyboardInterrupt):
@@ -217,10 +214,8 @@ def test_a_real_sigint_mid_step_is_honoured_after_the_step_and_resumes_exactly(
 def test_an_interrupt_inside_an_update_keeps_the_last_checkpoint(tmp_path, monkeypatch):
     """A second Ctrl-C (or any interrupt) while the weights are half-updated must not save
     them as a complete step: the last checkpoint stays, and the resume is still exact."""
-    import bevbuild.model.train as train_module
-
     ds = model_pairs(4, 16, seed=2)
-    real_update, calls = train_module.EMA.update, {"n": 0}
+    real_update, calls = EMA.update, {"n": 0}
 
     def interrupt_in_step_3(self):
         calls["n"] += 1
@@ -228,7 +223,7 @@ def test_an_interrupt_inside_an_update_keeps_the_last_checkpoint(tmp_path, monke
             raise KeyboardInterrupt
         return real_update(self)
 
-    monkeypatch.setattr(train_module.EMA, "update", interrupt_in_step_3)
+    monkeypatch.setattr(EMA, "update", interrupt_in_step_3)
     out = tmp_path / "m"
     with pytest.raises(KeyboardInterrupt):
         fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=2)

@@ -13,7 +13,8 @@ from _fixtures_model import (
 from bevbuild.errors import BevbuildError
 from bevbuild.model import load_predictor
 from bevbuild.model.config import TINY
-from bevbuild.model.train import StepBatches, epoch_order, fit
+from bevbuild.model.data import StepBatches, epoch_order
+from bevbuild.model.trainer import fit
 
 LOSS_KEYS = ("loss", "elbo", "cos_distance", "kl_prior", "kl_pm", "grad_norm", "skipped")
 

@@ -1,5 +1,6 @@
-"""Checkpoints of `bevbuild train`: reading one safely, fitting its weights into a model in
-one line of error, and the staging folder a run trains into.
+"""Checkpoints of `bevbuild train`: writing one (and model.json, its readable summary),
+reading one safely, whether a resume may continue from it, fitting its weights into a model
+in one line of error, and the staging folder a run trains into.
 
 A run never writes into the model folder it may replace: it trains into the hidden sibling
 `models/.<name>.partial/` (checkpoints, log, model.json) and renames that over
@@ -9,13 +10,18 @@ old model whole and usable, and the partial run's checkpoint is where `--resume`
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 import torch
 
+from .. import __version__
+from ..atomic import atomic_file
 from ..errors import BevbuildError
+from ..hashing import short
 
 CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
+MODEL_FORMAT = "bevbuild-model/1"  # model.json
 CHECKPOINT = "checkpoint.pt"  # its name in a model folder (and in the staging folder)
 # What every checkpoint holds, and the type of each (a damaged one names what it lacks).
 REQUIRED = {
@@ -30,6 +36,69 @@ REQUIRED = {
     "elapsed_s": float | int,
     "model_hash": str,
 }
+
+
+def state_hash(state: dict[str, torch.Tensor]) -> str:
+    """A short hash of a state dict's tensors (the identity of a trained model)."""
+    h = hashlib.sha256()
+    for key in sorted(state):
+        t = state[key].detach().cpu().contiguous()
+        h.update(key.encode())
+        h.update(str(t.dtype).encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return short(h)
+
+
+def save_checkpoint(path: Path, blob: dict) -> None:
+    """Write the checkpoint dict `blob` (every key of REQUIRED) to `path`, atomically."""
+    with atomic_file(path, "wb") as f:
+        torch.save(blob, f)
+
+
+def model_record(
+    cfg, info: dict, state, model_hash: str, seed: int, device: str, processes: int, limit: dict
+) -> dict:
+    """model.json: the summary of a checkpoint (`state`: the run's TrainState)."""
+    return {
+        "format": MODEL_FORMAT,
+        "config": cfg.to_dict(),
+        "dataset": info,
+        "step": state.step,
+        "skipped": state.skipped,
+        "skip_rate": round(state.skipped / state.step, 5) if state.step else 0.0,
+        "train_minutes": round(state.elapsed_s / 60, 3),
+        "train_limit": limit,
+        "last": state.last,
+        "model_hash": model_hash,
+        "seed": seed,
+        "device": device,
+        "processes": processes,
+        "version": __version__,
+    }
+
+
+def trained_as(config: dict) -> dict:
+    """The config values a resumed run must share with its checkpoint (not the defaults of
+    when to stop, the thread count or the notes)."""
+    return {k: v for k, v in config.items() if k not in ("iterations", "cpu_threads", "notes")}
+
+
+def check_resumable(ckpt: dict, config: dict, info: dict, path: Path) -> None:
+    """One-line errors where a run of `config` (ModelConfig.to_dict()) on the data `info`
+    cannot go on from the checkpoint `ckpt` read from `path`."""
+    if trained_as(ckpt["config"]) != trained_as(config):
+        raise BevbuildError(
+            f"the checkpoint is of model config {ckpt['config'].get('name')!r} with other"
+            " values; train afresh (without --resume) or pick that config",
+            path,
+        )
+    for key in ("dim", "grid_size", "input_mode"):
+        if ckpt["dataset"].get(key) != info[key]:
+            raise BevbuildError(
+                f"the checkpoint was trained on {key} {ckpt['dataset'].get(key)!r}, the"
+                f" dataset has {info[key]!r}; train afresh (without --resume)",
+                path,
+            )
 
 
 def load_checkpoint(path: Path) -> dict:

@@ -16,7 +16,7 @@ from torch import Tensor
 from ..errors import BevbuildError
 from .checkpoint import checkpoint_path, load_checkpoint, load_weights
 from .config import ModelConfig
-from .train import autocast, pick_device
+from .device import autocast, flush_denormals, pick_device
 from .vdvae import HVAE
 
 
@@ -181,7 +181,7 @@ def load_predictor(model_dir: str | Path, device: str = "auto") -> Predictor:
     model = HVAE(cfg, table)
     load_weights(model, ckpt["ema"], checkpoint_path(model_dir), "checkpoint's EMA weights")
     dev = pick_device(device)
-    torch.set_flush_denormal(True)  # subnormal floats are 10x slower on a CPU (see train.py)
+    flush_denormals()  # subnormal floats are 10x slower on a CPU
     # The checkpoint is the truth; model.json is its readable summary.
     meta |= {"model_hash": ckpt["model_hash"], "step": ckpt["step"], "dataset": ckpt["dataset"]}
     return Predictor(model.to(dev), meta, dev, model_dir)

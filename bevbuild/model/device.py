@@ -1,0 +1,52 @@
+"""Where the model runs: the device, its autocast, and the CPU's threads and floats.
+
+Training and sampling both use these (`predictor.py` needs nothing else of training).
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    """CUDA when present (for "auto"), else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def autocast(device: torch.device):
+    """bf16 autocast on CUDA; nothing on the CPU (float32 there, for exact resumes)."""
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return contextlib.nullcontext()
+
+
+def flush_denormals() -> None:
+    """Tiny gradients and Adam moments go subnormal on the CPU, and subnormal arithmetic is
+    10x slower there (measured: 11.9 s vs 1.0 s per `small` step). Flush them to zero."""
+    torch.set_flush_denormal(True)
+
+
+def use_cpu_threads(device: torch.device, threads: int) -> int:
+    """Set torch's threads to `threads` on a CPU (0: leave torch's default); the count before,
+    to restore with `torch.set_num_threads`."""
+    before = torch.get_num_threads()
+    if device.type == "cpu" and threads > 0:
+        torch.set_num_threads(threads)
+    return before
+
+
+def one_thread_worker(_worker_id: int) -> None:
+    """A DataLoader process: one torch and one BLAS thread, so that loaders and the training
+    threads do not oversubscribe the cores (oversubscribed OpenMP threads spin on each other:
+    measured 8x slower steps on a loaded 2-core machine)."""
+    torch.set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1)
+    except ImportError:  # an optional speed-up only
+        pass
