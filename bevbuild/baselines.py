@@ -1,4 +1,4 @@
-"""Baselines the benchmark scores beside the model (DESIGN, Benchmark).
+"""Baselines the benchmark scores beside the model (docs/metrics.md, "Baselines").
 
 Both take a channel-first map (C, H, W) (embeddings or class counts: anything whose zero
 vector means unobserved) and return a map of the same shape and type, one "draw" each.
