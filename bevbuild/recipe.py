@@ -12,7 +12,7 @@ import json
 import re
 import tomllib
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Annotated, Literal, get_args
 
 from pydantic import (
     BaseModel,
@@ -41,6 +41,26 @@ PAPER_QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "dr
 class Section(BaseModel):
     # allow_inf_nan: every float of a recipe is finite (`resolution_m = inf` is a key error)
     model_config = ConfigDict(extra="forbid", validate_default=True, allow_inf_nan=False)
+
+
+# How a stage whose unit of work is a sequence runs it (world, accumulate; docs/cluster.md).
+Workers = Annotated[
+    int, Field(ge=1, description="processes, one sequence each (ray: a local Ray's CPUs)")
+]
+ExecutorChoice = Annotated[
+    Executor,
+    Field(
+        description="where each sequence runs: local (a process pool of workers) or ray (a Ray "
+        "task)"
+    ),
+]
+RayAddress = Annotated[
+    str | None,
+    Field(
+        description="a running Ray cluster, HOST:PORT, for executor ray (unset: a local Ray); its "
+        "workers need bevbuild and this workspace at the same path"
+    ),
+]
 
 
 class SensorConfig(Section):
@@ -88,19 +108,9 @@ class WorldConfig(Section):
     sequences: list[SequenceSpec] = Field(
         [], description="what generate-world builds; empty = one default"
     )
-    workers: int = Field(
-        1, ge=1, description="processes, one sequence each (ray: a local Ray's CPUs)"
-    )
-    executor: Executor = Field(
-        "local",
-        description="where each sequence runs: local (a process pool of workers) or ray (a Ray "
-        "task)",
-    )
-    ray_address: str | None = Field(
-        None,
-        description="a running Ray cluster, HOST:PORT, for executor ray (unset: a local Ray); its "
-        "workers need bevbuild and this workspace at the same path",
-    )
+    workers: Workers = 1
+    executor: ExecutorChoice = "local"
+    ray_address: RayAddress = None
 
 
 class ImportConfig(Section):
@@ -154,19 +164,9 @@ class AccumulateConfig(Section):
     augment: AugmentConfig = Field(
         AugmentConfig(), description="training-split augmentation ([accumulate.augment])"
     )
-    workers: int = Field(
-        1, ge=1, description="processes, one sequence each (ray: a local Ray's CPUs)"
-    )
-    executor: Executor = Field(
-        "local",
-        description="where each sequence runs: local (a process pool of workers) or ray (a Ray "
-        "task)",
-    )
-    ray_address: str | None = Field(
-        None,
-        description="a running Ray cluster, HOST:PORT, for executor ray (unset: a local Ray); its "
-        "workers need bevbuild and this workspace at the same path",
-    )
+    workers: Workers = 1
+    executor: ExecutorChoice = "local"
+    ray_address: RayAddress = None
 
 
 class ThresholdsConfig(Section):

@@ -7,15 +7,8 @@ from typing import Annotated
 import typer
 
 from ..recipe_docs import help_for
-from . import (
-    ExecutorOpt,
-    PipelineOpt,
-    RayAddressOpt,
-    WorkersOpt,
-    WorkspaceOpt,
-    executor_choice,
-    resolve,
-)
+from . import PipelineOpt, WorkspaceOpt, resolve
+from ._options import ExecutorOpt, RayAddressOpt, WorkersOpt, executor_choice
 
 ORDER = 10
 
