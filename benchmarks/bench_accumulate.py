@@ -47,13 +47,13 @@ def town_log(work: Path, name: str, seed: int, frames: int, channels: int, azimu
 def bench_odometry(work: Path) -> dict:
     from kiss_icp.kiss_icp import KissICP
 
+    from bevbuild.accumulate.ground_removal import registration_mask
     from bevbuild.accumulate.odometry import (
         estimate_poses,
         kiss_icp_config,
         relative_to_first,
         trajectory_errors,
     )
-    from bevbuild.accumulate.pipeline import registration_mask
     from bevbuild.logs import LogReader
     from bevbuild.taxonomy import Taxonomy
 

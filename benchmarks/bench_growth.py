@@ -7,7 +7,7 @@
 - accumulate: wall time of `accumulate` (gt poses, the quickstart's 128 x 128 grid at 0.5 m,
   past 20 m, future 40 m, spacing 5 m, 4 augmented copies, workers = 1) on those same logs.
 - bev: time of binning one sample (x and x* of the identity and 4 augmented copies, as the
-  accumulate stage bins each sample: `pipeline._bin_sample`) against the grid size at a
+  accumulate stage bins each sample: `binning.bin_sample`) against the grid size at a
   fixed extent of 80 m (resolution 80 m / grid), from the same window maps each time (one
   window of the longest log, fine cell 0.078 m = the paper's 0.3125 m / 4): the points
   binned stay the same, only the number of cells grows.
@@ -85,11 +85,13 @@ def accumulate_log(work: Path, name: str) -> dict:
 
 
 def window_maps(log_dir: Path):
-    """(A, B, present pose, job): the fine maps of the middle sample window of a log, built
+    """(A, B, present pose, classes): the fine maps of the middle sample window of a log, built
     as the accumulate stage builds them (points filtered by height and label)."""
     from bevbuild.accumulate.bev import FineMap
-    from bevbuild.accumulate.pipeline import Grid, _frame_map, mount_height
+    from bevbuild.accumulate.jobs import SweepFilter
     from bevbuild.accumulate.samples import select_windows, travelled
+    from bevbuild.accumulate.sensor_meta import mount_height
+    from bevbuild.accumulate.sweeps import sweep_map
     from bevbuild.logs import LogReader
     from bevbuild.recipe import AccumulateConfig
     from bevbuild.taxonomy import Taxonomy
@@ -101,33 +103,35 @@ def window_maps(log_dir: Path):
     k = len(w) // 2
     s, p, e = int(w.start[k]), int(w.present[k]), int(w.end[k])
     tax = Taxonomy.load("carla")
-    job = {
-        "mode": "counts",
-        "lookup": tax.index_of(np.arange(int(tax.ids.max()) + 2)),
-        "keep": np.ones(len(tax), bool),
-        "mount_height": mount_height(reader.meta, reader[0].xyz),
-        "max_height": cfg.max_height_m,
-        "num_classes": len(tax),
-    }
-    grid = Grid(256, 0.3125, FINE_M)
-    maps = {i: _frame_map(reader[i], poses[i], job, grid) for i in range(s, e + 1)}
+    points = SweepFilter(
+        mode="counts",
+        mount_height=mount_height(reader.meta, reader[0].xyz),
+        max_height=cfg.max_height_m,
+        lookup=tax.index_of(np.arange(int(tax.ids.max()) + 2)),
+        keep=np.ones(len(tax), bool),
+        dynamic=tax.query_embedding("dynamic"),
+        tau=None,
+        period_s=0.1,  # (no deskewing here)
+    )
+    maps = {i: sweep_map(reader[i], poses[i], points, FINE_M) for i in range(s, e + 1)}
     empty = FineMap.empty(FINE_M)
     a_map = empty.combined([maps[i] for i in range(s, p + 1)], [])
     b_map = empty.combined([maps[i] for i in range(p + 1, e + 1)], [])
-    return a_map, b_map, poses[p], job
+    return a_map, b_map, poses[p], len(tax)
 
 
 def bin_sample(maps, grid_size: int):
     """x and x* of the identity and COPIES augmented copies, at grid_size over EXTENT_M."""
     from bevbuild.accumulate.augment import IDENTITY, sample_augmentations
-    from bevbuild.accumulate.pipeline import Grid, _bin_sample
+    from bevbuild.accumulate.bev import Grid
+    from bevbuild.accumulate.binning import bin_sample
     from bevbuild.recipe import AugmentConfig
 
-    a_map, b_map, pose, job = maps
+    a_map, b_map, pose, classes = maps
     grid = Grid(grid_size, EXTENT_M / grid_size, FINE_M)
     rng = np.random.default_rng(0)
     params = np.vstack([IDENTITY, sample_augmentations(rng, COPIES, AugmentConfig(), EXTENT_M)])
-    return _bin_sample(a_map, b_map, pose, params, grid, job, dense=False)
+    return bin_sample(a_map, b_map, pose, params, grid, classes, dense=False)
 
 
 def fit(sizes, seconds) -> dict:

@@ -45,24 +45,28 @@ def test_a_planted_pickle_never_runs(inputs_log, tmp_path, capsys):
 
 def test_partial_odometry_is_kept_as_plain_arrays_and_resumed(inputs_log, tmp_path):
     # an interrupted run's phase-1 result comes back equal, type for type, and is used
-    from bevbuild.accumulate.pipeline import Partial, digest, odometry_task
+    from dataclasses import replace
+
+    from bevbuild.accumulate.jobs import OdometryJob
+    from bevbuild.accumulate.resume import Partial, digest
+    from bevbuild.accumulate.tasks import odometry_task
     from bevbuild.taxonomy import Taxonomy
 
     ws, log, _ = inputs_workspace(tmp_path, inputs_log)
     tax = Taxonomy.load("carla")
-    job = {
-        "name": INPUTS_SEQUENCE,
-        "log": str(log),
-        "method": "kiss-icp",
-        "threads": 1,
-        "deskew": None,
-        "num_classes": len(tax),
-        "taxonomy": "carla",
-        "embeddings": None,
-        "filter_dynamic": True,
-        "max_per_class": 1000,
-        "seed": 0,
-    }
+    job = OdometryJob(
+        name=INPUTS_SEQUENCE,
+        log=str(log),
+        method="kiss-icp",
+        threads=1,
+        deskew=None,
+        num_classes=len(tax),
+        taxonomy="carla",
+        embeddings=None,
+        filter_dynamic=True,
+        max_per_class=1000,
+        seed=0,
+    )
     result = odometry_task(job)
     partial = Partial(ws / "bev")
     partial.save_odometry(job, result)
@@ -74,7 +78,7 @@ def test_partial_odometry_is_kept_as_plain_arrays_and_resumed(inputs_log, tmp_pa
     assert todo == [] and digest(done[INPUTS_SEQUENCE]) == digest(result)
     np.testing.assert_array_equal(done[INPUTS_SEQUENCE]["estimate"], result["estimate"])
     # another job (another seed) does not take it
-    done, todo = partial.odometry([{**job, "seed": 1}])
+    done, todo = partial.odometry([replace(job, seed=1)])
     assert done == {} and len(todo) == 1
 
 

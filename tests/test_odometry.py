@@ -119,7 +119,7 @@ def scene_log(tmp_path_factory):
 
 
 def _semantic_select():
-    from bevbuild.accumulate.pipeline import registration_mask
+    from bevbuild.accumulate.ground_removal import registration_mask
     from bevbuild.taxonomy import Taxonomy
 
     tax = Taxonomy.load("carla")
@@ -162,26 +162,23 @@ def test_kiss_icp_deskews_raw_sweeps(tmp_path):
     assert deskewed["rel_translation_pct"] < 2.0
 
 
-def test_kiss_icp_on_a_generated_town(request):
+def test_kiss_icp_on_a_generated_town(town_log):
     """The issue's acceptance: KISS-ICP (the stage's own odometry task) on a generated town
-    sequence stays below 1 % relative translation error."""
-    try:
-        town = request.getfixturevalue("town_log")  # tests/_fixtures_world.py
-    except pytest.FixtureLookupError:
-        pytest.skip("the world generator's town_log fixture is not in this tree")
-    from bevbuild.accumulate.pipeline import odometry_task
+    sequence (tests/_fixtures_world.py) stays below 1 % relative translation error."""
+    from bevbuild.accumulate.jobs import OdometryJob
+    from bevbuild.accumulate.tasks import odometry_task
 
     result = odometry_task(
-        {
-            "name": "town",
-            "log": str(town),
-            "method": "kiss-icp",
-            "num_classes": 29,
-            "taxonomy": "carla",
-            "filter_dynamic": False,
-            "max_per_class": 1000,
-            "seed": 0,
-        }
+        OdometryJob(
+            name="town",
+            log=str(town_log),
+            method="kiss-icp",
+            num_classes=29,
+            taxonomy="carla",
+            filter_dynamic=False,
+            max_per_class=1000,
+            seed=0,
+        )
     )
     assert result["has_gt"] and result["errors"]["rel_translation_pct"] < 1.0, result["errors"]
 
@@ -259,19 +256,20 @@ def _kitti_layout_from(log: LogReader, root, frames: int):
     (root / "calib.txt").write_text(f"P0: {p0}\nP1: {p0}\nP2: {p0}\nP3: {p0}\nTr: {tr}\n")
 
 
-def test_an_import_without_labels_registers_without_its_ground(request, tmp_path):
+def test_an_import_without_labels_registers_without_its_ground(town_log, tmp_path):
     """Labels that say nothing (every point `unlabeled`): Patchwork++ removes the ground,
     checked against the generator's labels, and KISS-ICP tracks the import."""
     import warnings
 
     from bevbuild.accumulate.ground_removal import PatchworkGround
-    from bevbuild.accumulate.pipeline import odometry_task
+    from bevbuild.accumulate.jobs import OdometryJob
+    from bevbuild.accumulate.tasks import odometry_task
     from bevbuild.importers import import_logs
     from bevbuild.recipe import parse_recipe
     from bevbuild.taxonomy import Taxonomy
     from bevbuild.workspace import Workspace
 
-    town = LogReader(request.getfixturevalue("town_log"))
+    town = LogReader(town_log)
     ground_ids = [1, 2, 10, 24, 25]  # road, sidewalk, terrain, road marking, ground (CARLA)
     patchwork = PatchworkGround(1.8, 80.0)
     for i in (0, 100, 200):
@@ -289,16 +287,16 @@ def test_an_import_without_labels_registers_without_its_ground(request, tmp_path
     imported = LogReader(ws.log("00"))
     assert len(imported) == frames and (imported[0].label == imported[0].label[0]).all()
     result = odometry_task(
-        {
-            "name": "00",
-            "log": str(ws.log("00")),
-            "method": "kiss-icp",
-            "threads": 1,
-            "num_classes": len(Taxonomy.load("semantickitti")),
-            "taxonomy": "semantickitti",
-            "filter_dynamic": False,
-            "max_per_class": 1000,
-            "seed": 0,
-        }
+        OdometryJob(
+            name="00",
+            log=str(ws.log("00")),
+            method="kiss-icp",
+            threads=1,
+            num_classes=len(Taxonomy.load("semantickitti")),
+            taxonomy="semantickitti",
+            filter_dynamic=False,
+            max_per_class=1000,
+            seed=0,
+        )
     )
     assert result["errors"]["rel_translation_pct"] < 1.5, result["errors"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from bevbuild.accumulate import accumulate, accumulate_hash, pipeline
+from bevbuild.accumulate import accumulate, accumulate_hash, tasks
 from bevbuild.cli import main
 from bevbuild.dataset import open_dataset
 from bevbuild.recipe import parse_recipe
@@ -216,23 +216,23 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
     ws.root.mkdir()
     ws.logs.symlink_to(reference / "logs")
     partial = ws.bev / ".partial"
-    real_odometry, real_accumulate = pipeline.odometry_task, pipeline.accumulate_task
+    real_odometry, real_accumulate = tasks.odometry_task, tasks.accumulate_task
     calls: dict[str, list[str]] = {"odometry": [], "accumulate": []}
 
     def odometry(job, report=None):
-        calls["odometry"].append(job["name"])
-        if fail.get("odometry") == job["name"]:
+        calls["odometry"].append(job.name)
+        if fail.get("odometry") == job.name:
             raise RuntimeError("odometry failed")
         return real_odometry(job, report)
 
     def accumulate_one(job, report=None):
-        calls["accumulate"].append(job["name"])
-        if fail.get("accumulate") == job["name"]:
+        calls["accumulate"].append(job.name)
+        if fail.get("accumulate") == job.name:
             raise KeyboardInterrupt  # Ctrl-C in the middle of the run
         return real_accumulate(job, report)
 
-    monkeypatch.setattr(pipeline, "odometry_task", odometry)
-    monkeypatch.setattr(pipeline, "accumulate_task", accumulate_one)
+    monkeypatch.setattr(tasks, "odometry_task", odometry)
+    monkeypatch.setattr(tasks, "accumulate_task", accumulate_one)
 
     # 1. the odometry of one sequence fails: the others' is kept, no dataset is written
     fail = {"odometry": "ray-c"}

@@ -29,6 +29,25 @@ COUNT_MAX = np.iinfo(np.uint16).max
 _Q = float(1 << 20)  # fixed-point steps per fine cell; sums stay exact in float64 below 2^53
 
 
+@dataclass(frozen=True)
+class Grid:
+    """A BEV grid of size x size cells of `resolution` m, and the fine map's cell (m)."""
+
+    size: int
+    resolution: float
+    fine: float  # fine map cell (m)
+
+    @property
+    def span(self) -> float:
+        return self.size * self.resolution
+
+
+def fine_cell(cfg, mode: str) -> float:
+    """The fine map's cell of an [accumulate] section: resolution / fine_factor; the BEV cell
+    itself for open-vocabulary logs, whose entries each carry a D-vector."""
+    return cfg.resolution_m / (cfg.fine_factor if mode == "counts" else 1)
+
+
 def encode(ix: np.ndarray, iy: np.ndarray, label: np.ndarray | None) -> np.ndarray:
     """int64 keys ordering entries by fine cell, then class."""
     key = ((ix.astype(np.int64) + _OFFSET) << (_XY_BITS + _LABEL_BITS)) | (

@@ -1,4 +1,5 @@
-"""Geometric ground removal for registration, where labels do not say what is ground.
+"""Ground removal for registration: by label where the taxonomy says what is ground
+(`registration_mask`), else geometric.
 
 Patchwork++ (Lee et al., RA-L 2022; PyPI `pypatchworkpp`) fits the ground zone by zone on a
 concentric polar grid around the sensor, so it follows slopes and kerbs, where the plane
@@ -70,3 +71,21 @@ class PatchworkGround:
             keep[np.asarray(self._pw.getNongroundIndices(), dtype=np.int64)] = True
             keep &= non_ground(xyz, self.mount_height)
         return keep
+
+
+def registration_mask(tax, lookup: np.ndarray | None):
+    """The points to register: not of a class that is a member of `ground` or `drivable`
+    (by label, or for an open-vocabulary point by its most similar class h*); None (the
+    geometric test) when the taxonomy has no such class."""
+    ground = tax.membership("ground") | tax.membership("drivable")
+    if not ground.any():
+        return None
+    table = tax.embedding_table.astype(np.float32)
+
+    def select(frame) -> np.ndarray:
+        if lookup is not None:
+            rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+            return (rows < 0) | ~ground[np.maximum(rows, 0)]
+        return ~ground[(frame.embedding.astype(np.float32) @ table.T).argmax(axis=1)]
+
+    return select

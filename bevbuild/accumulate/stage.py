@@ -1,0 +1,95 @@
+"""The accumulate stage, as a table of contents: check what a run reads, phase 1 (odometry),
+the samples and split stores, phase 2 (accumulation), publish, report."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ..recipe import Recipe
+    from ..workspace import Workspace
+
+
+def accumulate(
+    ws: Workspace,
+    recipe: Recipe,
+    *,
+    poses: str | None = None,
+    splits: list[str] | None = None,
+    workers: int | None = None,
+    executor: str | None = None,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Build `ws.dataset(split)` for every split (or those named) and write `ws.odometry`.
+
+    Each phase is one unit of work per sequence, run by `executor` (default the recipe's:
+    local, `workers` processes; or ray). What a cut-off run finished is kept under
+    `WORKSPACE/bev/.partial/` (resume.Partial) until its splits are complete, and a rerun
+    does only the rest.
+
+    Returns {"splits": {split: {"path", "samples", "sequences", "bytes"}}, "sequences":
+    {sequence: {"samples", "saturated_cells", "peak_map_entries", "peak_cached_frames",
+    "seconds"}}, "odometry": {sequence: entry}, "excluded": [sequences], "resumed":
+    {"odometry", "accumulate": [sequences an earlier run had finished]}, "phase_seconds":
+    {"odometry", "accumulate"}, "seconds"}.
+    """
+    from ..atomic import clean_stale
+    from ..executor import resolve_settings, session
+    from ..taxonomy import Taxonomy
+    from . import odometry_phase as phase1
+    from . import sample_phase as phase2
+    from .inputs import check_request, read_logs
+    from .memory import check_fits
+    from .report import Bars, print_tables, warn_fallback
+    from .resume import Partial
+    from .running import TaskPool
+
+    t_start = time.perf_counter()
+    cfg = recipe.accumulate
+    method = poses or cfg.poses
+    split_names = check_request(recipe, method, splits)
+    tax = Taxonomy.load(recipe.taxonomy, recipe.embeddings)
+    logs = read_logs(ws, recipe, split_names, method, tax)
+    bars = Bars(progress)
+    pool = TaskPool(*resolve_settings(cfg, workers, executor, ray_address))
+    check_fits(  # before any work: a grid that cannot fit leaves no bev/.partial behind
+        cfg.grid_size,
+        len(tax) if logs.mode == "counts" else tax.dim,
+        1 + (cfg.augment.copies if "train" in split_names else 0),
+        logs.mode,
+        1 if pool.executor == "ray" else pool.workers,
+        recipe.source,
+    )
+    partial = Partial(ws.bev)
+    with session(pool.executor, pool.workers, pool.ray_address):  # one Ray for both phases
+        jobs = phase1.odometry_jobs(
+            recipe, logs.names, Path(ws.root).absolute() / "logs", method, len(tax)
+        )
+        odometry = phase1.run_odometry(jobs, logs.metas, partial, pool, bars, method, cfg)
+        windows, dynamic = phase2.sample_windows(ws, recipe, tax, logs.names, odometry)
+        clean_stale(ws.bev)
+        built = phase2.build_splits(
+            ws, recipe, tax, method, logs.mode, split_names, windows, dynamic, odometry, partial
+        )
+        resumed = [j.name for s in built for j in s.jobs if j.name in s.done]
+        seconds = phase2.run_accumulation(built, logs.metas, partial, pool, bars)
+        per_sequence = phase2.finish_splits(built, recipe, ws, partial)
+    phase1.write_odometry_report(ws.odometry, odometry.entries)
+    recipe.write_resolved(ws.bev)
+    partial.finish(logs.names)
+    result = {
+        "splits": {s.name: s.summary for s in built},
+        "sequences": per_sequence,
+        "odometry": odometry.entries,
+        "excluded": odometry.excluded,
+        "resumed": {"odometry": odometry.resumed, "accumulate": resumed},
+        "phase_seconds": {"odometry": odometry.seconds, "accumulate": seconds},
+        "seconds": time.perf_counter() - t_start,
+    }
+    if progress:
+        print_tables(result)
+    warn_fallback(odometry.entries)
+    return result
