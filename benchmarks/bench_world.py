@@ -56,30 +56,25 @@ def _generate(frames: int, out: Path, channels=64, steps=1024, seed=1) -> tuple[
 def _bare_rate(log_dir: Path) -> tuple[float, int]:
     """cast_rays frames/s on the sequence's static scene, with each sweep's own rays."""
     from bevbuild.logs import LogReader
-    from bevbuild.recipe import SensorConfig
-    from bevbuild.world.ground import Ground
+    from bevbuild.recipe import SensorConfig, SequenceSpec
     from bevbuild.world.lidar import Lidar, StaticScene
-    from bevbuild.world.roads import build_layout
-    from bevbuild.world.scene import build_static_world
+    from bevbuild.world.sequence import build_world
 
     log = LogReader(log_dir)
     gen = log.meta["generator"]
     sensor = SensorConfig(**gen["sensor"])
-    layout = build_layout(
-        "town", gen["seed"], gen["frames"] / sensor.rate_hz, sensor.max_range_m + 40
+    spec = SequenceSpec(
+        name=log.meta["sequence"], scenario=gen["scenario"], seed=gen["seed"], frames=gen["frames"]
     )
-    mesh = build_static_world(layout, Ground(gen["seed"]), gen["seed"])
+    _, _, mesh = build_world(spec, sensor)
     static = StaticScene(mesh)
     lidar = Lidar(sensor)
     poses = log.poses
     elapsed = 0.0
     n = len(poses) - 1
     for i in range(n):
-        origin, rot = lidar.column_poses(poses[i], poses[i + 1])
-        rays = np.empty((sensor.azimuth_steps, sensor.channels, 6), np.float32)
-        rays[..., :3] = origin[:, None, :]
-        rays[..., 3:] = lidar.dirs @ rot.transpose(0, 2, 1).astype(np.float32)
-        tensor = static.o3d.core.Tensor(rays.reshape(-1, 6))
+        rays, _, _ = lidar.rays(poses[i], poses[i + 1])
+        tensor = static.o3d.core.Tensor(rays)
         t0 = time.perf_counter()
         static.scene.cast_rays(tensor, nthreads=0)
         elapsed += time.perf_counter() - t0

@@ -124,6 +124,16 @@ class Lidar:
         r = pose0[:3, :3][None] @ Rotation.from_rotvec(alpha[:, None] * rel[None]).as_matrix()
         return p, r
 
+    def rays(self, pose0: np.ndarray, pose1: np.ndarray):
+        """A sweep's (steps * channels, 6) float32 rays (origin, direction) in firing order,
+        and the sensor position and rotation at each column's firing time (`column_poses`)."""
+        steps, ch = self.sensor.azimuth_steps, self.sensor.channels
+        origin, rot = self.column_poses(pose0, pose1)
+        rays = np.empty((steps, ch, 6), np.float32)
+        np.matmul(self.dirs, rot.transpose(0, 2, 1).astype(np.float32), out=rays[..., 3:])
+        rays[..., :3] = origin.astype(np.float32)[:, None, :]
+        return rays.reshape(-1, 6), origin, rot
+
     def scan(
         self,
         static: StaticScene,
@@ -135,12 +145,7 @@ class Lidar:
         """One sweep from pose0 (this sweep's start) towards pose1 (the next sweep's start),
         with the moving objects' poses at the same two instants."""
         sensor = self.sensor
-        steps, ch = sensor.azimuth_steps, sensor.channels
-        origin, rot = self.column_poses(pose0, pose1)
-        rays = np.empty((steps, ch, 6), np.float32)
-        np.matmul(self.dirs, rot.transpose(0, 2, 1).astype(np.float32), out=rays[..., 3:])
-        rays[..., :3] = origin.astype(np.float32)[:, None, :]
-        rays = rays.reshape(-1, 6)
+        rays, origin, rot = self.rays(pose0, pose1)
         t_hit, prim = static.cast(rays)
         # misses carry an invalid primitive id: clipped here, dropped below with their range
         label = static.mesh.label.take(prim, mode="clip")

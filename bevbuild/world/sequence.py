@@ -12,10 +12,16 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..recipe import SensorConfig, SequenceSpec
+
+if TYPE_CHECKING:
+    from .ground import Ground
+    from .layout import RoadLayout
+    from .mesh import Mesh
 
 WORLD_VERSION = 2  # bump when the same spec would give other bytes
 FIGURE_NAME = "topdown.png"
@@ -33,6 +39,19 @@ def generator_config(spec: SequenceSpec, sensor: SensorConfig) -> dict:
     }
 
 
+def build_world(spec: SequenceSpec, sensor: SensorConfig) -> tuple[RoadLayout, Ground, Mesh]:
+    """The road layout (with the ego's route for the sequence's duration), the ground and the
+    static labelled mesh of a sequence: the world its sweeps see."""
+    from .ground import Ground
+    from .roads import build_layout
+    from .scene import build_static_world
+
+    duration = spec.frames / sensor.rate_hz
+    layout = build_layout(spec.scenario, spec.seed, duration, sensor.max_range_m + 40.0)
+    ground = Ground(spec.seed)
+    return layout, ground, build_static_world(layout, ground, spec.seed)
+
+
 def generate_sequence(
     spec: SequenceSpec,
     sensor: SensorConfig,
@@ -48,19 +67,13 @@ def generate_sequence(
     from ..taxonomy import Taxonomy
     from .background_writer import BackgroundWriter
     from .figure import write_topdown
-    from .ground import Ground
     from .lidar import Lidar, StaticScene
-    from .roads import build_layout
-    from .scene import build_static_world
     from .traffic import Traffic
 
     started = time.perf_counter()
     path = Path(path)
     tax = Taxonomy.load("carla")
-    duration = spec.frames / sensor.rate_hz
-    layout = build_layout(spec.scenario, spec.seed, duration, sensor.max_range_m + 40.0)
-    ground = Ground(spec.seed)
-    mesh = build_static_world(layout, ground, spec.seed)
+    layout, ground, mesh = build_world(spec, sensor)
     static = StaticScene(mesh)
     lidar = Lidar(sensor)
     traffic = Traffic(layout, ground, spec.seed, sensor.rate_hz, sensor.max_range_m)
