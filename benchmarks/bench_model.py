@@ -28,7 +28,8 @@ import torch
 import torch.nn.functional as F
 
 from bevbuild.model.config import get_config
-from bevbuild.model.loss import cosine_similarity_map, head_cosine_map
+from bevbuild.model.head import head_cosine_map
+from bevbuild.model.loss import cosine_similarity_map
 from bevbuild.model.vdvae import HVAE, FirstConv, count_parameters
 
 C = 29  # CARLA classes

@@ -19,10 +19,10 @@ from bevbuild.model.config import (
     parse_encoder,
     parse_widths,
 )
+from bevbuild.model.head import head_cosine_map, head_dots, head_inverse_norm, head_maps
 from bevbuild.model.loss import (
     cosine_similarity_map,
     gaussian_kl,
-    head_cosine_map,
     hvae_loss,
     masked_cosine_distance,
 )
@@ -216,6 +216,21 @@ def test_head_cosine_equals_explicit_projection():
         explicit = cosine_similarity_map(F.normalize(head(h), dim=1, eps=1e-6), future, table)
         fast = head_cosine_map(h, head.weight, head.bias, future, table)
         torch.testing.assert_close(fast, explicit, atol=1e-5, rtol=1e-4)
+
+
+@torch.no_grad()
+def test_head_dots_and_inverse_norm_are_those_of_the_formed_maps():
+    """The head math the benchmark scores draws with (HeadDraws), against forming y = W h + b."""
+    torch.manual_seed(1)
+    head = torch.nn.Conv2d(16, 384, 1)
+    h = torch.randn(3, 16, 8, 8)
+    w, b = head.weight.flatten(1), head.bias
+    y = head(h)
+    vectors = torch.randn(5, 384)
+    dots = torch.einsum("rd,ndhw->nrhw", vectors, y)
+    torch.testing.assert_close(head_dots(h, w, b, vectors), dots, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(head_inverse_norm(h, w, b), 1 / y.norm(dim=1), atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(head_maps(h, w, b), F.normalize(y, dim=1, eps=1e-6))
 
 
 def test_free_bits_and_kl_weight_change_the_penalty_not_the_logged_kl():

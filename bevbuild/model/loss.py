@@ -16,7 +16,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 
@@ -45,37 +44,6 @@ def cosine_similarity_map(
         return (prediction * target).sum(1)
     projected = torch.einsum("cd,bdhw->bchw", embedding_table.float(), prediction)
     return (projected * target).sum(1)
-
-
-NORM_EPS = 1e-6  # x̂ = y / max(|y|, eps), as torch.nn.functional.normalize
-
-
-def head_cosine_map(
-    features: Tensor,
-    weight: Tensor,
-    bias: Tensor,
-    target: Tensor,
-    embedding_table: Tensor | None = None,
-) -> Tensor:
-    """(B, H, W) cos(x̂, x*) for x̂ = normalise(W h + b), without forming the D-channel x̂.
-
-    The output layer and the cosine are both linear in their inputs, so with t = Eᵀs (counts)
-    or t = x* (dense): x̂·t = ((W h)·t + b·t) / |y| and |y|² = hᵀ(WᵀW)h + 2(Wᵀb)·h + b·b. On
-    counts the first term is ((E W) h + E b)·s: C·width work per cell instead of D·(width + C),
-    and no (B, D, H, W) tensor at all (about 50x faster for the `small` head on a CPU)."""
-    h = features.float()
-    w = weight.float().flatten(1)  # (D, width)
-    b = bias.float()
-    target = target.float()
-    if embedding_table is not None:
-        e = embedding_table.float()
-        num = (F.conv2d(h, (e @ w)[:, :, None, None], e @ b) * target).sum(1)
-    else:
-        projected = F.conv2d(target, w.t()[:, :, None, None])  # Wᵀx*: (B, width, H, W)
-        num = (h * projected).sum(1) + torch.einsum("d,bdhw->bhw", b, target)
-    gram = F.conv2d(h, (w.t() @ w)[:, :, None, None], 2.0 * (w.t() @ b))
-    sq_norm = (h * gram).sum(1) + b @ b
-    return num * sq_norm.clamp_min(NORM_EPS**2).rsqrt()
 
 
 def masked_mean(values: Tensor, mask: Tensor, weights: Tensor | None = None) -> Tensor:

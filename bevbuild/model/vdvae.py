@@ -29,12 +29,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import DecoderLayer, ModelConfig
+from .head import NORM_EPS, head_cosine_map
 from .loss import (
-    NORM_EPS,
     LossTerms,
     cell_class_weights,
     gaussian_kl,
-    head_cosine_map,
     hvae_loss,
     masked_mean,
     observed_mask,
