@@ -45,8 +45,9 @@ class HeadDraws:
     optional `sample_head`).
 
     Everything scored of a draw is linear in x̂ up to its norm, so it is computed in the head's
-    K channels: q·x̂ = ((qW)·h + q·b) / |y| and |y|² = hᵀ(WᵀW)h + 2(Wᵀb)·h + b·b. The
-    (n, D, H, W) maps are never formed; `maps` forms them for figures."""
+    K channels (the math is `bevbuild.model.head`): q·x̂ = ((qW)·h + q·b) / |y| and
+    |y|² = hᵀ(WᵀW)h + 2(Wᵀb)·h + b·b. The (n, D, H, W) maps are never formed; `maps` forms
+    them for figures."""
 
     features: torch.Tensor  # (1, n, K, H, W)
     weight: torch.Tensor  # (D, K)
@@ -54,25 +55,22 @@ class HeadDraws:
 
     def maps(self, count: int | None = None) -> torch.Tensor:
         """(1, count, D, H, W) unit maps of the first `count` draws (all by default)."""
-        from ..model.loss import NORM_EPS
+        from ..model.head import head_maps
 
         h = self.features[0, :count].float()
-        y = torch.nn.functional.conv2d(h, self.weight[:, :, None, None].float(), self.bias.float())
-        return torch.nn.functional.normalize(y, dim=1, eps=NORM_EPS)[None]
+        return head_maps(h, self.weight.float(), self.bias.float())[None]
 
     def scores(self, q_emb: torch.Tensor, sums: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, n, Q, H, W) cosines to the queries and (1, n, M) Σ_cells x̂·sums[m] for
         sums (M, D, H, W)."""
-        from ..model.loss import NORM_EPS
+        from ..model.head import head_dots, head_inverse_norm
 
-        conv = torch.nn.functional.conv2d
         h = self.features[0].float()  # (n, K, H, W)
         w, b = self.weight.float(), self.bias.float()
-        sq = (h * conv(h, (w.t() @ w)[:, :, None, None], 2.0 * (w.t() @ b))).sum(1) + b @ b
-        inv = sq.clamp_min(NORM_EPS**2).rsqrt()  # (n, H, W)
-        sims = conv(h, (q_emb @ w)[:, :, None, None], q_emb @ b) * inv[:, None]
-        target = conv(sums, w.t()[:, :, None, None])  # Wᵀ sums: (M, K, H, W)
-        num = torch.einsum("nkhw,mkhw->nmhw", h, target) + torch.einsum("d,mdhw->mhw", b, sums)
+        inv = head_inverse_norm(h, w, b)  # (n, H, W)
+        sims = head_dots(h, w, b, q_emb) * inv[:, None]
+        pulled = torch.nn.functional.conv2d(sums, w.t()[:, :, None, None])  # Wᵀ sums: (M, K, H, W)
+        num = torch.einsum("nkhw,mkhw->nmhw", h, pulled) + torch.einsum("d,mdhw->mhw", b, sums)
         return sims[None], (num * inv[:, None]).sum(dim=(-2, -1))[None]
 
 
