@@ -15,12 +15,12 @@ import time
 
 import numpy as np
 
-from bevbuild.dataset import BevDataset
+from bevbuild.model.data import BevDataset
 
 
 def d_dim_norm(ds, m: np.ndarray) -> np.ndarray:
     """The baseline: |m @ E| from the (H, W, D) map."""
-    norm = np.linalg.norm(m @ ds._table, axis=-1, keepdims=True)
+    norm = np.linalg.norm(m @ ds.embedding_table.numpy(), axis=-1, keepdims=True)
     out = np.divide(m, norm, out=np.zeros_like(m), where=norm > 0)
     return np.ascontiguousarray(out.transpose(2, 0, 1))
 
@@ -34,9 +34,9 @@ def main() -> None:
     print(f"load average {os.getloadavg()[0]:.2f}")
     ds = BevDataset(args.dataset, downsample=args.downsample, mode="counts")
     picks = np.linspace(0, len(ds) - 1, min(args.items, len(ds))).round().astype(int)
-    maps = [m for i in picks for m in ds._maps(int(i))]  # read once: time the conversion only
+    maps = [m for i in picks for m in ds.stored_maps(int(i))]  # read once: time the conversion only
     timings, diff = {}, 0.0
-    for name, convert in (("Gram", ds._convert), ("D-dim", lambda m: d_dim_norm(ds, m))):
+    for name, convert in (("Gram", ds.convert), ("D-dim", lambda m: d_dim_norm(ds, m))):
         best = np.inf
         for _ in range(3):
             t0 = time.perf_counter()
@@ -45,7 +45,7 @@ def main() -> None:
             best = min(best, time.perf_counter() - t0)
         timings[name] = 2 * best / len(maps) * 1e3  # two maps an item
     for m in maps[:20]:
-        diff = max(diff, float(np.abs(ds._convert(m) - d_dim_norm(ds, m)).max()))
+        diff = max(diff, float(np.abs(ds.convert(m) - d_dim_norm(ds, m)).max()))
     grid = ds.grid_size
     print(f"{len(picks)} items, {grid} x {grid}, C = {ds.num_classes}, D = {ds.dim}")
     print("| norm | ms an item (x, x*) | ratio to D-dim |")

@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from bevbuild.dataset import (
-    BevDataset,
     MapWriter,
     create_store,
     open_dataset,
@@ -18,6 +17,7 @@ from bevbuild.dataset import (
     write_sample_arrays,
 )
 from bevbuild.errors import BevbuildError
+from bevbuild.model.data import BevDataset
 from bevbuild.taxonomy import Taxonomy
 
 GRID = 16

@@ -1,14 +1,15 @@
-"""The reference HVAE (VDVAE with a posterior-matching encoder), its training and sampling."""
+"""The reference HVAE (VDVAE with a posterior-matching encoder), its training and sampling.
+
+Modules: `config` (ModelConfig, the shipped configs), `vdvae` (the network), `head` (the
+output head's math), `loss`, `data` (the training data, BevDataset), `trainer` (the loop)
+over `checkpoint`, `ddp`, `device`, `schedule`, `ema`, `rng`, `stopping` and `train_log`;
+`train` (the stage), `predictor` (sampling) and `curves` (Figure 4). docs/model.md.
+"""
 
 from __future__ import annotations
 
 from .config import CONFIGS, ModelConfig, get_config
+from .data import BevDataset
+from .predictor import load_predictor
 
-__all__ = ["CONFIGS", "ModelConfig", "get_config", "load_predictor"]
-
-
-def load_predictor(model_dir, device: str = "auto"):
-    """The trained model in `model_dir` for sampling (EMA weights); see `Predictor`."""
-    from .predictor import load_predictor as _load
-
-    return _load(model_dir, device)
+__all__ = ["CONFIGS", "BevDataset", "ModelConfig", "get_config", "load_predictor"]
