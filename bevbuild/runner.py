@@ -32,6 +32,7 @@ from pathlib import Path
 from .content import ContentHashes
 from .errors import BevbuildError
 from .hashing import short_hash
+from .thresholds import HASHED_SECTIONS as THRESHOLDS_SECTIONS
 
 STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
 
@@ -166,6 +167,19 @@ def _eval_datasets(ws, recipe) -> list[Path]:
     return [ws.dataset(s) for s in (recipe.benchmark.splits or recipe.eval_splits())]
 
 
+# The recipe sections each stage's stamp hashes (`Stage.sections`): what changes the stage's
+# outputs given its inputs, which the stamp tracks by content. They are not the lists a stage
+# hashes into its own outputs as provenance (`recipe_hash`), and differ where those record
+# more than the stamp needs:
+# - accumulate: a dataset's recipe_hash (bevbuild.accumulate.HASHED_SECTIONS) also covers
+#   [world] and [import], how its logs were made; the stamp has the logs' content instead,
+#   so regenerating the same logs rebuilds no dataset.
+# - benchmark: results.json's recipe_hash is the whole recipe; the stamp needs only
+#   [benchmark] and [model] beside the thresholds, model and datasets it reads by content.
+# - world and train hash no recipe section into their outputs.
+# - thresholds: the stage's own list (bevbuild.thresholds.HASHED_SECTIONS, thresholds.json's
+#   recipe_hash).
+# `split_key` hashes a third list, per split: [accumulate] and SHARED (see its doc).
 SHARED = ("seed", "taxonomy", "embeddings")
 KEY_ATTR = "inputs_key"  # the dataset attribute holding its split_key
 
@@ -190,7 +204,7 @@ STAGES: list[Stage] = [
     Stage(
         "thresholds",
         "fit-thresholds",
-        ("thresholds", *SHARED),
+        THRESHOLDS_SECTIONS,
         lambda ws, r: [ws.dataset(r.thresholds.split)],
         lambda ws, r: [ws.thresholds],
         _thresholds,
