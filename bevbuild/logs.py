@@ -1,6 +1,7 @@
 """The sensor-log format `bevbuild-log/1`: one directory per sequence, columnar (parquet).
 
-- `meta.json`: format tag, sequence id, source, taxonomy, sensor, seed, generator config.
+- `meta.json`: format tag, sequence id, source (one of `log_sources.SOURCES`), taxonomy, sensor,
+  seed, generator config.
 - `frames.parquet`: frame int32, timestamp float64, pose 16 float64 (row-major sensor->world,
   null when unknown), n_points int32; one row per sweep.
 - `points.parquet`: frame int32, x y z float32 (sensor frame), t float32 (time within the
