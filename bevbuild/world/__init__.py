@@ -9,7 +9,8 @@ Roads: `roads` (`build_layout`) over `layout` (the `RoadLayout`), `lanes` (lane 
 The static world: `scene` (`build_static_world`) over `builder` (its state), `mesh`,
 `primitives`, `lane_strips`, `occupancy`, `surfaces`, `furniture` and the dressings
 `town_dressing`, `highway_dressing`, `verges`. The rest: `tags` (CARLA's tag ids), `ground`,
-`bodies` (vehicle and pedestrian bodies), `traffic`, `lidar`, `figure`. Map: docs/world.md.
+`bodies` (vehicle and pedestrian bodies), `traffic` over `vehicles` and `pedestrians`, `lidar`,
+`figure`. Map: docs/world.md.
 """
 
 from ..recipe import SCENARIOS
