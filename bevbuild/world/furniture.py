@@ -1,5 +1,7 @@
-"""Objects placed along the roads, each only where its footprint is free on the occupancy raster:
-boxes, trees, bushes, poles, street lights, signs, rows of buildings, fences, walls and rails.
+"""The objects of the static world, each marked on the occupancy raster as it is placed: boxes
+and buildings only where their footprint is free, trees and bushes where their spot is, poles,
+street lights, signs, fences, walls and rails along the road edges (cut where they would cross
+a road), and trees scattered over free land near the roads.
 """
 
 from __future__ import annotations
