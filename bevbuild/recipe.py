@@ -181,18 +181,31 @@ class ThresholdsConfig(Section):
 
 
 class ModelSection(Section):
-    name: str = Field("hvae", pattern=SEQUENCE_NAME)  # folder under WORKSPACE/models/
-    config: str = "small"  # paper | small | tiny
+    name: str = Field("hvae", pattern=SEQUENCE_NAME, description="folder under WORKSPACE/models/")
+    config: str = Field("small", description="paper | small | tiny")
 
 
 class TrainConfig(Section):
-    steps: int | None = Field(None, gt=0)  # total steps to reach (neither: the config's)
-    minutes: float | None = Field(None, gt=0)  # or stop after this much wall time of a run
-    batch_size: int | None = Field(None, gt=0)  # maps a step, all processes (unset: config's)
-    workers: int = Field(0, ge=0)  # DataLoader workers
-    downsample: int = Field(1, ge=1)  # train on maps pooled by this factor
-    log_every: int = Field(10, gt=0)  # steps between progress-bar updates
-    checkpoint_every: int = Field(200, gt=0)  # steps between checkpoints (and at the end)
+    """How long and how `train` runs; the model's own hyperparameters are its config's
+    (bevbuild/model/config.py). Precedence: the CLI's --steps/--minutes, then `steps`/`minutes`
+    here, then the config's `iterations`; `batch_size` here, when set, replaces the config's
+    (docs/model.md, "Configs and the recipe")."""
+
+    steps: int | None = Field(
+        None, gt=0, description="total steps to reach (neither: the config's)"
+    )
+    minutes: float | None = Field(
+        None, gt=0, description="or stop after this much wall time of a run"
+    )
+    batch_size: int | None = Field(
+        None, gt=0, description="maps a step, all processes (unset: config's)"
+    )
+    workers: int = Field(0, ge=0, description="DataLoader workers")
+    downsample: int = Field(1, ge=1, description="train on maps pooled by this factor")
+    log_every: int = Field(10, gt=0, description="steps between progress-bar updates")
+    checkpoint_every: int = Field(
+        200, gt=0, description="steps between checkpoints (and at the end)"
+    )
 
 
 class BenchmarkConfig(Section):

@@ -8,6 +8,15 @@ Block strings follow VDVAE: the encoder string is a comma list of `NxK` (K resid
 resolution N) and `NdF` (one block at resolution N followed by average pooling by F); the
 decoder string of `NxK` and `NmR` (one block at resolution N that first adds the nearest-
 neighbour upsampled decoder state of resolution R).
+
+Which setting lives where: a config holds the model and its optimisation; the recipe's
+`[train]` section says how long and how `train` runs (steps, minutes, DataLoader workers,
+downsampling, log and checkpoint intervals). Two settings are in both, and the recipe wins
+where it says: `[train] batch_size`, when set, replaces `batch_size`; the CLI's
+`--steps`/`--minutes`, then `[train] steps`/`minutes`, then `iterations` say when to stop.
+The checkpoint records the config as trained (its batch size after the recipe's); a resume
+must match it in everything but `iterations`, `cpu_threads` and `notes`
+(docs/model.md, "Configs and the recipe").
 """
 
 from __future__ import annotations
@@ -108,7 +117,7 @@ class ModelConfig:
     enc_blocks: str = ""  # encoder block string (both encoders)
     dec_blocks: str = ""  # decoder block string
     # --- optimisation ---
-    batch_size: int = 2  # maps per step (global: over all torchrun processes)
+    batch_size: int = 2  # maps a step, all processes; [train] batch_size, when set, replaces it
     lr: float = 1.5e-4  # AdamW learning rate after warm-up
     weight_decay: float = 0.01  # AdamW decoupled weight decay
     adam_betas: tuple[float, float] = (0.9, 0.9)
@@ -119,8 +128,8 @@ class ModelConfig:
     kl_warmup_iters: int = 0  # KL weight rises linearly from 0 to 1 over this many steps
     free_bits: float = 0.0  # nats per block and map of prior KL left unpenalised
     class_balance: float = 0.0  # cosine term's cells weighted by class frequency^-this (0: paper)
-    iterations: int = 180_000  # steps when neither the recipe nor the CLI says
-    cpu_threads: int = 0  # torch threads when training on a CPU (0 = torch's default)
+    iterations: int = 180_000  # steps when neither --steps/--minutes nor [train] steps/minutes say
+    cpu_threads: int = 0  # torch threads training on a CPU (0: torch's default); only set here
     notes: str = field(default="", compare=False)  # where the values come from
 
     def __post_init__(self):
