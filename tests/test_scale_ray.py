@@ -115,13 +115,14 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
     from bevbuild import executor
 
     on_ray: list[int] = []  # units that went through the Ray executor, per call
-    real = executor._ray
+    real = executor.run_units
 
-    def spy(fn, units, *args):
-        on_ray.append(len(units))
-        yield from real(fn, units, *args)
+    def spy(fn, units, **kwargs):
+        if kwargs.get("executor") == "ray":
+            on_ray.append(len(units))
+        yield from real(fn, units, **kwargs)
 
-    monkeypatch.setattr(executor, "_ray", spy)
+    monkeypatch.setattr(executor, "run_units", spy)
     path = write_recipe(tmp_path)
     ws = tmp_path / "ws"
     common = ["-w", str(ws), "-p", str(path)]
