@@ -24,6 +24,7 @@ from ..metrics import (
     BestOfNIoU,
     MeanCosine,
     best_of_n_values,
+    intersection_union,
     mean_iou,
     present_queries,
     truth_counts,
@@ -159,6 +160,14 @@ class _MethodScore:
         self.iou = BestOfNIoU(self.n_values, len(self.queries))
         self.cosine = {m: MeanCosine() for m in MASKS}
 
+    def update(self, inters: dict, unions: dict, dots: list, truth: SampleTruth) -> None:
+        """One sample's counts from `draw_counts`."""
+        for j, m in enumerate(MASKS):
+            self.iou.update_counts(
+                m, torch.cat(inters[m], dim=1), torch.cat(unions[m], dim=1), truth.truth[m]
+            )
+            self.cosine[m].update(torch.cat(dots, dim=1)[..., j], truth.cells[m])
+
     def summary(self) -> dict:
         table = self.iou.compute()
         out: dict = {"iou": {q: {} for q in self.queries}, "miou": {}, "cosine": {}}
@@ -180,6 +189,61 @@ def percent(values: torch.Tensor) -> list[float | None]:
 
 def number(v: float) -> float | None:
     return None if math.isnan(v) else round(v, 6)
+
+
+@dataclass
+class SampleTruth:
+    """One evaluation sample as every method is scored against it."""
+
+    masks: dict[str, torch.Tensor]  # {mask: (1, H, W) bool}
+    target: torch.Tensor  # (1, Q, H, W) bool: b(x*)
+    truth: dict[str, torch.Tensor]  # {mask: (1, Q)} ground-truth member cells in the mask
+    cells: dict[str, torch.Tensor]  # {mask: (1,)} cells in the mask
+    sums: dict[int, torch.Tensor]  # {f: (M, D, H/f, W/f)} x* over each mask, sum-pooled by f
+
+
+def sample_truth(x, xs, q_emb, tau, factors) -> SampleTruth:
+    """The masks All and Unobs., b(x*) per query and the sums the cosine needs, of x, x*
+    (1, D, H, W)."""
+    seen = (xs != 0).any(dim=1)  # (1, H, W)
+    masks = {"all": seen, "unobs": seen & ~(x != 0).any(dim=1)}
+    target = torch.einsum("bdhw,qd->bqhw", xs, q_emb) > tau[None, :, None, None]
+    truth = {m: truth_counts(target, masks[m]) for m in MASKS}
+    cells = {m: masks[m].sum(dim=(-2, -1)) for m in MASKS}
+    masked = torch.cat([xs * masks[m][:, None] for m in MASKS])  # (2, D, H, W)
+    sums = {f: sum_pool(masked, f) for f in factors}
+    return SampleTruth(masks, target, truth, cells, sums)
+
+
+def draw_counts(
+    method: Method, index: int, xin, total: int, truth: SampleTruth, q_emb, tau, example=None
+) -> tuple[dict, dict, list]:
+    """`total` draws of `method` from x (pooled by its downsample), in chunks that fit
+    MAP_BUDGET_BYTES, reduced to ({mask: [(1, k, Q)]} intersections, unions, [(1, k, M)]
+    cosine sums); the first draw goes into `example` (when given)."""
+    f = method.downsample
+    per_map = max(1, int(xin[0].numel()) * 4)
+    chunk = max(1, min(total, MAP_BUDGET_BYTES // per_map))
+    inters = {m: [] for m in MASKS}
+    unions = {m: [] for m in MASKS}
+    dots = []
+    drawn = 0
+    while drawn < total:
+        k = min(chunk, total - drawn)
+        draws = method.draw(index, xin, drawn, k)
+        _check_draws(method.name, draws, (1, k, *xin.shape[1:]))
+        sim, dot = _scores(draws, q_emb, truth.sums[f])  # (1, k, Q, h, w), (1, k, 2)
+        pred = upsample(sim > tau[None, None, :, None, None], f)
+        for m in MASKS:
+            inter, union = intersection_union(pred, truth.target, truth.masks[m])
+            inters[m].append(inter)
+            unions[m].append(union)
+        dots.append(dot)
+        if example is not None and drawn == 0:
+            example[method.name] = first_map(draws, f)
+        drawn += k
+        del draws, sim, pred
+    return inters, unions, dots
 
 
 def score_split(
@@ -208,45 +272,13 @@ def score_split(
     task = progress_bar.add_task(description, total=len(indices)) if progress_bar else None
     for order, i in enumerate(indices):
         x, xs, pooled = split.sample(i, factors, device)
-        seen = (xs != 0).any(dim=1)  # (1, H, W)
-        masks = {"all": seen, "unobs": seen & ~(x != 0).any(dim=1)}
-        target = torch.einsum("bdhw,qd->bqhw", xs, q_emb) > tau[None, :, None, None]
-        truth = {m: truth_counts(target, masks[m]) for m in MASKS}
-        cells = {m: masks[m].sum(dim=(-2, -1)) for m in MASKS}
-        masked = torch.cat([xs * masks[m][:, None] for m in MASKS])  # (2, D, H, W)
-        sums = {f: sum_pool(masked, f) for f in factors}
+        truth = sample_truth(x, xs, q_emb, tau, factors)
         example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
         for method in methods:
-            f = method.downsample
-            xin = pooled[f]
             total = 1 if method.deterministic else samples
-            per_map = max(1, int(xin[0].numel()) * 4)
-            chunk = max(1, min(total, MAP_BUDGET_BYTES // per_map))
-            inters = {m: [] for m in MASKS}
-            unions = {m: [] for m in MASKS}
-            dots = []
-            drawn = 0
-            while drawn < total:
-                k = min(chunk, total - drawn)
-                draws = method.draw(i, xin, drawn, k)
-                _check_draws(method.name, draws, (1, k, *xin.shape[1:]))
-                sim, dot = _scores(draws, q_emb, sums[f])  # (1, k, Q, h, w), (1, k, 2)
-                pred = upsample(sim > tau[None, None, :, None, None], f)
-                for m in MASKS:
-                    mm = masks[m][:, None, None]
-                    inters[m].append((pred & target[:, None] & mm).sum(dim=(-2, -1)))
-                    unions[m].append(((pred | target[:, None]) & mm).sum(dim=(-2, -1)))
-                dots.append(dot)
-                if example is not None and drawn == 0:
-                    example[method.name] = first_map(draws, f)
-                drawn += k
-                del draws, sim, pred
-            score = scores[method.name]
-            for j, m in enumerate(MASKS):
-                score.iou.update_counts(
-                    m, torch.cat(inters[m], dim=1), torch.cat(unions[m], dim=1), truth[m]
-                )
-                score.cosine[m].update(torch.cat(dots, dim=1)[..., j], cells[m])
+            xin = pooled[method.downsample]
+            counts = draw_counts(method, i, xin, total, truth, q_emb, tau, example)
+            scores[method.name].update(*counts, truth)
         if example is not None:
             examples.append(example)
         if progress_bar is not None:
