@@ -6,8 +6,6 @@ equal) and `help_for` gives the CLI options that set a recipe field their help."
 
 from __future__ import annotations
 
-import inspect
-import re
 import typing
 
 from pydantic import BaseModel
@@ -33,26 +31,12 @@ SECTIONS = [
 ]
 _SECTION = {prefix: cls for prefix, cls, _ in SECTIONS}
 
-# Until every field carries a `description`, a field without one falls back to its trailing
-# comment in bevbuild/recipe.py (the [model] and [train] sections).
-_COMMENT = re.compile(r"^\s+(\w+)\s*:.*?#\s*(.*)$")
-
-
-def _comments(cls: type) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for line in inspect.getsource(cls).splitlines():
-        m = _COMMENT.match(line)
-        if m:
-            out[m.group(1)] = m.group(2).strip()
-    return out
-
 
 def description(section: str, key: str) -> str:
     """The documentation of recipe option `key` of `section` ("" for the top level)."""
     cls = _SECTION[section]
     name = next(n for n, f in cls.model_fields.items() if (f.alias or n) == key)
-    text = cls.model_fields[name].description
-    return text if text is not None else _comments(cls).get(name, "")
+    return cls.model_fields[name].description or ""
 
 
 def help_for(section: str, key: str, *notes: str) -> str:

@@ -189,9 +189,12 @@ def test_recipe_fields_describe_themselves_and_the_cli_help_is_their_description
     from bevbuild import recipe as r
     from bevbuild.recipe_docs import SECTIONS, help_for
 
-    own = [cls for _, cls, _ in SECTIONS if cls not in (r.ModelSection, r.TrainConfig)]
+    sections = [cls for _, cls, _ in SECTIONS]
     missing = [
-        f"{c.__name__}.{n}" for c in own for n, f in c.model_fields.items() if not f.description
+        f"{c.__name__}.{n}"
+        for c in sections
+        for n, f in c.model_fields.items()
+        if not f.description
     ]
     assert missing == []
     assert r.ODOMETRY_METHODS == ("kiss-icp", "open3d", "gt")

@@ -6,6 +6,7 @@ from typing import Annotated
 
 import typer
 
+from ..recipe_docs import help_for
 from . import PipelineOpt, WorkspaceOpt, console, resolve
 
 ORDER = 30
@@ -46,14 +47,13 @@ def register(app: typer.Typer) -> None:
     def fit_thresholds_cmd(
         ctx: typer.Context,
         split: Annotated[
-            str | None, typer.Option("--split", help="Split to fit on (default: the recipe's).")
+            str | None, typer.Option("--split", help=help_for("thresholds", "split"))
         ] = None,
         queries: Annotated[
             str | None,
             typer.Option(
                 "--queries",
-                help="Comma-separated taxonomy terms (default: the recipe's, i.e. the paper's"
-                " six and dynamic).",
+                help=help_for("thresholds", "queries", "Comma-separated taxonomy terms"),
             ),
         ] = None,
         workspace: WorkspaceOpt = None,
