@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ..pca_colours import PcaBasis
+from ..plotting import pyplot
 
 
 def query_colors(queries: list[str]) -> np.ndarray:
@@ -58,18 +59,9 @@ def _label_rgb(label: np.ndarray, colors: np.ndarray, observed: np.ndarray) -> n
     return rgb
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def write_curves(path: Path, split: str, res: dict, results: dict) -> None:
     """Best-of-n IoU against n per query and mIoU, All and Unobs.; baselines as flat lines."""
-    plt = _plt()
+    plt = pyplot()
     n_values = results["n_values"]
     names = [*results["queries"], "mIoU"]
     cols = 4
@@ -111,7 +103,7 @@ def write_qualitative(
 ) -> None:
     """The paper's Figure 5: x, a sample x̂*, its sufficient-similarity inference, x*, and the
     inference of x* for comparison; embeddings shown by PCA projection."""
-    plt = _plt()
+    plt = pyplot()
     colors = query_colors(inputs.queries.names)
     model = results["model"]
     has_model = model in examples[0]
@@ -158,7 +150,7 @@ def write_qualitative(
 
 def write_unconditional(path: Path, maps: torch.Tensor, basis: PcaBasis) -> None:
     """The paper's Figure 6: maps generated from the prior, by PCA projection."""
-    plt = _plt()
+    plt = pyplot()
     n = len(maps)
     cols = min(4, n)
     rows = math.ceil(n / cols)

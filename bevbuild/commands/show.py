@@ -43,16 +43,15 @@ def _threshold(ws, query: str, model: str) -> tuple[float | None, str]:
 
 def render(store, index: int, out: Path, query: str | None, ws) -> Path:
     """Write the figure of sample `index` of `store` to `out`."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     from ..atomic import atomic_file
     from ..errors import BevbuildError
     from ..pca_colours import pca_rgb
+    from ..plotting import pyplot
     from ..taxonomy import Taxonomy
+
+    plt = pyplot()
 
     attrs = store.attrs
     table = store.embedding_table.astype(np.float32)

@@ -23,12 +23,10 @@ def query_slug(query: str) -> str:
 
 def write_histograms(directory, queries, hist: np.ndarray, fitted: dict) -> list:
     """One PNG per query: similarity histograms of members and non-members, τ marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from ..atomic import atomic_dir
+    from ..plotting import pyplot
+
+    plt = pyplot()
 
     edges = np.linspace(-1.0, 1.0, HIST_BINS + 1)
     centres = (edges[:-1] + edges[1:]) / 2
