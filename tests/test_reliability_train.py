@@ -1,6 +1,6 @@
 """Training never loses a model: a fresh run that crashes or is interrupted leaves the old
 one whole; damaged checkpoints and a resume with nothing to resume are one-line errors;
-Ctrl-C says how to go on (issue 18, items 1, 8, 9)."""
+Ctrl-C says how to go on."""
 
 from __future__ import annotations
 

@@ -263,6 +263,49 @@ class _Saver:
         plot_curves(self.log_path, self.work / "curves.png", title=title)
 
 
+class _Step:
+    """One optimisation step on a batch: the loss under autocast, the gradients (averaged over
+    the processes under DDP), the clipped norm, and what every process agrees on."""
+
+    def __init__(self, saver: _Saver, seed: int):
+        cfg, procs, dev = saver.cfg, saver.procs, saver.dev
+        self.cfg, self.procs, self.dev, self.seed = cfg, procs, dev, seed
+        self.model, self.opt = saver.model, saver.opt
+        self.params = [p for p in self.model.parameters() if p.requires_grad]
+        # The latents' noise: the whole batch's from a generator seeded by (seed, step), of
+        # which this process keeps its rows (see BatchNoise).
+        self.noise_gen = torch.Generator(device=dev)
+        self.rows_from = procs.rank * (cfg.batch_size // procs.world)
+        self.objective, self.batch_mean = distributed_objective(procs, dev, self.model)
+
+    def gradients(self, step: int, present, future, stop_code: int):
+        """The loss terms of the whole batch (floats), the gradient norm, the agreed stop
+        code, and the step's lr and KL weight; the update is left to `update`."""
+        cfg, opt = self.cfg, self.opt
+        lr = lr_at(cfg, step)
+        for group in opt.param_groups:
+            group["lr"] = lr
+        kl_w = kl_weight_at(cfg, step)
+        self.noise_gen.manual_seed(step_seed(self.seed, step))
+        noise = BatchNoise(self.noise_gen, cfg.batch_size, self.rows_from)
+        self.model.train()
+        with autocast(self.dev):
+            terms = self.objective(present, future, kl_w, noise, self.batch_mean)
+        opt.zero_grad(set_to_none=True)
+        terms.loss.backward()  # under DDP: the gradients averaged over the processes
+        grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip, foreach=True))
+        # The whole batch's loss terms; rank 0's gradient norm and time-budget decision,
+        # so that every process skips, and stops, at the same step.
+        values, grad_norm, stop = agree(self.procs, self.dev, terms, grad_norm, stop_code)
+        return values, grad_norm, stop, lr, kl_w
+
+    def skips(self, values: dict, grad_norm: float) -> bool:
+        """VDVAE's guard: no update when the loss or the norm is not finite, or the norm is at
+        least the skip threshold."""
+        loss_ok = math.isfinite(values["loss"])
+        return not (loss_ok and math.isfinite(grad_norm) and grad_norm < self.cfg.skip_threshold)
+
+
 def _train_steps(
     saver: _Saver,
     dataset,
@@ -281,14 +324,9 @@ def _train_steps(
     model, opt = saver.model, saver.opt
     sampler = StepBatches(len(dataset), cfg.batch_size, seed, state.step, procs.rank, procs.world)
     loader = step_loader(dataset, sampler, workers, dev, seed)
-    # The latents' noise: the whole batch's from a generator seeded by (seed, step), of
-    # which this process keeps its rows (see BatchNoise).
-    noise_gen = torch.Generator(device=dev)
-    rows_from = procs.rank * (cfg.batch_size // procs.world)
-    objective, batch_mean = distributed_objective(procs, dev, model)
+    step = _Step(saver, seed)
     threads_before = use_cpu_threads(dev, cfg.cpu_threads)
     bar, task = progress_bar(progress and procs.main, target, state.step)
-    params = [p for p in model.parameters() if p.requires_grad]
     averager = EMA(saver.ema, model, cfg.ema_rate)
     t_last = time.monotonic()
     stop = 0
@@ -302,25 +340,10 @@ def _train_steps(
             present, future = next(batches)
             present = present.to(dev, non_blocking=True)
             future = future.to(dev, non_blocking=True)
-            lr = lr_at(cfg, state.step)
-            for group in opt.param_groups:
-                group["lr"] = lr
-            kl_w = kl_weight_at(cfg, state.step)
-            noise_gen.manual_seed(step_seed(seed, state.step))
-            noise = BatchNoise(noise_gen, cfg.batch_size, rows_from)
-            model.train()
-            with autocast(dev):
-                terms = objective(present, future, kl_w, noise, batch_mean)
-            opt.zero_grad(set_to_none=True)
-            terms.loss.backward()  # under DDP: the gradients averaged over the processes
-            grad_norm = float(torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip, foreach=True))
-            # The whole batch's loss terms; rank 0's gradient norm and time-budget decision,
-            # so that every process skips, and stops, at the same step.
-            values, grad_norm, stop = agree(
-                procs, dev, terms, grad_norm, ctrl_c.stop_code(deadline)
+            values, grad_norm, stop, lr, kl_w = step.gradients(
+                state.step, present, future, ctrl_c.stop_code(deadline)
             )
-            loss_ok = math.isfinite(values["loss"])
-            skipped = not (loss_ok and math.isfinite(grad_norm) and grad_norm < cfg.skip_threshold)
+            skipped = step.skips(values, grad_norm)
             mutating = True
             if not skipped:
                 opt.step()
