@@ -4,6 +4,8 @@ and `validate_dataset` on valid and corrupted stores."""
 from __future__ import annotations
 
 import pickle
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -110,6 +112,19 @@ def test_round_trip_and_attributes(store_path):
     assert info["sequence"] == "s1" and info["frame"] == 30 and info["copy"] == 0
     assert store.group["present"].chunks == (1, GRID, GRID, 29)
     assert validate_dataset(path) == []
+
+
+def test_the_format_imports_no_torch(store_path):
+    """`bevbuild-bev/1` is a file format: opening, reading and validating a store need no
+    torch (the torch Dataset is `bevbuild.model.data.BevDataset`)."""
+    path, _ = store_path
+    code = (
+        "import sys; from bevbuild.dataset import open_dataset, validate_dataset; "
+        f"store = open_dataset({str(path)!r}); store.embeddings(0); "
+        f"assert validate_dataset({str(path)!r}) == []; print('torch' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
 
 
 def test_dense_items_are_normalised_mean_of_class_embeddings(store_path):
