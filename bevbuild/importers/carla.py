@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import BevbuildError
 from ..world.tags import GROUND_TAGS
 from .ply import read_ply
-from .source import SourceFrame, check_finite, numbered_files, sweep_time
+from .source import SequenceFolder, SourceFrame, check_finite, numbered_files, sweep_time
 
 # SemanticLidarDetection as CARLA lays it out in `raw_data`.
 CARLA_DTYPE = np.dtype(
@@ -230,18 +230,14 @@ def read_points(path: Path) -> dict[str, np.ndarray]:
     )
 
 
-class CarlaSequence:
+class CarlaSequence(SequenceFolder):
     """Frames of one CARLA semantic-LiDAR recording, read one point file at a time."""
 
     format = "carla"
-    taxonomy = "carla"
-    labels_folder = ""  # labels are in the point files
-    shipped_recipe: str | None = None  # pipelines/<this>.toml fits its labels
+    taxonomy = "carla"  # labels_folder "": the labels are in the point files
 
     def __init__(self, src: str | Path):
-        self.src = Path(src)
-        self.name = self.src.resolve().name
-        self.warnings: list[str] = []
+        super().__init__(src)
         self.labelled = True
         folder = self.src / "lidar" if (self.src / "lidar").is_dir() else self.src
         self.frames, self.files = numbered_files(folder, POINT_SUFFIXES)

@@ -20,7 +20,14 @@ import numpy as np
 
 from ..errors import BevbuildError
 from ..log_checks import pose_faults
-from .source import SourceFrame, check_finite, numbered_files, read_number_rows, sweep_time
+from .source import (
+    SequenceFolder,
+    SourceFrame,
+    check_finite,
+    numbered_files,
+    read_number_rows,
+    sweep_time,
+)
 
 # The Velodyne HDL-64E S2 of the KITTI car (Geiger et al., IJRR 2013): 64 beams from +2° to
 # -24.9°, 120 m range, 10 Hz, mounted 1.73 m above the road. KITTI odometry scans are already
@@ -73,18 +80,16 @@ def camera_to_lidar_poses(camera_poses: np.ndarray, tr: np.ndarray) -> np.ndarra
     return np.linalg.inv(tr) @ p @ tr
 
 
-class SemanticKittiSequence:
+class SemanticKittiSequence(SequenceFolder):
     """Frames of one SemanticKITTI sequence folder, read one scan at a time."""
 
     format = "semantickitti"
     taxonomy = "semantickitti"
-    labels_folder = "labels"  # where label files are, for messages
-    shipped_recipe: str | None = "semantickitti"  # pipelines/<this>.toml fits its labels
+    labels_folder = "labels"
+    shipped_recipe = "semantickitti"
 
     def __init__(self, src: str | Path):
-        self.src = Path(src)
-        self.name = self.src.resolve().name
-        self.warnings: list[str] = []
+        super().__init__(src)
         self.sensor = dict(KITTI_SENSOR)
         velodyne = self.src / "velodyne"
         if not velodyne.is_dir():

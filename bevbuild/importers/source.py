@@ -17,6 +17,25 @@ import numpy as np
 from ..errors import BevbuildError
 
 
+class SequenceFolder:
+    """An importer's base: one recorded sequence folder, read one frame at a time.
+
+    A subclass sets the class attributes below and, when constructed, checks the layout and
+    sets `sensor` (the log's sensor description), `labelled`, `times` (seconds per frame) and
+    any `warnings`; the import stage reads those, `len()`, `[i]` and `describe()` (provenance
+    for the log's meta.json)."""
+
+    format: str  # its name in the registry of formats (bevbuild/log_sources.py)
+    taxonomy: str  # the taxonomy its label ids are in
+    labels_folder = ""  # where its labels are, under the sequence folder (for messages)
+    shipped_recipe: str | None = None  # pipelines/<this>.toml fits its labels
+
+    def __init__(self, src: str | Path):
+        self.src = Path(src)
+        self.name = self.src.resolve().name
+        self.warnings: list[str] = []
+
+
 @dataclass
 class SourceFrame:
     """One sweep, converted: sensor frame x forward, y left, z up (right-handed), metres."""
