@@ -1,5 +1,5 @@
 """Fixtures of the model/train tests: synthetic street scenes as per-cell class counts, an
-in-memory dataset shaped like `bevbuild.dataset.BevDataset`, and `bevbuild-bev/1` stores.
+in-memory dataset shaped like `bevbuild.model.data.BevDataset`, and `bevbuild-bev/1` stores.
 
 A scene: the ego drives up a road through the centre of the grid (heading up). The road has
 a dashed centre marking and sidewalks; the blocks beside it are buildings, vegetation or
