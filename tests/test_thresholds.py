@@ -17,7 +17,12 @@ from sklearn.linear_model import LogisticRegression
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
 from bevbuild.taxonomy import Taxonomy
-from bevbuild.thresholds import Reservoir, fit_logistic_threshold, fit_thresholds
+from bevbuild.thresholds import (
+    HASHED_SECTIONS,
+    Reservoir,
+    fit_logistic_threshold,
+    fit_thresholds,
+)
 
 # CARLA rows whose three levels contain the query (Appendix A), written out by hand so the
 # test does not reuse Taxonomy.membership.
@@ -119,6 +124,17 @@ def test_member_fraction_decides_which_cells_are_members(tmp_path):
         _, member = _independent_cells(counts, "road marking", fraction)
         assert result["queries"]["road marking"]["n_pos"] == member.sum()
         assert result["member_fraction"] == fraction
+
+
+def test_recipe_hash_covers_the_hashed_sections_only(tmp_path):
+    ws = bench_make_workspace(tmp_path)
+    cfg = {"queries": ["road"], "max_per_class": 300}
+    recipe = bench_recipe(thresholds=cfg)
+    result = fit_thresholds(ws, recipe, progress=False)
+    assert HASHED_SECTIONS == ("thresholds", "seed", "taxonomy", "embeddings")
+    assert result["recipe_hash"] == recipe.section_hash(*HASHED_SECTIONS)
+    other = bench_recipe(thresholds=cfg, benchmark={"samples": 3})  # a section not hashed
+    assert other.section_hash(*HASHED_SECTIONS) == result["recipe_hash"]
 
 
 def test_reservoir_keeps_the_smallest_keys_of_the_stream():
