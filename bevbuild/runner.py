@@ -301,64 +301,78 @@ def run(
     """Run the stages in order, from `start` to `until` (or `only` those named), skipping
     current ones unless `force`. Returns what happened to each stage."""
     log = log or (lambda _msg: None)
+    stages = _selected(start, until, only)
+    hashes = content_hashes(ws)
+    results = []
+    for stage in stages:
+        if not stage.enabled(ws, recipe):
+            log(f"[dim]{stage.name}: not needed (logs were imported)[/]")
+            results.append(StageResult(stage.name, "disabled"))
+        elif not force and is_current(stage, ws, recipe, hashes):
+            hashes.save()
+            log(f"[dim]{stage.name}: up to date, skipped[/]")
+            results.append(StageResult(stage.name, "skipped"))
+        else:
+            results.append(_run_stage(stage, ws, recipe, force, progress, hashes, log))
+    return results
+
+
+def _selected(start: str | None, until: str | None, only: list[str] | None) -> list[Stage]:
+    """The stages from `start` to `until`, or `only` those named; an unknown name is an error."""
     for name in [*(only or []), *(s for s in (start, until) if s)]:
         if name not in STAGE_NAMES:
             raise BevbuildError(f"no stage {name!r} (stages: {', '.join(STAGE_NAMES)})")
     stages = STAGES[
         STAGE_NAMES.index(start) if start else 0 : STAGE_NAMES.index(until) + 1 if until else None
     ]
-    if only:
-        stages = [s for s in stages if s.name in only]
-    results = []
-    hashes = content_hashes(ws)
-    for stage in stages:
-        if not stage.enabled(ws, recipe):
-            log(f"[dim]{stage.name}: not needed (logs were imported)[/]")
-            results.append(StageResult(stage.name, "disabled"))
-            continue
-        if not force and is_current(stage, ws, recipe, hashes):
-            hashes.save()
-            log(f"[dim]{stage.name}: up to date, skipped[/]")
-            results.append(StageResult(stage.name, "skipped"))
-            continue
-        before = stage.state(ws, recipe, hashes)
-        started = stamps_dir(ws) / f"{stage.name}.started.json"
-        resume = not force  # keep complete per-sequence work (logs, a model's checkpoint)
-        if stage.name == "train":
-            # Continue an interrupted training run of the same recipe on the same data.
-            # (Only the interrupted run's own checkpoint: a finished model there may be of
-            # the recipe before, and a changed recipe trains afresh.)
-            from .model.checkpoint import checkpoint_path, staging_dir
+    return [s for s in stages if s.name in only] if only else stages
 
-            prev = _read(started)
-            resume = (
-                not force
-                and prev is not None
-                and checkpoint_path(staging_dir(ws.model(recipe.model.name))).is_file()
-                and all(prev.get(k) == before[k] for k in ("sections", "inputs"))
-            )
-        _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})
-        (stamps_dir(ws) / f"{stage.name}.json").unlink(missing_ok=True)
-        resumed = resume and stage.name == "train"
-        verb = "resuming" if resumed else "running"
-        log(f"[bold]{stage.name}[/]: {verb} `bevbuild {stage.command}`")
-        t0 = time.perf_counter()
-        made = stage.run(ws, recipe, resume, progress, hashes)
-        seconds = time.perf_counter() - t0
-        after = stage.state(ws, recipe, hashes)
-        _write_stamp(
-            stamps_dir(ws) / f"{stage.name}.json",
-            {
-                **after,
-                "sections_of": list(stage.sections),
-                "seconds": round(seconds, 3),
-                "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            },
-        )
-        started.unlink(missing_ok=True)
-        hashes.save()
-        splits = made if stage.name == "accumulate" else None
-        built = f" (splits built: {', '.join(splits) or 'none'})" if splits is not None else ""
-        log(f"{stage.name}: done in {seconds:.1f} s{built}")
-        results.append(StageResult(stage.name, "ran", seconds, resumed, splits))
-    return results
+
+def _resume_training(ws, recipe, force: bool, started: Path, before: dict) -> bool:
+    """Whether to continue an interrupted training run of the same recipe on the same data.
+
+    Only the interrupted run's own checkpoint: a finished model there may be of the recipe
+    before, and a changed recipe trains afresh."""
+    from .model.checkpoint import checkpoint_path, staging_dir
+
+    prev = _read(started)
+    return (
+        not force
+        and prev is not None
+        and checkpoint_path(staging_dir(ws.model(recipe.model.name))).is_file()
+        and all(prev.get(k) == before[k] for k in ("sections", "inputs"))
+    )
+
+
+def _run_stage(stage: Stage, ws, recipe, force, progress, hashes, log) -> StageResult:
+    """Run one stage between its two stamps: `<stage>.started.json` before (what it starts
+    from), `<stage>.json` once it finished (what it made)."""
+    before = stage.state(ws, recipe, hashes)
+    started = stamps_dir(ws) / f"{stage.name}.started.json"
+    resume = not force  # keep complete per-sequence work (logs, a model's checkpoint)
+    if stage.name == "train":
+        resume = _resume_training(ws, recipe, force, started, before)
+    _write_stamp(started, {k: before[k] for k in ("sections", "inputs")})
+    (stamps_dir(ws) / f"{stage.name}.json").unlink(missing_ok=True)
+    resumed = resume and stage.name == "train"
+    verb = "resuming" if resumed else "running"
+    log(f"[bold]{stage.name}[/]: {verb} `bevbuild {stage.command}`")
+    t0 = time.perf_counter()
+    made = stage.run(ws, recipe, resume, progress, hashes)
+    seconds = time.perf_counter() - t0
+    after = stage.state(ws, recipe, hashes)
+    _write_stamp(
+        stamps_dir(ws) / f"{stage.name}.json",
+        {
+            **after,
+            "sections_of": list(stage.sections),
+            "seconds": round(seconds, 3),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        },
+    )
+    started.unlink(missing_ok=True)
+    hashes.save()
+    splits = made if stage.name == "accumulate" else None
+    built = f" (splits built: {', '.join(splits) or 'none'})" if splits is not None else ""
+    log(f"{stage.name}: done in {seconds:.1f} s{built}")
+    return StageResult(stage.name, "ran", seconds, resumed, splits)
