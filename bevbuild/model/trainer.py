@@ -141,7 +141,7 @@ def _fit(
     model, ema, opt = _build(cfg, dataset, dev, fresh=ckpt is None)
     state = TrainState() if ckpt is None else _restore(ckpt, source, model, ema, opt)
     if procs.main:
-        _start_log(work / "log.jsonl", source if ckpt is not None else None, state.step)
+        _start_log(work / "log.jsonl", source, state.step)
         if recipe is not None:
             recipe.write_resolved(work)
 
