@@ -427,3 +427,20 @@ def test_class_balanced_loss_is_the_weighted_mean_of_the_cosine_distance():
 def test_class_balance_needs_counts_maps():
     with pytest.raises(ValueError, match="counts dataset"):
         HVAE(TINY.replace(class_balance=0.5))
+
+
+def test_sampling_loads_no_training_code():
+    """The predictor (and what `bevbuild benchmark` imports of the model) needs the device
+    helpers, not the training loop or torchrun's set-up."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import bevbuild.model.predictor, bevbuild.model.head; "
+        "print(sorted(m for m in sys.modules if m.startswith('bevbuild.model.')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    loaded = out.stdout.strip()
+    assert "bevbuild.model.device" in loaded
+    for training in ("trainer", "ddp", "train", "ema", "schedule", "stopping", "rng"):
+        assert f"'bevbuild.model.{training}'" not in loaded
