@@ -288,6 +288,10 @@ class Recipe(Section):
     def eval_splits(self) -> list[str]:
         return [s for s in self.splits if s != "train"]
 
+    def benchmark_splits(self) -> list[str]:
+        """The splits `benchmark` scores: `[benchmark] splits`, else every split but train."""
+        return list(self.benchmark.splits or self.eval_splits())
+
     def dump(self) -> dict:
         return self.model_dump(mode="json", by_alias=True, exclude_none=True)
 

@@ -164,7 +164,7 @@ def output_folders(ws, recipe) -> list[Path]:
 
 
 def _eval_datasets(ws, recipe) -> list[Path]:
-    return [ws.dataset(s) for s in (recipe.benchmark.splits or recipe.eval_splits())]
+    return [ws.dataset(s) for s in recipe.benchmark_splits()]
 
 
 # The recipe sections each stage's stamp hashes (`Stage.sections`): what changes the stage's

@@ -62,6 +62,12 @@ def embed_texts(texts: list[str], model: str = DEFAULT_MODEL, st_model=None) -> 
     return l2_normalise(np.asarray(emb, dtype=np.float32))
 
 
+def rows_of(lookup: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """Row index in `classes` of each (non-negative) label id through `Taxonomy.label_lookup()`;
+    -1 where the id is not a class, ids past the table included (they read its last entry)."""
+    return lookup[np.minimum(labels, len(lookup) - 1)]
+
+
 @dataclass(frozen=True)
 class TaxonomyClass:
     id: int
@@ -231,6 +237,11 @@ class Taxonomy:
 
     def known(self, labels: np.ndarray) -> np.ndarray:
         return self.index_of(labels) >= 0
+
+    def label_lookup(self) -> np.ndarray:
+        """The table `rows_of` reads: row index of each label id 0..max+1 (-1: not a class).
+        Built once per task; cheaper per sweep than `index_of`."""
+        return self.index_of(np.arange(int(self.ids.max()) + 2))
 
     def membership(self, query: str) -> np.ndarray:
         """(C,) bool: classes of which `query` is one of the three levels."""

@@ -231,7 +231,7 @@ def test_check_writable_probes_and_leaves_nothing(tmp_path):
 
 
 def test_ctrl_c_releases_the_lock(ws, recipe, capsys, monkeypatch):
-    import bevbuild.thresholds as th
+    import bevbuild.thresholds.stage as th
 
     def interrupt(*args, **kwargs):
         raise KeyboardInterrupt

@@ -68,7 +68,7 @@ def test_a_changed_input_or_a_removed_output_reruns_the_stage(ws):
 
 
 def test_an_interrupted_stage_leaves_no_stamp_and_runs_again(ws, monkeypatch):
-    import bevbuild.thresholds as th
+    import bevbuild.thresholds.stage as th
 
     recipe = bench_recipe(thresholds=CFG)
 

@@ -20,6 +20,8 @@ import sys
 
 import numpy as np
 
+from ..taxonomy import rows_of
+
 GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-ground"
 
 
@@ -84,7 +86,7 @@ def registration_mask(tax, lookup: np.ndarray | None):
 
     def select(frame) -> np.ndarray:
         if lookup is not None:
-            rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+            rows = rows_of(lookup, frame.label)
             return (rows < 0) | ~ground[np.maximum(rows, 0)]
         return ~ground[(frame.embedding.astype(np.float32) @ table.T).argmax(axis=1)]
 

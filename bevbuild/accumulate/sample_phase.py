@@ -97,7 +97,7 @@ def split_jobs(split, recipe, tax, mode, logs: Path, store: Path, windows, dynam
     span = cfg.grid_size * cfg.resolution_m
     copies = 1 + (cfg.augment.copies if split == "train" else 0)
     grid = Grid(cfg.grid_size, cfg.resolution_m, fine_cell(cfg, mode))
-    lookup = tax.index_of(np.arange(int(tax.ids.max()) + 2))
+    lookup = tax.label_lookup()
     query = tax.query_embedding("dynamic")
     jobs: list[AccumulateJob] = []
     offset = 0

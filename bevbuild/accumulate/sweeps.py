@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..taxonomy import rows_of
 from .bev import FineMap
 from .jobs import SweepFilter
 from .odometry import deskew_points
@@ -22,7 +23,7 @@ def sweep_map(
     label = emb = None
     if points.mode == "counts":
         lookup = points.lookup
-        rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+        rows = rows_of(lookup, frame.label)
         keep &= rows >= 0
         keep[keep] = np.asarray(points.keep)[rows[keep]]
         label = rows[keep]

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from ..taxonomy import rows_of
 from .bev import FineMap
 from .binning import bin_sample
 from .dynamic import fit_dynamic
@@ -45,7 +46,7 @@ def odometry_task(job: OdometryJob, report: Report | None = None) -> dict[str, A
     mount = mount_height(reader.meta, first)
     rng_max = max_range(reader.meta, first)
     tax = Taxonomy.load(job.taxonomy, job.embeddings)
-    lookup = tax.index_of(np.arange(int(tax.ids.max()) + 2))
+    lookup = tax.label_lookup()
     if reader.embedding_dim is not None:
         lookup = None
     select = registration_mask(tax, lookup)
@@ -53,7 +54,7 @@ def odometry_task(job: OdometryJob, report: Report | None = None) -> dict[str, A
 
     def count(frame) -> None:
         if hist is not None:
-            rows = lookup[np.minimum(frame.label, len(lookup) - 1)]
+            rows = rows_of(lookup, frame.label)
             _check_labels(reader, frame.frame, frame.label, rows, tax)
             hist[:] += np.bincount(rows, minlength=len(hist))
         if report is not None:
@@ -114,7 +115,7 @@ def _label_histogram(reader, lookup: np.ndarray, hist: np.ndarray, tax) -> None:
     frame_of = {rg: frame for frame, rg in reader._row_group_of.items()}
     for rg in range(pf.metadata.num_row_groups):
         labels = pf.read_row_group(rg, columns=["label"]).column("label").to_numpy()
-        rows = lookup[np.minimum(labels, len(lookup) - 1)]
+        rows = rows_of(lookup, labels)
         _check_labels(reader, frame_of.get(rg, -1), labels, rows, tax)
         hist += np.bincount(rows, minlength=len(hist))
 

@@ -14,8 +14,8 @@ from ..errors import BevbuildError
 
 
 def evaluation_splits(recipe) -> list[str]:
-    """The splits `benchmark` scores: `[benchmark] splits`, else every split but train."""
-    return list(recipe.benchmark.splits or recipe.eval_splits())
+    """The splits `benchmark` scores (`Recipe.benchmark_splits`)."""
+    return recipe.benchmark_splits()
 
 
 def evenly_spaced(n: int, limit: int | None) -> list[int]:

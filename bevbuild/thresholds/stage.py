@@ -8,6 +8,7 @@ import numpy as np
 
 from ..errors import BevbuildError
 from .fit import fit_queries
+from .histograms import write_histograms
 from .inputs import read_inputs
 from .result import thresholds_result
 from .statistics import collect_statistics
@@ -46,14 +47,6 @@ def fit_thresholds(
         )
     recipe_hash = recipe.section_hash(*HASHED_SECTIONS)
     result = thresholds_result(inputs, cfg, split, recipe.seed, stats, fitted, skipped, recipe_hash)
-    _write_histograms()(ws.figures / "thresholds", inputs.queries, stats.hist, fitted)
+    write_histograms(ws.figures / "thresholds", inputs.queries, stats.hist, fitted)
     write_json(ws.thresholds, result)
     return result
-
-
-def _write_histograms():
-    """`write_histograms` as the package exports it, looked up when called: tests interrupt
-    the stage by replacing `bevbuild.thresholds.write_histograms`."""
-    from .. import thresholds
-
-    return thresholds.write_histograms
