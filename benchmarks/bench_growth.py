@@ -272,10 +272,9 @@ def table(res: dict) -> str:
 
 
 def figure(res: dict, path: Path) -> None:
-    import matplotlib
+    from bevbuild.plotting import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
     panels = (

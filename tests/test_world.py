@@ -50,10 +50,10 @@ def tiny(tmp_path, scenario="racetrack", seed=5, frames=12, sensor=TINY, name=No
 
 
 def test_the_world_tags_are_the_ids_of_the_carla_table():
-    """world/tags.py, the code's one spelling of CARLA's tag ids, agrees with
+    """bevbuild/carla_tags.py, the code's one spelling of CARLA's tag ids, agrees with
     taxonomy/carla.toml name by name (the CARLA importer reads its ground tags from there)."""
+    from bevbuild import carla_tags as tags
     from bevbuild.importers import carla as carla_importer
-    from bevbuild.world import tags
 
     names = [n for n in vars(tags) if n.isupper() and isinstance(getattr(tags, n), int)]
     assert len(names) == 19
@@ -617,11 +617,11 @@ def _up_facing(mesh, label: int) -> np.ndarray:
 def test_highways_carry_structure_and_runs_have_thickness():
     """A highway's static world has delineators, lights, signs and a gantry or an overpass;
     its guard rails and walls are slabs (their tops have area: about length × thickness)."""
+    from bevbuild.carla_tags import BRIDGE, GUARD_RAIL, POLE, TRAFFIC_SIGN, WALL
     from bevbuild.world.furniture import RUN_THICKNESS
     from bevbuild.world.ground import Ground
     from bevbuild.world.roads import build_layout
     from bevbuild.world.scene import build_static_world
-    from bevbuild.world.tags import BRIDGE, GUARD_RAIL, POLE, TRAFFIC_SIGN, WALL
 
     for seed in (5, 102):
         layout = build_layout("highway", seed, 60.0, 120.0)

@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..carla_tags import GROUND_TAGS
 from ..errors import BevbuildError
-from ..world.tags import GROUND_TAGS
 from .ply import read_ply
 from .source import SequenceFolder, SourceFrame, check_finite, numbered_files, sweep_time
 

@@ -47,13 +47,11 @@ def write_topdown(
     title: str,
 ) -> None:
     """Render the labelled map with the ego path and a legend of the classes present."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Patch
-
     from ..atomic import atomic_file
+    from ..plotting import pyplot
+
+    plt = pyplot()
+    from matplotlib.patches import Patch
 
     labels, _ = topdown_labels(mesh, extent)
     rgb = colors[np.clip(labels, 0, len(colors) - 1)].copy()

@@ -8,11 +8,11 @@ import math
 
 import numpy as np
 
+from ..carla_tags import BRIDGE, GUARD_RAIL, POLE, TRAFFIC_SIGN, WALL
 from .builder import WorldBuilder
 from .furniture import poles, scatter_trees, signs, street_lights, vertical_run
 from .layout import Edge
 from .primitives import boxes
-from .tags import BRIDGE, GUARD_RAIL, POLE, TRAFFIC_SIGN, WALL
 from .verges import verge
 
 

@@ -8,6 +8,18 @@ import math
 
 import numpy as np
 
+from ..carla_tags import (
+    CAR,
+    FENCE,
+    POLE,
+    ROAD_MARKING,
+    SIDEWALK,
+    STATIC,
+    TRAFFIC_LIGHT,
+    TRUCK,
+    VEGETATION,
+    WALL,
+)
 from .bodies import VEHICLE_SIZE, vehicle_template
 from .builder import WorldBuilder
 from .furniture import (
@@ -26,18 +38,6 @@ from .layout import DIRS, OPPOSITE, Edge
 from .occupancy import rect_points
 from .primitives import boxes, strip_triangles
 from .surfaces import CURB_HEIGHT, MARKING_LIFT, TERRAIN_DROP, patch
-from .tags import (
-    CAR,
-    FENCE,
-    POLE,
-    ROAD_MARKING,
-    SIDEWALK,
-    STATIC,
-    TRAFFIC_LIGHT,
-    TRUCK,
-    VEGETATION,
-    WALL,
-)
 
 # street furniture: (label, length, width, height, distance from the curb or None for
 # the back of the sidewalk)

@@ -21,6 +21,7 @@ import math
 
 import numpy as np
 
+from ..carla_tags import BUS, CAR, PEDESTRIAN, TRUCK
 from .ground import Ground
 from .lanes import lane_points, lane_radius
 from .layout import RoadLayout
@@ -28,7 +29,6 @@ from .lidar import DynamicObjects
 from .pedestrians import Pedestrians
 from .routes import successors
 from .surfaces import CURB_HEIGHT
-from .tags import BUS, CAR, PEDESTRIAN, TRUCK
 from .vehicles import Car, NearRoad
 
 SIDEWALK_LIFT = CURB_HEIGHT

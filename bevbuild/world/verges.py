@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..carla_tags import BUILDING, FENCE, WALL
 from .builder import WorldBuilder
 from .furniture import (
     buildings_along,
@@ -20,7 +21,6 @@ from .furniture import (
 from .lanes import lane_points
 from .layout import Edge
 from .occupancy import runs
-from .tags import BUILDING, FENCE, WALL
 
 
 def verge(wb: WorldBuilder, e: Edge, rng, start: float) -> None:

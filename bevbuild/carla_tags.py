@@ -1,7 +1,8 @@
 """CARLA 0.9.15 semantic tags: the ids the world labels its surfaces and objects with.
 
 The one spelling of these ids in code; the table with their names, levels and colours is
-`taxonomy/carla.toml` (a test holds the two to the same ids). Also read by the CARLA importer.
+`taxonomy/carla.toml` (a test holds the two to the same ids). Read by the procedural world
+and by the CARLA importer: a core module, so importing it loads neither.
 """
 
 ROAD, SIDEWALK, BUILDING, WALL, FENCE, POLE, TRAFFIC_LIGHT, TRAFFIC_SIGN = 1, 2, 3, 4, 5, 6, 7, 8
