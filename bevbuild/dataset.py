@@ -15,6 +15,9 @@ Attributes: `format`, `mode` ("counts" | "dense"), `grid_size`, `resolution_m`, 
 
 The cell embedding of a counts store is the paper's normalised mean of its points' h*:
 normalise(counts @ E). docs/formats.md is the full description.
+
+A format, so no torch here: the torch Dataset the model trains on is
+`bevbuild.model.data.BevDataset`.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from .cell_embedding import counts_to_embedding, gram, l2_normalise, normalised_counts
+from .cell_embedding import counts_to_embedding
 from .errors import BevbuildError
 
 FORMAT = "bevbuild-bev/1"
@@ -376,95 +379,6 @@ def downsample_sum(maps: np.ndarray, factor: int) -> np.ndarray:
         return maps
     h, w, k = maps.shape
     return maps.reshape(h // factor, factor, w // factor, factor, k).sum(axis=(1, 3))
-
-
-def _make_torch_dataset():
-    import torch
-    from torch.utils.data import Dataset
-
-    class BevDataset(Dataset):
-        """A torch Dataset over a `bevbuild-bev/1` store: `ds[i] -> (present, future)` float32.
-
-        - mode "dense": (D, H/f, W/f) = normalise(counts @ E) per cell, zero where unobserved.
-        - mode "counts": (C, H/f, W/f) = counts / |counts @ E| per cell (zero where
-          unobserved), so einsum("chw,cd->dhw", x, E) is the dense map exactly.
-        - downsample f: counts (or embeddings, for a dense store) summed over f x f blocks
-          before normalising.
-        The store is opened lazily in each process, so DataLoader workers can fork or spawn.
-        """
-
-        def __init__(self, path: str | Path, downsample: int = 1, mode: str = "dense"):
-            self.path = Path(path)
-            store = open_dataset(self.path)
-            if mode not in MODES:
-                raise BevbuildError(f"mode must be one of {MODES}, got {mode!r}", self.path)
-            if mode == "counts" and store.mode != "counts":
-                raise BevbuildError(
-                    "counts mode needs a counts dataset (this one is open-vocabulary)", self.path
-                )
-            grid = store.grid_size
-            if downsample < 1 or grid % downsample:
-                raise BevbuildError(
-                    f"downsample {downsample} does not divide the grid size {grid}", self.path
-                )
-            self.mode = mode
-            self.downsample = int(downsample)
-            self.attrs = store.attrs
-            self._table = store.embedding_table.astype(np.float32)
-            self._gram = gram(self._table)
-            self.embedding_table = torch.from_numpy(self._table.copy())
-            self.dim = int(self._table.shape[1])
-            self.num_classes = int(self._table.shape[0])
-            self.grid_size = grid // self.downsample
-            self._len = len(store)
-            self._store: BevStore | None = None
-
-        def __len__(self) -> int:
-            return self._len
-
-        def __getstate__(self):
-            state = self.__dict__.copy()
-            state["_store"] = None
-            return state
-
-        def _maps(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-            if self._store is None:
-                self._store = open_dataset(self.path)
-            store = self._store
-            raw = store.raw_maps(i)
-            return tuple(downsample_sum(m.astype(np.float32), self.downsample) for m in raw)
-
-        def _convert(self, m: np.ndarray) -> np.ndarray:
-            if self.mode == "counts":
-                out = normalised_counts(m, self._gram)  # the D-dim map is never formed
-            elif self.attrs.get("mode") == "counts":
-                out = counts_to_embedding(m, self._table)
-            else:
-                out = l2_normalise(m)
-            return np.ascontiguousarray(out.transpose(2, 0, 1))
-
-        def __getitem__(self, i: int):
-            if not -self._len <= i < self._len:
-                raise IndexError(i)
-            present, future = self._maps(int(i))
-            return (
-                torch.from_numpy(self._convert(present)),
-                torch.from_numpy(self._convert(future)),
-            )
-
-    BevDataset.__module__ = __name__
-    BevDataset.__qualname__ = "BevDataset"
-    return BevDataset
-
-
-def __getattr__(name: str):
-    # torch is imported only when the Dataset class is first used (`bevbuild validate` and
-    # `bevbuild show` stay light).
-    if name == "BevDataset":
-        cls = _make_torch_dataset()
-        globals()["BevDataset"] = cls
-        return cls
-    raise AttributeError(name)
 
 
 # ---- validation ----------------------------------------------------------------------------
