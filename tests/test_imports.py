@@ -124,3 +124,18 @@ def test_no_import_cycle_among_the_package_modules():
     new = [c for c in cycles if c not in KNOWN]
     assert not new, "import cycles: " + "; ".join(" <-> ".join(c) for c in new)
     assert [c for c in KNOWN if c not in cycles] == [], "a known cycle is gone: drop it from KNOWN"
+
+
+def test_every_package_init_only_re_exports():
+    """A package's `__init__.py` holds its docstring, imports and `__all__` (and the top
+    package its `__version__`): the work lives in modules named for it."""
+    allowed = {"__all__", "__version__"}
+    for path in PACKAGE.rglob("__init__.py"):
+        for i, node in enumerate(ast.parse(path.read_text()).body):
+            docstring = (
+                i == 0 and isinstance(node, ast.Expr) and isinstance(node.value, ast.Constant)
+            )
+            names = [t.id for t in getattr(node, "targets", []) if isinstance(t, ast.Name)]
+            ok = isinstance(node, ast.Import | ast.ImportFrom) or docstring
+            ok = ok or (isinstance(node, ast.Assign) and set(names) <= allowed and names)
+            assert ok, f"{path}:{node.lineno}: {type(node).__name__} in a package __init__"

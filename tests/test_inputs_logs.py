@@ -9,8 +9,8 @@ import json
 import numpy as np
 import pyarrow as pa
 import pytest
-from _fixtures_import import make_kitti_layout
-from _fixtures_inputs import (
+from fixtures.importing import make_kitti_layout
+from fixtures.inputs import (
     inputs_rewrite_frames,
     inputs_rewrite_points,
     inputs_set_column,

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _fixtures_inputs import INPUTS_SEQUENCE, inputs_workspace
+from fixtures.inputs import INPUTS_SEQUENCE, inputs_workspace
 
 from bevbuild.cli import main
 from bevbuild.npz_tree import NotATree, read_tree, write_tree

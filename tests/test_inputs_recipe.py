@@ -5,8 +5,8 @@ bev/ (no `.partial`)."""
 from __future__ import annotations
 
 import pytest
-from _fixtures_accumulate import acc_recipe_dict, acc_write_recipe
-from _fixtures_inputs import inputs_workspace
+from fixtures.accumulate import acc_recipe_dict, acc_write_recipe
+from fixtures.inputs import inputs_workspace
 
 from bevbuild.accumulate.memory import check_fits, task_bytes
 from bevbuild.cli import main

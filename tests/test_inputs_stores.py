@@ -9,12 +9,13 @@ import shutil
 import numpy as np
 import pytest
 import zarr
-from _fixtures_bench import bench_make_workspace
-from _fixtures_model import model_recipe
+from fixtures.bench import bench_make_workspace
+from fixtures.model import model_recipe
 
 from bevbuild.cli import main
-from bevbuild.dataset import BevDataset, validate_dataset
+from bevbuild.dataset import validate_dataset
 from bevbuild.errors import BevbuildError
+from bevbuild.model.data import BevDataset
 
 N = 4  # samples of the damaged store
 

@@ -1,5 +1,5 @@
 """What the CLI prints reaches a log whole: rich tables are not cut at 80 columns when the
-output is not a terminal (issue 18, "Also")."""
+output is not a terminal."""
 
 from __future__ import annotations
 

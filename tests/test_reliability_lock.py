@@ -1,5 +1,4 @@
-"""One writer per workspace, and outputs that cannot be written refused before the work
-(issue 18, items 7 and 10)."""
+"""One writer per workspace, and outputs that cannot be written refused before the work."""
 
 from __future__ import annotations
 
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import tomli_w
-from _fixtures_bench import bench_make_workspace
+from fixtures.bench import bench_make_workspace
 
 from bevbuild import lock
 from bevbuild.cli import main

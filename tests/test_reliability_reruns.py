@@ -1,13 +1,13 @@
 """Per-split reruns: `bevbuild run` keys each output by the content of what it depends on,
 so adding an evaluation split builds that split's dataset and reruns the benchmark only,
-and touching a file reruns nothing (issue 18, item 11)."""
+and touching a file reruns nothing."""
 
 from __future__ import annotations
 
 import copy
 import os
 
-from test_runner import TINY_WORLD
+from fixtures.recipes import TINY_WORLD
 
 from bevbuild import runner
 from bevbuild.recipe import parse_recipe

@@ -7,7 +7,7 @@ import json
 import os
 
 import pytest
-from _fixtures_bench import (
+from fixtures.bench import (
     bench_copy_workspace,
     bench_make_workspace,
     bench_model_recipe,
@@ -15,6 +15,7 @@ from _fixtures_bench import (
     bench_scene_counts,
     bench_write_dataset,
 )
+from fixtures.recipes import TINY_WORLD
 
 from bevbuild import runner
 from bevbuild.cli import main
@@ -182,31 +183,6 @@ def test_run_command_prints_the_benchmark_table(bench_trained, tmp_path, capsys)
     assert rc == 0
     assert "up to date, skipped" in out and "stages run: none" in out
     assert "urban: IoU (%) best of n" in out and "mIoU" in out
-
-
-TINY_WORLD = {
-    "name": "tiny-world",
-    "splits": {"train": ["t-a"], "urban": ["t-e"]},
-    "world": {
-        "sensor": {"channels": 16, "azimuth_steps": 256, "max_range_m": 30.0},
-        "sequences": [
-            {"name": "t-a", "scenario": "town", "seed": 1, "frames": 60},
-            {"name": "t-e", "scenario": "town", "seed": 101, "frames": 50},
-        ],
-    },
-    "accumulate": {
-        "poses": "gt",
-        "grid_size": 16,
-        "resolution_m": 2.0,
-        "past_horizon_m": 5.0,
-        "future_horizon_m": 10.0,
-        "spacing_m": 2.0,
-        "augment": {"copies": 1},
-    },
-    "model": {"name": "tiny", "config": "tiny"},
-    "train": {"steps": 4},
-    "benchmark": {"samples": 2, "figures": 1},
-}
 
 
 def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(tmp_path, capsys):

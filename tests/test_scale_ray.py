@@ -1,4 +1,4 @@
-"""generate-world and accumulate at scale (issue #9): a local Ray of 2 CPUs gives the logs and
+"""generate-world and accumulate at scale: a local Ray of 2 CPUs gives the logs and
 datasets of a local run, byte for byte and array for array; a run that fails or is cut off
 leaves no corrupt dataset, and a rerun does only the sequences that are missing."""
 

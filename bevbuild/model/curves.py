@@ -47,12 +47,10 @@ def plot_curves(log_path: str | Path, out: str | Path, title: str = "") -> Path 
     records = read_log(log_path)
     if not records:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     from ..atomic import atomic_file
+    from ..plotting import pyplot
+
+    plt = pyplot()
 
     step = np.array([r["step"] for r in records], float)
     window = max(1, len(records) // 50)

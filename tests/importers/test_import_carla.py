@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from _fixtures_import import (
+from fixtures.importing import (
     carla_matrix_reference,
     import_random_scan,
     import_write_ply,

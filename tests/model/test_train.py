@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from _fixtures_model import (
+from fixtures.model import (
     model_pairs,
 )
 

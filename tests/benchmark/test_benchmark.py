@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from _fixtures_bench import (
+from fixtures.bench import (
     bench_copy_workspace,
     bench_make_workspace,
     bench_model_recipe,
@@ -303,7 +303,7 @@ def test_a_store_of_one_of_the_evaluation_splits_is_scored_on_it(scored_ws, tmp_
     """The documented flow (export-inputs --split urban, draws for urban, validate,
     benchmark --predictions) on a recipe with two evaluation splits scores urban; draws
     equal to x score exactly the `present` baseline."""
-    from _fixtures_bench import bench_scene_counts, bench_write_dataset
+    from fixtures.bench import bench_scene_counts, bench_write_dataset
 
     ws = _ws_copy(scored_ws, tmp_path)
     p, f = bench_scene_counts(3, 16, seed=7)
@@ -458,7 +458,7 @@ def test_bad_thresholds_are_one_line_errors_everywhere(scored_ws, tmp_path, caps
 def test_an_absent_query_is_null_and_results_json_is_strict(scored_ws, tmp_path):
     """Vegetation removed from the urban ground truth: absent there, null in results.json for
     every method and n, left out of mIoU, and `—` in the table."""
-    from _fixtures_bench import VEGETATION, bench_scene_counts, bench_write_dataset
+    from fixtures.bench import VEGETATION, bench_scene_counts, bench_write_dataset
 
     ws = _ws_copy(scored_ws, tmp_path)
     present, future = bench_scene_counts(4, 16, seed=7)
@@ -499,8 +499,8 @@ def test_odometry_fallback_is_warned_and_recorded(scored_ws, tmp_path, capsys):
 
 
 def test_the_hvae_scores_as_an_independent_computation_of_its_draws(bench_trained):
-    from bevbuild.dataset import BevDataset
     from bevbuild.model import load_predictor
+    from bevbuild.model.data import BevDataset
     from bevbuild.model.predictor import HVAEPredictor
 
     ws, recipe, _ = bench_trained
@@ -602,7 +602,7 @@ def test_missing_inputs_name_the_stage_to_run(tmp_path, capsys):
 
 
 def test_a_dataset_the_model_cannot_read_is_an_error(bench_trained, tmp_path):
-    from _fixtures_bench import bench_scene_counts, bench_write_dataset
+    from fixtures.bench import bench_scene_counts, bench_write_dataset
 
     ws, recipe, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")
@@ -641,8 +641,8 @@ def test_head_draws_score_as_the_maps_they_project_to():
 
 def test_the_hvae_predictor_reads_dense_maps_as_its_counts_input(bench_trained):
     """A counts model's first convolution gives the same draws on the dense map."""
-    from bevbuild.dataset import BevDataset
     from bevbuild.model import load_predictor
+    from bevbuild.model.data import BevDataset
     from bevbuild.model.predictor import HVAEPredictor
 
     ws, _, _ = bench_trained
@@ -660,7 +660,7 @@ def test_the_worked_example_of_the_docs_is_scored_from_the_cli(scored_ws, tmp_pa
     """The worked example of docs/benchmarking-your-model.md, as written there."""
     from pathlib import Path
 
-    doc = (Path(__file__).parents[1] / "docs" / "benchmarking-your-model.md").read_text()
+    doc = (Path(__file__).parents[2] / "docs" / "benchmarking-your-model.md").read_text()
     code = doc.split("```python\n", 1)[1].split("```", 1)[0]
     folder = tmp_path / "mypkg"
     folder.mkdir()

@@ -568,7 +568,7 @@ def test_a_failure_midway_leaves_nothing_half_written(tmp_path, monkeypatch):
     assert sorted(p.name for p in ws.logs.iterdir()) == ["a"]
 
 
-# ---- what a car can do, and a world with thickness (#15) ------------------------------------
+# ---- what a car can do, and a world with thickness -------------------------------------------
 
 
 def _yaw_rate_and_lateral_accel(poses: np.ndarray, rate_hz: float = 10.0):

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from _fixtures_model import model_pairs, model_recipe
+from fixtures.model import model_pairs, model_recipe
 
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.usefixtures("model_one_thread")
 
 LOSS_KEYS = ("loss", "elbo", "cos_distance", "kl_prior", "kl_pm", "grad_norm")
 MODEL_FILES = {"checkpoint.pt", "model.json", "recipe.toml", "log.jsonl", "curves.png"}
-TESTS = Path(__file__).parent
+TESTS = Path(__file__).parents[1]  # on sys.path: the `fixtures` package
 
 
 def _log(model_dir: Path) -> list[dict]:
@@ -113,7 +113,7 @@ from pathlib import Path
 import torch.distributed as dist
 
 sys.path.insert(0, {tests!r})
-from _fixtures_model import model_pairs
+from fixtures.model import model_pairs
 from bevbuild.model.config import TINY
 from bevbuild.model.trainer import fit
 

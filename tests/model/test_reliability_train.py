@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 import torch
-from _fixtures_model import ModelPairs, model_pairs, model_recipe, model_scene_counts, model_table
+from fixtures.model import ModelPairs, model_pairs, model_recipe, model_scene_counts, model_table
 
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError

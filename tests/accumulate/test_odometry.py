@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _fixtures_accumulate import acc_make_log
+from fixtures.accumulate import acc_make_log
 
 from bevbuild.accumulate.ground_removal import non_ground
 from bevbuild.accumulate.odometry import (
@@ -193,7 +193,7 @@ def test_kiss_icp_gives_the_same_poses_to_the_last_bit_on_every_run(scene_log):
 def _accumulate_kiss(root, acc_workspace, **accumulate_section):
     import shutil
 
-    from _fixtures_accumulate import acc_recipe_dict
+    from fixtures.accumulate import acc_recipe_dict
 
     from bevbuild.accumulate import accumulate
     from bevbuild.recipe import parse_recipe
@@ -241,7 +241,7 @@ def test_ground_truth_fallback_is_recorded_and_said_loudly(acc_workspace, tmp_pa
 
 def _kitti_layout_from(log: LogReader, root, frames: int):
     """A SemanticKITTI sequence folder without labels/ holding a log's first sweeps."""
-    from _fixtures_import import KITTI_TR_00
+    from fixtures.importing import KITTI_TR_00
 
     (root / "velodyne").mkdir(parents=True)
     for i in range(frames):

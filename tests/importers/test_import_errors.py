@@ -6,7 +6,7 @@ import csv
 
 import numpy as np
 import pytest
-from _fixtures_import import import_write_ply, make_carla_recording, make_kitti_layout
+from fixtures.importing import import_write_ply, make_carla_recording, make_kitti_layout
 
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from _fixtures_import import import_write_ply
+from fixtures.importing import import_write_ply
 
 from bevbuild.errors import BevbuildError
 from bevbuild.importers.ply import read_ply

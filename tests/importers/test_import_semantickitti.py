@@ -9,7 +9,7 @@ import warnings
 
 import numpy as np
 import pytest
-from _fixtures_import import make_kitti_layout
+from fixtures.importing import make_kitti_layout
 
 from bevbuild.errors import BevbuildError
 from bevbuild.importers import ImportLogsWarning, import_logs

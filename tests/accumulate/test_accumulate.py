@@ -7,7 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
-from _fixtures_accumulate import (
+from fixtures.accumulate import (
     ACC_BUILDING,
     ACC_CAR,
     ACC_POLE,
@@ -21,8 +21,9 @@ from _fixtures_accumulate import (
 
 from bevbuild.accumulate import accumulate
 from bevbuild.accumulate.samples import TooShort, select_windows, travelled
-from bevbuild.dataset import BevDataset, open_dataset, validate_dataset
+from bevbuild.dataset import open_dataset, validate_dataset
 from bevbuild.errors import BevbuildError
+from bevbuild.model.data import BevDataset
 from bevbuild.recipe import parse_recipe
 from bevbuild.taxonomy import Taxonomy
 from bevbuild.workspace import Workspace

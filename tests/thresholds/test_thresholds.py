@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from _fixtures_bench import (
+from fixtures.bench import (
     bench_make_workspace,
     bench_recipe,
     bench_scene_counts,

@@ -7,7 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
-from _fixtures_model import (
+from fixtures.model import (
     model_make_workspace,
     model_recipe,
     model_scene_counts,

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from _fixtures_model import model_pairs, model_scaled, model_scene_counts, model_table
+from fixtures.model import model_pairs, model_scaled, model_scene_counts, model_table
 
 from bevbuild.errors import BevbuildError
 from bevbuild.model.config import (
