@@ -21,11 +21,11 @@ class Bars:
 
         @contextlib.contextmanager
         def run():
-            from ..progress import progress
+            from ..progress import bar
 
-            with progress() as bar:
-                task = bar.add_task(title, total=sum(frames.values()))
-                yield lambda index, n: bar.advance(task, n)
+            with bar() as shown:
+                task = shown.add_task(title, total=sum(frames.values()))
+                yield lambda index, n: shown.advance(task, n)
 
         return run()
 
