@@ -138,12 +138,12 @@ def test_a_rerun_skips_every_stage_that_is_up_to_date(bench_trained, tmp_path):
 def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
     bench_trained, tmp_path, monkeypatch
 ):
-    import bevbuild.model.train as train_module
+    from bevbuild.model import ddp
 
     ws, _, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")
     longer = bench_model_recipe(train={"steps": 7})
-    real_forward, calls = train_module._Objective.forward, {"n": 0}
+    real_forward, calls = ddp.Objective.forward, {"n": 0}
 
     def interrupt_in_step_2(self, *args):
         calls["n"] += 1
@@ -152,7 +152,7 @@ def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
         return real_forward(self, *args)
 
     old_step = json.loads((ws.model("tiny") / "model.json").read_text())["step"]
-    monkeypatch.setattr(train_module._Objective, "forward", interrupt_in_step_2)
+    monkeypatch.setattr(ddp.Objective, "forward", interrupt_in_step_2)
     with pytest.raises(KeyboardInterrupt):
         runner.run(ws, longer, only=LATER, progress=False)
     monkeypatch.undo()

@@ -63,7 +63,8 @@ def register(app: typer.Typer) -> None:
           torchrun --standalone --nproc_per_node 4 -m bevbuild.cli train
         """
         from ..lock import hold
-        from ..model.train import is_main_process, train
+        from ..model.ddp import is_main_process
+        from ..model.train import train
 
         ws, recipe = resolve(ctx, workspace, pipeline)
         if is_main_process():  # under torchrun rank 0 writes, and locks, for all

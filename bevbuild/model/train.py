@@ -22,7 +22,6 @@ from .data import (
     epoch_order,
     open_training_dataset,
 )
-from .ddp import Objective as _Objective  # noqa: F401 (old name; tests patch its forward)
 from .ddp import is_main_process
 from .ema import EMA
 from .trainer import fit
