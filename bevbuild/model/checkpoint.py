@@ -42,7 +42,9 @@ def state_hash(state: dict[str, torch.Tensor]) -> str:
     """A short hash of a state dict's tensors (the identity of a trained model)."""
     h = hashlib.sha256()
     for key in sorted(state):
-        t = state[key].detach().cpu().contiguous()
+        # Flat in logical order, whatever the layout (a channels_last (1, C, 1, 1) tensor
+        # counts as contiguous but has no unit stride).
+        t = state[key].detach().cpu().contiguous().reshape(-1)
         h.update(key.encode())
         h.update(str(t.dtype).encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")

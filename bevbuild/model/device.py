@@ -24,6 +24,13 @@ def autocast(device: torch.device):
     return contextlib.nullcontext()
 
 
+def training_memory_format(device: torch.device) -> torch.memory_format:
+    """channels_last on the CPU: oneDNN's 3x3 convolutions then read and write NHWC without
+    reordering at every call (with fused AdamW, a `small` step x1.15-1.28 faster;
+    benchmarks/README.md). CUDA keeps NCHW: not measured there."""
+    return torch.channels_last if device.type == "cpu" else torch.contiguous_format
+
+
 def flush_denormals() -> None:
     """Tiny gradients and Adam moments go subnormal on the CPU, and subnormal arithmetic is
     10x slower there (measured: 11.9 s vs 1.0 s per `small` step). Flush them to zero."""

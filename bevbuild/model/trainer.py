@@ -53,7 +53,7 @@ from .ddp import (
     same_start,
     wait_for_all,
 )
-from .device import autocast, flush_denormals, use_cpu_threads
+from .device import autocast, flush_denormals, training_memory_format, use_cpu_threads
 from .ema import EMA
 from .rng import rng_state, seed_all, set_rng_state, step_seed
 from .schedule import kl_weight_at, lr_at
@@ -180,9 +180,10 @@ def _staging(model_dir: Path, procs: Processes, resume: bool) -> tuple[Path, Pat
 
 
 def _build(cfg: ModelConfig, dataset, dev: torch.device, fresh: bool):
-    """The model (its weights drawn from torch's seeded RNG), its EMA copy and AdamW."""
+    """The model (its weights drawn from torch's seeded RNG) in the training memory format,
+    its EMA copy and AdamW."""
     table = dataset.embedding_table if dataset.mode == "counts" else None
-    model = HVAE(cfg, table).to(dev)
+    model = HVAE(cfg, table).to(dev, memory_format=training_memory_format(dev))
     if model.class_weights is not None and fresh:  # a resume restores them
         model.class_weights.copy_(dataset_class_weights(dataset, cfg.class_balance))
     ema = copy.deepcopy(model).requires_grad_(False)
@@ -191,7 +192,7 @@ def _build(cfg: ModelConfig, dataset, dev: torch.device, fresh: bool):
         lr=cfg.lr,
         weight_decay=cfg.weight_decay,
         betas=cfg.adam_betas,
-        foreach=True,  # also on the CPU: hundreds of small tensors
+        fused=True,  # one kernel a tensor, also on the CPU: 858 tensors in `small`
     )
     return model, ema, opt
 
@@ -325,6 +326,7 @@ def _train_steps(
     sampler = StepBatches(len(dataset), cfg.batch_size, seed, state.step, procs.rank, procs.world)
     loader = step_loader(dataset, sampler, workers, dev, seed)
     step = _Step(saver, seed)
+    layout = training_memory_format(dev)  # the model's (_build)
     threads_before = use_cpu_threads(dev, cfg.cpu_threads)
     bar, task = progress_bar(progress and procs.main, target, state.step)
     averager = EMA(saver.ema, model, cfg.ema_rate)
@@ -338,8 +340,8 @@ def _train_steps(
         batches = iter(loader)
         while state.step < target and not stop:
             present, future = next(batches)
-            present = present.to(dev, non_blocking=True)
-            future = future.to(dev, non_blocking=True)
+            present = present.to(dev, non_blocking=True, memory_format=layout)
+            future = future.to(dev, non_blocking=True, memory_format=layout)
             values, grad_norm, stop, lr, kl_w = step.gradients(
                 state.step, present, future, ctrl_c.stop_code(deadline)
             )
