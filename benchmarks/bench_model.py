@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/bench_model.py               # CPU sections (a few minutes)
     .venv/bin/python benchmarks/bench_model.py --threads 1   # one torch thread
     .venv/bin/python benchmarks/bench_model.py --quick       # without the `paper` model
+    .venv/bin/python benchmarks/bench_model.py --efficiency --threads 1  # section 5 only
 
 Inputs are random maps of the right shape (C = 29 classes, the configs' D and grid), so the
 numbers are speed only. Sections:
@@ -15,6 +16,15 @@ numbers are speed only. Sections:
 3. 32 conditional samples of one map in one batched forward against 32 sequential forwards.
 4. With CUDA: the `paper` step time (batch 2, bf16 autocast) and the per-sample latency of
    batched conditional sampling, against the paper's 0.175 s per sample on an RTX 4090.
+5. Efficiency of a `small` training step on the CPU: this machine's peak measured in the same
+   run with the same threads (a 2048² fp32 matmul; a 3x3 convolution of the model's own
+   size, forward and backward), the FLOPs of one step (FlopCounterMode, forward + backward,
+   batch as trained, 64x64 maps), and the trainer's own step (`_build`, `_Step`, AdamW, EMA)
+   timed: achieved GFLOP/s and their share of each peak. Then the levers, each timed in the
+   same rounds as the shipped step (interleaved, median of the per-round ratios): NCHW with
+   foreach AdamW (the code before channels_last and fused AdamW), batch 4 (per-sample
+   throughput; the batch is a model-quality choice), torch.compile (`--compile`: minutes).
+   Wall and process CPU time are both given: under load CPU time is the steadier.
 """
 
 from __future__ import annotations
@@ -22,12 +32,17 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import time
+import types
 
 import torch
 import torch.nn.functional as F
+from torch.utils.flop_counter import FlopCounterMode
 
 from bevbuild.model.config import get_config
+from bevbuild.model.ddp import Processes
+from bevbuild.model.ema import EMA
 from bevbuild.model.head import head_cosine_map
 from bevbuild.model.loss import cosine_similarity_map
 from bevbuild.model.vdvae import HVAE, FirstConv, count_parameters
@@ -165,10 +180,134 @@ def sampling(
     return t_b / n
 
 
+def flops_of(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
+def peak_matmul(n: int = 2048) -> float:
+    """GFLOP/s of an n x n fp32 matmul (best of 5)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n**3 / timed(lambda: a @ b, repeat=5, warmup=2) / 1e9
+
+
+def peak_conv(batch: int, channels: int, res: int) -> float:
+    """GFLOP/s of a 3x3 convolution, forward and backward, channels_last as trained."""
+    layout = torch.channels_last
+    x = torch.randn(batch, channels, res, res).contiguous(memory_format=layout)
+    x.requires_grad_(True)
+    conv = torch.nn.Conv2d(channels, channels, 3, padding=1).to(memory_format=layout)
+    grad = torch.randn(batch, channels, res, res).contiguous(memory_format=layout)
+
+    def step():
+        conv(x).backward(grad)
+
+    return flops_of(step) / timed(step, repeat=30, warmup=5) / 1e9
+
+
+class SmallStep:
+    """The trainer's step on fixed random maps: `_build` (model, EMA, AdamW), `_Step`'s
+    gradients (lr, noise, loss, backward, clip), `opt.step()` and the EMA update, as
+    `_train_steps` runs them. `before`: NCHW and foreach AdamW (the code before #14)."""
+
+    def __init__(self, batch: int | None = None, before: bool = False, compile: bool = False):
+        from bevbuild.model.trainer import _build, _Step
+
+        cfg = get_config("small")
+        cfg = cfg.replace(batch_size=batch or cfg.batch_size)
+        table = unit_table(cfg.dim)
+        dataset = types.SimpleNamespace(mode="counts", embedding_table=table)
+        dev = torch.device("cpu")
+        torch.manual_seed(0)
+        model, ema, opt = _build(cfg, dataset, dev, fresh=False)
+        layout = torch.channels_last
+        if before:
+            layout = torch.contiguous_format
+            model.to(memory_format=layout)
+            ema.to(memory_format=layout)
+            opt = torch.optim.AdamW(
+                model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
+                betas=cfg.adam_betas, foreach=True,
+            )  # fmt: skip
+        saver = types.SimpleNamespace(cfg=cfg, procs=Processes(), dev=dev, model=model, opt=opt)
+        self.step, self.opt = _Step(saver, seed=0), opt
+        if compile:
+            self.step.objective = torch.compile(self.step.objective)
+        self.ema = EMA(ema, model, cfg.ema_rate)
+        self.batch = cfg.batch_size
+        self.present = random_counts(self.batch, cfg.image_size, table).contiguous(
+            memory_format=layout
+        )
+        self.future = random_counts(self.batch, cfg.image_size, table).roll(1, 0)
+        self.future = self.future.contiguous(memory_format=layout)
+        self.i = 0
+
+    def gradients(self) -> None:
+        self.step.gradients(self.i, self.present, self.future, 0)
+
+    def __call__(self) -> None:
+        self.gradients()
+        self.opt.step()
+        self.ema.update()
+        self.i += 1
+
+
+def efficiency(rounds: int, compile: bool) -> None:
+    threads = torch.get_num_threads()
+    mm = peak_matmul()
+    conv = peak_conv(2, 24, 32)  # the decoder's and encoders' 3x3 at 32x32: the most time
+    print(f"  peak, {threads} thread(s): matmul 2048² fp32 {mm:6.1f} GFLOP/s; 3x3 conv 24->24"
+          f" at 32x32, batch 2, forward + backward {conv:6.1f} GFLOP/s")  # fmt: skip
+    variants = {"shipped": SmallStep(), "NCHW, foreach AdamW": SmallStep(before=True)}
+    variants["batch 4"] = SmallStep(batch=4)
+    if compile:
+        t = time.perf_counter()
+        variants["torch.compile"] = step = SmallStep(compile=True)
+        step()
+        print(f"  torch.compile: first step (compiling) {time.perf_counter() - t:.1f} s")
+    flops = flops_of(variants["shipped"].gradients)
+    for v in variants.values():  # warm-up
+        v(), v()
+    wall = {k: [] for k in variants}
+    cpu = {k: [] for k in variants}
+    for _ in range(rounds):  # interleaved: every variant sees the same load
+        for name, v in variants.items():
+            t, c = time.perf_counter(), time.process_time()
+            v(), v()
+            wall[name].append((time.perf_counter() - t) / 2)
+            cpu[name].append((time.process_time() - c) / 2)
+    s_wall, s_cpu = statistics.median(wall["shipped"]), statistics.median(cpu["shipped"])
+    print(f"  small step, batch 2: {flops / 1e9:.2f} GFLOP (forward + backward); median of"
+          f" {rounds}x2 steps {s_wall:.3f} s wall, {s_cpu:.3f} s CPU")  # fmt: skip
+    for clock, s in (("wall", s_wall), ("CPU", s_cpu)):
+        achieved = flops / s / 1e9
+        print(f"  achieved ({clock}) {achieved:6.1f} GFLOP/s: {achieved / mm:6.1%} of the matmul"
+              f" peak, {achieved / conv:6.1%} of the conv peak")  # fmt: skip
+    for name, v in variants.items():
+        if name == "shipped":
+            continue
+        # Time a map (batch 4) or a step (the rest), the variant's over the shipped one's,
+        # per round: above 1 the shipped step is faster.
+        per = 2 / v.batch
+        r_wall = statistics.median(
+            b * per / a for a, b in zip(wall["shipped"], wall[name], strict=True)
+        )
+        r_cpu = statistics.median(
+            b * per / a for a, b in zip(cpu["shipped"], cpu[name], strict=True)
+        )
+        unit = "map" if v.batch != 2 else "step"
+        print(f"  {name:20s} {statistics.median(wall[name]):.3f} s wall a step; its time a {unit}"
+              f" over the shipped one's: x{r_wall:.2f} (wall), x{r_cpu:.2f} (CPU)")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="skip the paper model on the CPU")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument("--efficiency", action="store_true", help="section 5 only")
+    parser.add_argument("--rounds", type=int, default=8, help="section 5's interleaved rounds")
+    parser.add_argument("--compile", action="store_true", help="section 5: torch.compile too")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -178,6 +317,10 @@ def main() -> None:
         f"CPU: {platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__},"
         f" {torch.get_num_threads()} threads; load average {load}"
     )
+    if args.efficiency:
+        print("5. efficiency of a small training step (this machine's peak, the same threads)")
+        efficiency(args.rounds, args.compile)
+        return
     print("1. counts trick (first conv on C channels with W·Eᵀ; loss head without x̂)")
     counts_trick("small", 8)
     if not args.quick:
@@ -198,6 +341,8 @@ def main() -> None:
         print(f"  paper per-sample latency {per:.3f} s against 0.175 s on an RTX 4090 (paper)")
     else:
         print("4. GPU: no CUDA device here; the paper-scale GPU timings were not measured")
+    print("5. efficiency of a small training step (this machine's peak, the same threads)")
+    efficiency(args.rounds, args.compile)
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"load average at the end {load}")
 
