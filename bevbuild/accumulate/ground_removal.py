@@ -1,5 +1,6 @@
 """Ground removal for registration: by label where the taxonomy says what is ground
-(`registration_mask`), else geometric.
+(`registration_mask`, which gives back the far ground once the map holds some), else
+geometric.
 
 Patchwork++ (Lee et al., RA-L 2022; PyPI `pypatchworkpp`) fits the ground zone by zone on a
 concentric polar grid around the sensor, so it follows slopes and kerbs, where the plane
@@ -23,6 +24,18 @@ import numpy as np
 from ..taxonomy import rows_of
 
 GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-ground"
+# Labelled ground that is registered too (docs/world.md, "Odometry on the world"): one point
+# of it per GROUND_VOXEL_M cube of the sensor frame, few enough that its rings (which move
+# with the sensor) do not outweigh the rest, enough to pin pitch and height.
+GROUND_VOXEL_M = 2.0
+# ... and only from this sweep on: until the map holds ground seen from several places, the
+# ring pattern of the first sweep matches the next one best at zero motion (a car that starts
+# at 25 m/s was held there for good).
+GROUND_AFTER_SWEEPS = 10
+# ... and only where the sweep's ground is not an exact plane: a plane fit to it leaves more
+# than this RMS (any real sensor's range noise does; a noise-free synthetic plane does not,
+# and there the rings are all there is to match, which pulls towards standing still).
+GROUND_MIN_RMS_M = 0.003
 
 
 def non_ground(xyz: np.ndarray, mount_height: float) -> np.ndarray:
@@ -75,19 +88,48 @@ class PatchworkGround:
         return keep
 
 
+def ground_subsample(xyz: np.ndarray, voxel: float = GROUND_VOXEL_M) -> np.ndarray:
+    """Indices (ascending) of the first point in each `voxel`-metre cube: deterministic."""
+    cell = np.floor(xyz / voxel).astype(np.int64) + (1 << 20)  # within +-1000 km: >= 0
+    key = (cell[:, 0] << 42) | (cell[:, 1] << 21) | cell[:, 2]
+    return np.sort(np.unique(key, return_index=True)[1])
+
+
+def plane_rms(xyz: np.ndarray) -> float:
+    """RMS height residual of the least-squares plane z = ax + by + c through `xyz`."""
+    if len(xyz) < 4:
+        return 0.0
+    g = xyz.astype(np.float64)
+    a = np.c_[g[:, :2], np.ones(len(g))]
+    coef, *_ = np.linalg.lstsq(a, g[:, 2], rcond=None)
+    return float(np.sqrt(np.mean((a @ coef - g[:, 2]) ** 2)))
+
+
 def registration_mask(tax, lookup: np.ndarray | None):
-    """The points to register: not of a class that is a member of `ground` or `drivable`
-    (by label, or for an open-vocabulary point by its most similar class h*); None (the
+    """The points to register, sweep by sweep (call it once per sweep, in order): those not
+    of a class that is a member of `ground` or `drivable` (by label, or for an
+    open-vocabulary point by its most similar class h*), and after GROUND_AFTER_SWEEPS sweeps
+    also a subsample of the ground (`ground_subsample`) where it is not an exact plane
+    (`plane_rms` above GROUND_MIN_RMS_M). None (the
     geometric test) when the taxonomy has no such class."""
     ground = tax.membership("ground") | tax.membership("drivable")
     if not ground.any():
         return None
     table = tax.embedding_table.astype(np.float32)
+    sweeps = 0
 
     def select(frame) -> np.ndarray:
+        nonlocal sweeps
         if lookup is not None:
             rows = rows_of(lookup, frame.label)
-            return (rows < 0) | ~ground[np.maximum(rows, 0)]
-        return ~ground[(frame.embedding.astype(np.float32) @ table.T).argmax(axis=1)]
+            keep = (rows < 0) | ~ground[np.maximum(rows, 0)]
+        else:
+            keep = ~ground[(frame.embedding.astype(np.float32) @ table.T).argmax(axis=1)]
+        sweeps += 1
+        if sweeps > GROUND_AFTER_SWEEPS:
+            ground_points = np.flatnonzero(~keep)
+            if plane_rms(frame.xyz[ground_points]) > GROUND_MIN_RMS_M:
+                keep[ground_points[ground_subsample(frame.xyz[ground_points])]] = True
+        return keep
 
     return select

@@ -3,9 +3,11 @@
 Estimated poses are sensor->world 4x4 matrices in the frame of the first sweep; where the log
 has ground truth they are anchored at its first pose, so both live in the same world frame.
 
-Only non-ground points are registered: planar ground defeats scan matching (the ring pattern
-moves with the sensor). Ground is semantic where the log has it: the classes that are members
-of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*). Where
+Ground is mostly left out of registration: planar ground defeats scan matching (the ring
+pattern moves with the sensor). Ground is semantic where the log has it: the classes that are
+members of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*);
+of it, one point per 2 m cube is registered from the 11th sweep on where the sweep's ground
+is not an exact plane, which pins pitch and height (`ground_removal.registration_mask`). Where
 labels do not say (an import without labels: every point `unlabeled`, so the semantic test
 keeps every point of a sweep; or a taxonomy without ground classes), Patchwork++ finds the
 ground geometrically, and a point must also clear the plane below (`ground_removal.py`).

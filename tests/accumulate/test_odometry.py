@@ -126,13 +126,42 @@ def _semantic_select():
     return registration_mask(tax, tax.index_of(np.arange(int(tax.ids.max()) + 2)))
 
 
-def test_registration_mask_drops_ground_classes():
+def test_registration_mask_drops_ground_classes_then_keeps_a_ground_subsample():
+    from bevbuild.accumulate.ground_removal import GROUND_AFTER_SWEEPS
     from bevbuild.logs import Frame
 
     select = _semantic_select()
-    labels = np.array([1, 2, 10, 24, 25, 3, 6, 14, 9, 999], np.uint16)
-    frame = Frame(0, 0.0, None, np.zeros((10, 3), np.float32), np.zeros(10), np.zeros(10), labels)
-    assert select(frame).tolist() == [False] * 5 + [True] * 5
+    labels = np.array([1, 2, 10, 24, 25, 3, 6, 14, 9, 999, 1, 10], np.uint16)
+    xyz = np.zeros((12, 3), np.float32)  # the first ten in one 2 m cube at the sensor,
+    xyz[:5, 2] = [0.0, 0.05, 0.04, 0.1, 0.02]  # on ground that is not an exact plane
+    xyz[-2:] = [[20.2, 0.3, -1.8], [20.9, 1.1, -1.7]]  # road and terrain in another cube
+    frame = Frame(0, 0.0, None, xyz, np.zeros(12), np.zeros(12), labels)
+    others = [True] * 5
+    for _ in range(GROUND_AFTER_SWEEPS):  # until the map holds ground: none of it
+        assert select(frame).tolist() == [False] * 5 + others + [False, False]
+    for _ in range(3):  # then the first ground point of each cube, the same on every sweep
+        assert select(frame).tolist() == [True] + [False] * 4 + others + [True, False]
+
+
+def test_registration_mask_keeps_no_ground_of_an_exact_plane():
+    """A noise-free plane (synthetic ground) offers only its rings, which move with the
+    sensor: none of it is registered, however many sweeps."""
+    from bevbuild.accumulate.ground_removal import GROUND_AFTER_SWEEPS, plane_rms
+    from bevbuild.logs import Frame
+
+    select = _semantic_select()
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-30, 30, (200, 2))
+    plane = np.c_[xy, 0.01 * xy[:, 0] - 1.8].astype(np.float32)  # a gentle slope, exact
+    labels = np.r_[np.full(190, 1), np.full(10, 3)].astype(np.uint16)  # road, building
+    frame = Frame(0, 0.0, None, plane, np.zeros(200), np.zeros(200), labels)
+    assert plane_rms(plane[:190]) < 1e-4
+    for _ in range(GROUND_AFTER_SWEEPS + 3):
+        assert select(frame).tolist() == [False] * 190 + [True] * 10
+    noisy = plane.copy()
+    noisy[:, 2] += rng.normal(0, 0.02, 200).astype(np.float32)  # 2 cm of range noise
+    kept = select(Frame(0, 0.0, None, noisy, np.zeros(200), np.zeros(200), labels))
+    assert 0 < kept[:190].sum() < 190 and kept[190:].all()
 
 
 @pytest.mark.parametrize("method, bound_pct", [("kiss-icp", 1.5), ("open3d", 6.0)])
