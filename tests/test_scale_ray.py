@@ -18,6 +18,7 @@ from bevbuild.recipe import parse_recipe
 from bevbuild.runner import KEY_ATTR
 from bevbuild.workspace import Workspace
 from bevbuild.world import generate, generate_world
+from bevbuild.world.sequence import FIGURE_NAME
 
 SEQUENCES = [("ray-a", "town", 1, 24), ("ray-b", "highway", 2, 16), ("ray-c", "town", 3, 24)]
 SPLITS = {"train": ["ray-a", "ray-b"], "eval": ["ray-c"]}
@@ -205,7 +206,7 @@ def test_a_failed_sequence_is_all_a_rerun_of_generate_world_does(reference, tmp_
     calls.clear()
     generate_world(ws, recipe(), sequences=["ray-b"], force=True, progress=False)
     assert calls == ["ray-b"]
-    (ws.log("ray-c") / generate.FIGURE_NAME).unlink()
+    (ws.log("ray-c") / FIGURE_NAME).unlink()
     calls.clear()
     generate_world(ws, recipe(), progress=False)
     assert calls == ["ray-c"]

@@ -128,8 +128,9 @@ def registration_mask(tax, lookup: np.ndarray | None):
         sweeps += 1
         if sweeps > GROUND_AFTER_SWEEPS:
             ground_points = np.flatnonzero(~keep)
-            if plane_rms(frame.xyz[ground_points]) > GROUND_MIN_RMS_M:
-                keep[ground_points[ground_subsample(frame.xyz[ground_points])]] = True
+            xyz = frame.xyz[ground_points]
+            if plane_rms(xyz) > GROUND_MIN_RMS_M:
+                keep[ground_points[ground_subsample(xyz)]] = True
         return keep
 
     return select

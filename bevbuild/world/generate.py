@@ -15,17 +15,14 @@ from pathlib import Path
 from ..errors import BevbuildError
 from ..recipe import Recipe, SensorConfig, SequenceSpec
 from .kept_logs import check_writable, complete_log
-from .sequence import FIGURE_NAME, generate_sequence
-from .sequences import default_sequences, resolve_sequences
+from .sequence import generate_sequence
+from .sequences import resolve_sequences
 from .summary import print_summary
 
 __all__ = [
-    "FIGURE_NAME",
     "SequenceJob",
-    "default_sequences",
     "generate_sequence",
     "generate_world",
-    "print_summary",
     "run_sequence",
 ]
 
