@@ -13,29 +13,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .checkpoint import CHECKPOINT_FORMAT, load_checkpoint
 from .config import get_config
-from .data import (
-    StepBatches,
-    check_dataset,
-    dataset_source,
-    epoch_order,
-    open_training_dataset,
-)
-from .ddp import is_main_process
-from .ema import EMA
+from .data import check_dataset, dataset_source, open_training_dataset
 from .trainer import fit
 
-__all__ = [
-    "CHECKPOINT_FORMAT",
-    "EMA",
-    "StepBatches",
-    "epoch_order",
-    "fit",
-    "is_main_process",
-    "load_checkpoint",
-    "train",
-]
+__all__ = ["train"]
 
 
 def train(
