@@ -343,6 +343,10 @@ class BevStore:
         p, f = self.raw_maps(i)
         return np.asarray(p, np.float32), np.asarray(f, np.float32)
 
+    def copies(self) -> np.ndarray:
+        """(N,) int16: every sample's augmented copy number (0 = the original)."""
+        return _read(self.path, "copy", self._arrays["copy"])
+
     def sample_info(self, i: int) -> dict[str, Any]:
         i = self._check(i)
 

@@ -220,6 +220,13 @@ class BenchmarkConfig(Section):
     max_samples: int | None = Field(
         None, gt=0, description="score this many per split, evenly spaced"
     )
+    train_samples: int = Field(
+        0,
+        ge=0,
+        description="also score this many random original (copy 0) training samples, as split"
+        " `train` (the paper's Table 3 scores 200), so memorising and generalising can be told"
+        " apart; 0: none",
+    )
     predictor: str | None = Field(
         None,
         description="score this predictor instead of the trained model: module:attr, an entry "
@@ -289,8 +296,12 @@ class Recipe(Section):
         return [s for s in self.splits if s != "train"]
 
     def benchmark_splits(self) -> list[str]:
-        """The splits `benchmark` scores: `[benchmark] splits`, else every split but train."""
-        return list(self.benchmark.splits or self.eval_splits())
+        """The splits `benchmark` scores: `[benchmark] splits`, else every split but train;
+        then `train` where `[benchmark] train_samples` asks for it and the recipe has one."""
+        names = list(self.benchmark.splits or self.eval_splits())
+        if self.benchmark.train_samples and "train" in self.splits and "train" not in names:
+            names.append("train")
+        return names
 
     def dump(self) -> dict:
         return self.model_dump(mode="json", by_alias=True, exclude_none=True)

@@ -12,7 +12,7 @@ from . import predictors as P
 from .latency import split_latency
 from .scored import Scored, scored_method
 from .scoring import predictor_method, score_split
-from .split import SplitReader, evenly_spaced
+from .split import SplitReader, scored_indices, selection
 
 
 @dataclass
@@ -24,6 +24,7 @@ class SplitScore:
     summary: dict  # {method: summary}
     examples: list[dict]  # dense maps of the first samples, for figures
     absent: dict  # {mask: queries with no ground-truth member}
+    selection: str = "evenly spaced"  # how the samples were picked (split.selection)
 
 
 def warn_fallback(split: str, sequences: list[str]) -> None:
@@ -36,11 +37,12 @@ def warn_fallback(split: str, sequences: list[str]) -> None:
 
 
 def evaluate_split(
-    split: str, reader: SplitReader, scored: Scored, inputs, samples: int, cfg, seed: int, bar
+    split: str, reader: SplitReader, scored: Scored, inputs, samples: int, recipe, bar
 ) -> SplitScore:
-    """Score `scored` and the baselines on the samples of `reader` ([benchmark] max_samples,
-    evenly spaced); time the predictor's sampling when it is an object."""
-    indices = evenly_spaced(len(reader), cfg.max_samples)
+    """Score `scored` and the baselines on the samples of `reader` the benchmark scores
+    (`split.scored_indices`); time the predictor's sampling when it is an object."""
+    cfg, seed = recipe.benchmark, recipe.seed
+    indices = scored_indices(split, reader, recipe)
     method = scored_method(scored, split, reader, samples, indices)
     methods = [method] + [
         predictor_method(b, P.baseline(b)) for b in P.BASELINES if b != scored.name
@@ -66,7 +68,9 @@ def evaluate_split(
         if latency is not None:
             summary[scored.name]["latency"] = latency
             summary[scored.name]["seconds_per_sample"] = latency["batched_per_map"]
-    return SplitScore(indices, method.downsample, summary, examples, absent)
+    return SplitScore(
+        indices, method.downsample, summary, examples, absent, selection(split, recipe)
+    )
 
 
 def unconditional_maps(scored: Scored, cfg, seed: int) -> torch.Tensor | None:

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from ..errors import BevbuildError
-from .split import SplitReader, evaluation_splits, evenly_spaced
+from .split import SplitReader, evaluation_splits, scored_indices
 
 INPUTS_FORMAT = "bevbuild-inputs/1"
 PRED_FORMAT = "bevbuild-pred/1"
@@ -40,11 +40,6 @@ def _attrs_format(path: Path) -> str | None:
 
 def is_predictions(path: Path) -> bool:
     return Path(path).is_dir() and _attrs_format(Path(path)) == PRED_FORMAT
-
-
-def benchmark_indices(n: int, recipe) -> list[int]:
-    """The samples the benchmark scores of a split of n samples (`[benchmark] max_samples`)."""
-    return evenly_spaced(n, recipe.benchmark.max_samples)
 
 
 def export_inputs(
@@ -71,7 +66,7 @@ def export_inputs(
     if not path.exists():
         raise BevbuildError(f"no dataset for split {split!r}; run `bevbuild accumulate`", path)
     reader = SplitReader(path)
-    ids = benchmark_indices(len(reader), recipe)
+    ids = scored_indices(split, reader, recipe)
     g_, d = reader.grid_size, reader.dim
     try:
         Path(out).parent.mkdir(parents=True, exist_ok=True)
@@ -235,5 +230,5 @@ def validate_predictions(path: Path, ws, recipe) -> list[str]:
             out.append(f"{path}: split {split!r}: no dataset {dataset} in the workspace")
             continue
         reader = SplitReader(dataset)
-        out += store.problems(split, reader, benchmark_indices(len(reader), recipe))
+        out += store.problems(split, reader, scored_indices(split, reader, recipe))
     return out

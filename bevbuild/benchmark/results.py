@@ -39,6 +39,7 @@ def record_split(results: dict, split: str, reader, score) -> None:
     results["splits"][split] = {
         "samples": len(score.indices),
         "dataset_samples": len(reader),
+        "selection": score.selection,
         "absent": score.absent,
         "odometry_fallback": reader.odometry_fallback,
         "methods": score.summary,

@@ -25,6 +25,29 @@ def evenly_spaced(n: int, limit: int | None) -> list[int]:
     return sorted({int(round(v)) for v in np.linspace(0, n - 1, limit)})
 
 
+def selection(split: str, recipe) -> str:
+    """How `scored_indices` picks a split's samples, as results.json and table.md say it."""
+    if split == "train" and recipe.benchmark.train_samples:
+        return "random originals"
+    return "evenly spaced"
+
+
+def scored_indices(split: str, reader: SplitReader, recipe) -> list[int]:
+    """The samples the benchmark scores of a split: on `train` with `[benchmark]
+    train_samples` set, that many of its original (copy 0, un-augmented) samples drawn at
+    random with the recipe's seed, in dataset order; else `evenly_spaced` over the split
+    (`[benchmark] max_samples`)."""
+    cfg = recipe.benchmark
+    if selection(split, recipe) == "evenly spaced":
+        return evenly_spaced(len(reader), cfg.max_samples)
+    originals = np.flatnonzero(reader.copies() == 0)
+    if len(originals) == 0:
+        raise BevbuildError("the training split holds no original (copy 0) sample", reader.path)
+    rng = np.random.default_rng([recipe.seed, 3])  # its own stream: scoring draws use the seed
+    k = min(cfg.train_samples, len(originals))
+    return sorted(int(i) for i in rng.choice(originals, size=k, replace=False))
+
+
 class SplitReader:
     """`sample(i, factors, device)` -> x, x* (1, D, H, W) and {f: x pooled by f}.
 
@@ -48,6 +71,10 @@ class SplitReader:
 
     def __len__(self) -> int:
         return len(self.store)
+
+    def copies(self) -> np.ndarray:
+        """(S,) the augmented copy number of every sample (0: the original)."""
+        return self.store.copies()
 
     def check_downsample(self, f: int, name: str) -> None:
         if f < 1 or self.grid_size % f:

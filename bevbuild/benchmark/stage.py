@@ -49,7 +49,7 @@ def benchmark(
     with progress_bar(progress, transient=True) as bar:
         for split, path in inputs.splits.items():
             reader = SplitReader(path)
-            score = evaluate_split(split, reader, scored, inputs, samples, cfg, recipe.seed, bar)
+            score = evaluate_split(split, reader, scored, inputs, samples, recipe, bar)
             record_split(results, split, reader, score)
             figures[split] = score.examples
             table = reader.embedding_table

@@ -126,7 +126,8 @@ def markdown_table(results: dict) -> str:
 
 def _count(res: dict) -> str:
     n, total = res["samples"], res.get("dataset_samples", res["samples"])
-    return f"{n} samples" if n == total else f"{n} of {total} samples, evenly spaced"
+    how = res.get("selection", "evenly spaced")
+    return f"{n} samples" if n == total else f"{n} of {total} samples, {how}"
 
 
 def _fmt3(v) -> str:

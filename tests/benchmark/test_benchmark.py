@@ -771,3 +771,38 @@ def test_run_expects_the_report_of_the_predictor_it_scores(scored_ws, tmp_path, 
     (expected,) = stage.outputs(ws, recipe)
     assert (expected / "results.json").is_file()
     assert stage.outputs(ws, bench_recipe())[0] == ws.report("hvae")
+
+
+def test_train_samples_scores_random_originals_of_the_training_split(bench_trained, tmp_path):
+    """[benchmark] train_samples adds split `train`: that many of its copy-0 samples, drawn
+    by the documented generator, and the evaluation splits are scored as without it."""
+    from bevbuild.benchmark.split import SplitReader, scored_indices
+
+    ws, _, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    # Mark every other training sample an augmented copy: only originals may be drawn.
+    copy = zarr.open_array(str(ws.dataset("train") / "copy"), mode="r+")
+    marks = np.arange(copy.shape[0]) % 2
+    copy[...] = marks.astype(copy.dtype)
+    recipe = bench_model_recipe(benchmark={"samples": 2, "figures": 0, "train_samples": 5})
+    assert recipe.benchmark_splits() == ["urban", "train"]
+    originals = np.flatnonzero(marks == 0)
+    expect = sorted(np.random.default_rng([recipe.seed, 3]).choice(originals, 5, replace=False))
+    reader = SplitReader(ws.dataset("train"))
+    assert scored_indices("train", reader, recipe) == [int(i) for i in expect]
+    results = bm.benchmark(ws, recipe, progress=False)
+    train = results["splits"]["train"]
+    assert (train["samples"], train["dataset_samples"]) == (5, 16)
+    assert train["selection"] == "random originals"
+    md = (ws.report("tiny") / "table.md").read_text()
+    assert "## train (5 of 16 samples, random originals)" in md
+    plain = bm.benchmark(ws, bench_model_recipe(benchmark={"samples": 2, "figures": 0}),
+                         progress=False)  # fmt: skip
+    assert list(plain["splits"]) == ["urban"]
+    for name, method in plain["splits"]["urban"]["methods"].items():  # timings aside
+        other = results["splits"]["urban"]["methods"][name]
+        assert {k: method[k] for k in ("iou", "miou", "cosine")} == {
+            k: other[k] for k in ("iou", "miou", "cosine")
+        }
+    big = bench_model_recipe(benchmark={"samples": 1, "figures": 0, "train_samples": 100})
+    assert scored_indices("train", reader, big) == [int(i) for i in originals]  # all 8
