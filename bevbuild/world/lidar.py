@@ -27,6 +27,7 @@ from .bodies import SIZE, body_parts
 from .mesh import Mesh
 
 MIN_RANGE_M = 0.5
+FAN_MARGIN_M = 0.05  # slack of the column-plane test (float32 rays are off it by < 1e-4 m)
 
 
 @dataclass
@@ -71,8 +72,8 @@ class StaticScene:
 
     def cast(self, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(t_hit, primitive id) of (N, 6) float32 rays; inf where nothing is hit."""
-        # nthreads=0: Open3D's default, all cores
-        out = self.scene.cast_rays(self.o3d.core.Tensor(rays), nthreads=0)
+        # nthreads=0: Open3D's default, all cores; from_numpy: the rays are not copied
+        out = self.scene.cast_rays(self.o3d.core.Tensor.from_numpy(rays), nthreads=0)
         return out["t_hit"].numpy(), out["primitive_ids"].numpy()
 
 
@@ -102,6 +103,9 @@ class Lidar:
         self.column_time = np.arange(steps) / steps * self.period
         self.ray_time = np.repeat(self.column_time, ch).astype(np.float32)
         self._tan_el = np.tan(elevation)
+        # a column's rays lie in the plane of its azimuth and the sensor's up axis (sensor frame)
+        self._fwd = np.stack([ca, sa, np.zeros(steps)], 1)
+        self._normal = np.stack([-sa, ca, np.zeros(steps)], 1)
         # per label: the boxes of its body, its bounding radius and height
         self._radius = np.zeros(256)
         self._height = np.zeros(256)
@@ -131,7 +135,8 @@ class Lidar:
         origin, rot = self.column_poses(pose0, pose1)
         rays = np.empty((steps, ch, 6), np.float32)
         np.matmul(self.dirs, rot.transpose(0, 2, 1).astype(np.float32), out=rays[..., 3:])
-        rays[..., :3] = origin.astype(np.float32)[:, None, :]
+        for axis, coord in enumerate(origin.astype(np.float32).T):  # faster than a broadcast
+            rays[..., axis] = coord[:, None]
         return rays.reshape(-1, 6), origin, rot
 
     def scan(
@@ -147,10 +152,7 @@ class Lidar:
         sensor = self.sensor
         rays, origin, rot = self.rays(pose0, pose1)
         t_hit, prim = static.cast(rays)
-        # misses carry an invalid primitive id: clipped here, dropped below with their range
-        label = static.mesh.label.take(prim, mode="clip")
-        instance = static.mesh.instance.take(prim, mode="clip")
-        self._hit_moving(rays, origin, rot, objects, t_hit, label, instance)
+        moving = self._hit_moving(rays, origin, rot, objects, t_hit)
 
         keep = (t_hit < sensor.max_range_m) & (t_hit > MIN_RANGE_M)
         if sensor.dropout > 0:
@@ -159,21 +161,28 @@ class Lidar:
         r = t_hit.take(idx)
         if sensor.range_noise_m > 0:
             r += np.float32(sensor.range_noise_m) * rng.standard_normal(len(idx), np.float32)
-        # coordinates as (3, n) rows: numpy is slow on many short (n, 3) rows
+        # coordinates as (3, n) rows: numpy is slow on many short (n, 3) rows (the rays are
+        # gathered as whole rows first: a gather from (6, N) columns is 8x slower)
         if sensor.motion_compensated:
-            kept = rays.T.take(idx, axis=1)  # (6, n)
-            world = kept[3:] * r
+            kept = rays.take(idx, axis=0).T  # (6, n)
+            world = np.multiply(kept[3:], r, out=np.empty((3, len(idx)), np.float32))
             world += kept[:3]
             world -= pose0[:3, 3:4].astype(np.float32)
             xyz = pose0[:3, :3].T.astype(np.float32) @ world
         else:
             xyz = self._dirs_t.take(idx, axis=1) * r
-        return Sweep(
-            xyz=np.ascontiguousarray(xyz.T),
-            t=self.ray_time.take(idx),
-            label=label.take(idx),
-            instance=instance.take(idx),
-        )
+        # misses carry an invalid primitive id, clipped: a miss kept here was a moving object's
+        hit = prim.take(idx)
+        label = static.mesh.label.take(hit, mode="clip")
+        instance = static.mesh.instance.take(hit, mode="clip")
+        if moving is not None:
+            ray, moving_label, moving_instance = moving
+            kept_ray = keep.take(ray)
+            at = np.searchsorted(idx, ray[kept_ray])
+            label[at] = moving_label[kept_ray]
+            instance[at] = moving_instance[kept_ray]
+        # xyz as an (n, 3) view of the (3, n) rows: the log's x, y, z columns without a copy
+        return Sweep(xyz=xyz.T, t=self.ray_time.take(idx), label=label, instance=instance)
 
     def _candidate_columns(self, objects: DynamicObjects, origin, rot):
         """(object, column) pairs where the column's beam can meet the object.
@@ -216,12 +225,14 @@ class Lidar:
         key = np.unique(k * steps + cols)
         return key // steps, key % steps
 
-    def _hit_moving(self, rays, origin, rot, objects, t_hit, label, instance) -> None:
+    def _hit_moving(self, rays, origin, rot, objects, t_hit):
         """Intersect the rays with the moving objects' boxes, each posed exactly where it is
         when the ray fires. Only rays within an object's azimuth and elevation extent (as
-        seen from the sensor at that instant) are tested."""
+        seen from the sensor at that instant) are tested. Where a box is nearer than t_hit
+        (and in range), t_hit is set to it; returns those rays (ascending) with the objects'
+        labels and instances (None: no such ray)."""
         if objects is None or not len(objects.label):
-            return
+            return None
         sensor = self.sensor
         ch = sensor.channels
         # objects that can come within range during the sweep (they move < 5 m in it)
@@ -230,11 +241,11 @@ class Lidar:
         if not (d0 < reach).all():
             objects = objects.subset(d0 < reach)
             if not len(objects.label):
-                return
+                return None
         a = self.column_time / self.period  # (steps,) fraction of the sweep
         kk, cc = self._candidate_columns(objects, origin, rot)
         if not len(kk):
-            return
+            return None
         # each candidate (object, column): the object where it is when the column fires
         x = objects.x[0][kk] + a[cc] * (objects.x[1] - objects.x[0])[kk]
         y = objects.y[0][kk] + a[cc] * (objects.y[1] - objects.y[0])[kk]
@@ -244,47 +255,83 @@ class Lidar:
         kk, cc, x, y, d, r = kk[near], cc[near], x[near], y[near], d[near], r[near]
         # beams that can meet the object: its elevation band from this column's origin
         z0 = objects.z[0][kk] + a[cc] * (objects.z[1] - objects.z[0])[kk]
+        labels = objects.label[kk]
         close = np.maximum(d - r, 0.3)
         lo = (z0 - 0.2 - origin[cc, 2]) / close
-        top = z0 + self._height[objects.label[kk]] + 0.2 - origin[cc, 2]
+        top = z0 + self._height[labels] + 0.2 - origin[cc, 2]
         hi = np.where(top > 0, top / close, top / (d + r))
         b0 = np.searchsorted(self._tan_el, lo, "left")
         n = np.searchsorted(self._tan_el, hi, "right") - b0
-        n = np.maximum(n, 0)
+        n = np.where(self._fan_meets(cc, x, y, z0, labels, origin, rot), np.maximum(n, 0), 0)
         total = int(n.sum())
         if not total:
-            return
-        pair = np.repeat(np.arange(len(kk)), n)
-        first = np.cumsum(n) - n
-        beam = b0[pair] + (np.arange(total) - first[pair])
-        k, c = kk[pair], cc[pair]
-        ray = c * ch + beam
-        # each ray in its object's frame, at the ray's firing time
+            return None
+        # each pair where the object is when its column fires: heading and its cos, sin
         dyaw = (objects.yaw[1] - objects.yaw[0] + np.pi) % (2 * np.pi) - np.pi
-        yaw = objects.yaw[0][k] + a[c] * dyaw[k]
+        yaw = objects.yaw[0][kk] + a[cc] * dyaw[kk]
         cos, sin = np.cos(yaw), np.sin(yaw)
-        r6 = np.take(rays, ray, axis=0).astype(np.float64).T  # (6, P): long rows, fast
-        px, py, pz = r6[0] - x[pair], r6[1] - y[pair], r6[2] - z0[pair]
-        o = np.stack([cos * px + sin * py, cos * py - sin * px, pz])  # (axis, P)
-        u = np.stack([cos * r6[3] + sin * r6[4], cos * r6[4] - sin * r6[3], r6[5]])
-        labels = objects.label[k]
-        bounds = self._bounds.take(labels, axis=3)  # (axis, part, low/high, P)
-        with np.errstate(divide="ignore", invalid="ignore"):  # slabs; axis-parallel rays
-            inv = 1.0 / u
-            t1 = (bounds[:, :, 0] - o[:, None]) * inv[:, None]
-            t2 = (bounds[:, :, 1] - o[:, None]) * inv[:, None]
-            tn = np.fmin(t1, t2).max(0)  # (part, P)
-            tf = np.fmax(t1, t2).min(0)
-        hit = (tn <= tf) & (tn > 0) & self._part_ok.take(labels, axis=1)
-        best = np.where(hit, tn, np.inf).min(0)
+        # the rays to test, pair by pair, the pairs grouped by label so that each group's boxes
+        # are constants; `pair` is each ray's pair
+        by_label = np.argsort(labels, kind="stable")
+        n_sorted = n[by_label]
+        pair = np.repeat(by_label, n_sorted)
+        first = np.repeat(np.cumsum(n_sorted) - n_sorted, n_sorted)
+        ray = cc[pair] * ch + b0[pair] + (np.arange(total) - first)
+        r6 = rays.take(ray, axis=0).T.astype(np.float64, order="C")  # (6, P): long rows
+        best = np.empty(total)
+        ray_label = labels.take(pair)  # ascending
+        for lab in np.unique(labels):
+            i0, i1 = np.searchsorted(ray_label, [lab, lab + 1])
+            best[i0:i1] = self._nearest_box(r6[:, i0:i1], pair[i0:i1], x, y, z0, cos, sin, lab)
         better = best < np.minimum(t_hit.take(ray), sensor.max_range_m)
         if not better.any():
-            return
-        ray, best, k = ray[better], best[better], k[better]
-        order = np.lexsort((best, ray))  # nearest object per ray first
+            return None
+        ray, best, k = ray[better], best[better], kk[pair[better]]
+        order = np.lexsort((k, best, ray))  # nearest object per ray first (ties: the first object)
         ray, best, k = ray[order], best[order], k[order]
         first_of_ray = np.concatenate([[True], ray[1:] != ray[:-1]])
         ray, best, k = ray[first_of_ray], best[first_of_ray], k[first_of_ray]
         t_hit[ray] = best
-        label[ray] = objects.label[k]
-        instance[ray] = objects.instance[k]
+        return ray, objects.label[k], objects.instance[k]
+
+    def _fan_meets(self, cc, x, y, z0, labels, origin, rot) -> np.ndarray:
+        """Whether the rays of column cc can meet the object at (x, y, z0) at all. A column's
+        rays lie in one plane through its origin (spanned by its azimuth and the sensor's up
+        axis) and go forward in it; the object lies within an upright cylinder (its bounding
+        radius, 0.2 m above and below): a plane that misses the cylinder, or a cylinder behind,
+        means no ray of the column hits (exact up to float32 rays, far inside FAN_MARGIN_M)."""
+        fwd, normal = self._fwd[cc], self._normal[cc]  # sensor frame
+        fwd = np.einsum("pij,pj->pi", rot[cc], fwd)
+        normal = np.einsum("pij,pj->pi", rot[cc], normal)
+        qx, qy = x - origin[cc, 0], y - origin[cc, 1]
+        z_lo = z0 - 0.2 - origin[cc, 2]
+        z_hi = z0 + self._height[labels] + 0.2 - origin[cc, 2]
+        radius = self._radius[labels] + FAN_MARGIN_M
+        s = normal[:, 0] * qx + normal[:, 1] * qy
+        s_lo = s + np.minimum(normal[:, 2] * z_lo, normal[:, 2] * z_hi)
+        s_hi = s + np.maximum(normal[:, 2] * z_lo, normal[:, 2] * z_hi)
+        ahead = fwd[:, 0] * qx + fwd[:, 1] * qy + np.maximum(fwd[:, 2] * z_lo, fwd[:, 2] * z_hi)
+        return (s_lo <= radius) & (s_hi >= -radius) & (ahead >= -radius)
+
+    def _nearest_box(self, r6, pair, x, y, z0, cos, sin, lab) -> np.ndarray:
+        """The nearest box-part hit (inf: none) of rays r6 (6, P) with objects of one label,
+        each ray in its pair's object frame (slab test, as float64)."""
+        c, s = cos.take(pair), sin.take(pair)
+        px, py, pz = r6[0] - x.take(pair), r6[1] - y.take(pair), r6[2] - z0.take(pair)
+        o = (c * px + s * py, c * py - s * px, pz)
+        with np.errstate(divide="ignore", invalid="ignore"):  # slabs; axis-parallel rays
+            inv = (1.0 / (c * r6[3] + s * r6[4]), 1.0 / (c * r6[4] - s * r6[3]), 1.0 / r6[5])
+            best = None
+            for part in range(2):
+                if not self._part_ok[part, lab]:
+                    continue
+                tn = tf = None
+                for axis in range(3):
+                    t1 = (self._bounds[axis, part, 0, lab] - o[axis]) * inv[axis]
+                    t2 = (self._bounds[axis, part, 1, lab] - o[axis]) * inv[axis]
+                    near, far = np.fmin(t1, t2), np.fmax(t1, t2)
+                    tn = near if tn is None else np.maximum(tn, near)
+                    tf = far if tf is None else np.minimum(tf, far)
+                hit = np.where((tn <= tf) & (tn > 0), tn, np.inf)
+                best = hit if best is None else np.minimum(best, hit)
+        return best
