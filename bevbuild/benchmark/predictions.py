@@ -42,6 +42,39 @@ def is_predictions(path: Path) -> bool:
     return Path(path).is_dir() and _attrs_format(Path(path)) == PRED_FORMAT
 
 
+def is_inputs(path: Path) -> bool:
+    return Path(path).is_dir() and _attrs_format(Path(path)) == INPUTS_FORMAT
+
+
+def validate_inputs(path: Path) -> list[str]:
+    """Problems of a `bevbuild-inputs/1` store (what `export-inputs` writes): its attributes
+    and arrays against each other (`bevbuild validate`)."""
+    import zarr
+
+    path = Path(path)
+    try:
+        root = zarr.open_group(str(path), mode="r")
+        attrs = dict(root.attrs)
+        present, ids = root["present"], root["sample_id"]
+    except Exception as exc:  # a missing array or unparsable metadata: zarr raises many types
+        return [f"{path}: cannot open as {INPUTS_FORMAT}: {type(exc).__name__}: {exc}"[:300]]
+    out = []
+    for key in ("split", "dataset_fingerprint", "grid_size", "dim"):
+        if key not in attrs:
+            out.append(f"{path}: attribute {key!r} missing")
+    g, d = attrs.get("grid_size"), attrs.get("dim")
+    want = (ids.shape[0], g, g, d)
+    if present.ndim != 4 or tuple(present.shape) != want:
+        out.append(f"{path}: array 'present' is {tuple(present.shape)}, not (S, H, W, D) = {want}")
+    if ids.ndim != 1:
+        out.append(f"{path}: array 'sample_id' is {tuple(ids.shape)}, not (S,)")
+    else:
+        values = np.asarray(ids[...])
+        if len(np.unique(values)) != len(values) or (values < 0).any():
+            out.append(f"{path}: array 'sample_id' holds repeated or negative ids")
+    return out
+
+
 def export_inputs(
     ws, recipe, split: str, out: Path, progress: bool = True, force: bool = False
 ) -> Path:
@@ -92,9 +125,14 @@ def export_inputs(
         root.create_array("sample_id", shape=(len(ids),), dtype="int64")[...] = np.asarray(
             ids, np.int64
         )
-        for row, i in enumerate(ids):
-            x = reader.sample(i, [1], "cpu")[0][0]
-            present[row] = x.permute(1, 2, 0).numpy().astype(np.float16)
+        from ..progress import bar as progress_bar
+
+        with progress_bar(progress, transient=True) as bar:
+            task = bar.add_task(f"export-inputs {split}", total=len(ids))
+            for row, i in enumerate(ids):
+                x = reader.sample(i, [1], "cpu")[0][0]
+                present[row] = x.permute(1, 2, 0).numpy().astype(np.float16)
+                bar.advance(task)
     return Path(out)
 
 

@@ -47,6 +47,10 @@ def choose(ws, recipe, *, model=None, predictor=None, predictions=None, device="
     if predictions is not None:
         if predictor is not None:
             raise BevbuildError("give --predictor or --predictions, not both")
+        if model is not None:
+            raise BevbuildError(
+                "give --model or --predictions, not both (a store is scored as it is)"
+            )
         from .predictions import StoredPredictions
 
         store = StoredPredictions(predictions)
@@ -56,6 +60,8 @@ def choose(ws, recipe, *, model=None, predictor=None, predictions=None, device="
         return Scored(store.name, None, desc, torch.device("cpu"), store)
     if spec is None:
         return workspace_model(ws, recipe, model, device)
+    if model is not None:
+        raise BevbuildError(f"give --model or a predictor ({spec!r}), not both")
     obj = P.resolve_predictor(spec)
     return Scored(spec, obj, P.describe(obj, spec), P.device_of(obj))
 

@@ -8,7 +8,7 @@ import typer
 
 from ..recipe_docs import help_for
 from . import PipelineOpt, WorkspaceOpt, resolve
-from ._options import ExecutorOpt, RayAddressOpt, WorkersOpt, executor_choice
+from ._options import ExecutorOpt, QuietOpt, RayAddressOpt, WorkersOpt, executor_choice
 
 ORDER = 20
 
@@ -27,6 +27,7 @@ def register(app: typer.Typer) -> None:
         workers: WorkersOpt = None,
         executor: ExecutorOpt = None,
         ray_address: RayAddressOpt = None,
+        quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
@@ -61,7 +62,7 @@ def register(app: typer.Typer) -> None:
             workers=workers,
             executor=executor_choice(executor, ray_address),
             ray_address=ray_address,
-            progress=True,
+            progress=not quiet,
         )
         if poses in (None, recipe.accumulate.poses):  # built as `bevbuild run` would build it
             from ..runner import record_keys

@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 
 from ..recipe_docs import help_for
-from . import PipelineOpt, WorkspaceOpt, console, resolve
+from . import PipelineOpt, QuietOpt, WorkspaceOpt, console, resolve
 
 ORDER = 50
 
@@ -40,6 +40,7 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option("--device", help="auto | cpu | cuda | cuda:N", rich_help_panel="Advanced"),
         ] = "auto",
+        quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
@@ -78,6 +79,7 @@ def register(app: typer.Typer) -> None:
             predictor=predictor,
             predictions=predictions,
             device=device,
+            progress=not quiet,
         )
         out = console()
         for table in rich_tables(results):

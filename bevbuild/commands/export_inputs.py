@@ -8,7 +8,7 @@ from typing import Annotated
 
 import typer
 
-from . import PipelineOpt, WorkspaceOpt, resolve
+from . import PipelineOpt, QuietOpt, WorkspaceOpt, resolve
 
 ORDER = 55
 
@@ -22,6 +22,7 @@ def register(app: typer.Typer) -> None:
         force: Annotated[
             bool, typer.Option("--force", help="Replace OUT if it exists (else refused).")
         ] = False,
+        quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
@@ -40,5 +41,5 @@ def register(app: typer.Typer) -> None:
         from ..benchmark.predictions import export_inputs
 
         ws, recipe = resolve(ctx, workspace, pipeline)
-        path = export_inputs(ws, recipe, split, out, force=force)
+        path = export_inputs(ws, recipe, split, out, force=force, progress=not quiet)
         typer.echo(f"wrote {path}")

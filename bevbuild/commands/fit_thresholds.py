@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from ..recipe_docs import help_for
-from . import PipelineOpt, WorkspaceOpt, console, resolve
+from . import PipelineOpt, QuietOpt, WorkspaceOpt, console, resolve
 
 ORDER = 30
 
@@ -56,6 +56,7 @@ def register(app: typer.Typer) -> None:
                 help=help_for("thresholds", "queries", "Comma-separated taxonomy terms"),
             ),
         ] = None,
+        quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
@@ -81,6 +82,6 @@ def register(app: typer.Typer) -> None:
         names = None
         if queries is not None:
             names = [q.strip() for q in queries.split(",") if q.strip()]
-        result = fit_thresholds(ws, recipe, split=split, queries=names)
+        result = fit_thresholds(ws, recipe, split=split, queries=names, progress=not quiet)
         console().print(threshold_table(result))
         typer.echo(f"wrote {ws.thresholds} and {ws.figures / 'thresholds'}/")

@@ -28,19 +28,27 @@ def register(app: typer.Typer) -> None:
           bevbuild validate workspace/logs/town-000
           bevbuild validate workspace/bev/train.zarr
           bevbuild validate predictions.zarr   (a bevbuild-pred/1 store, against -w's datasets)
+          bevbuild validate urban-inputs.zarr  (what export-inputs wrote)
         """
         from ..errors import BevbuildError
         from ..validation import validate_path
 
         if not path.exists():
             raise BevbuildError("no such file or directory", path)
-        from ..benchmark.predictions import is_predictions, validate_predictions
+        from ..benchmark.predictions import (
+            is_inputs,
+            is_predictions,
+            validate_inputs,
+            validate_predictions,
+        )
 
         if is_predictions(path):  # checked against the workspace's datasets (-w, -p)
             kind, problems = (
                 "bevbuild-pred/1 predictions",
                 validate_predictions(path, *resolve(ctx)),
             )
+        elif is_inputs(path):
+            kind, problems = "bevbuild-inputs/1 inputs", validate_inputs(path)
         else:
             kind, problems = validate_path(path, progress=True)
         if problems:

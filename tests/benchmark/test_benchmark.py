@@ -288,7 +288,10 @@ def test_predictions_store_round_trip_equals_the_predictor(scored_ws, tmp_path, 
     group.create_array("draws", data=draws)
     group.create_array("sample_id", data=ids[order].astype(np.int64))
     assert main([*args, "validate", str(tmp_path / "pred.zarr")]) == 0
-    assert main([*args, "benchmark", "--predictions", str(tmp_path / "pred.zarr")]) == 0
+    assert main([*args, "validate", str(tmp_path / "in.zarr")]) == 0  # the inputs, too
+    pred = ["benchmark", "--predictions", str(tmp_path / "pred.zarr")]
+    assert main([*args, *pred, "--model", "tiny"]) == 2  # a store is scored as it is
+    assert main([*args, *pred]) == 0
     stored = json.loads((ws.report("roll-offline") / "results.json").read_text())
     assert main([*args, "benchmark", "--predictor", "rollmod:RollFine"]) == 0
     live = json.loads((ws.report("rollmod-RollFine") / "results.json").read_text())
@@ -806,3 +809,18 @@ def test_train_samples_scores_random_originals_of_the_training_split(bench_train
         }
     big = bench_model_recipe(benchmark={"samples": 1, "figures": 0, "train_samples": 100})
     assert scored_indices("train", reader, big) == [int(i) for i in originals]  # all 8
+
+
+def test_validate_names_what_is_wrong_with_an_inputs_store(scored_ws, tmp_path, capsys):
+    ws = _ws_copy(scored_ws, tmp_path)
+    args = ["-w", str(ws.root), "-p", _recipe_file(tmp_path, max_samples=4)]
+    out = tmp_path / "in.zarr"
+    assert main([*args, "export-inputs", "--split", "urban", "-q", str(out)]) == 0
+    assert main([*args, "validate", str(out)]) == 0
+    assert "valid bevbuild-inputs/1 inputs" in capsys.readouterr().out
+    group = zarr.open_group(str(out), mode="r+")
+    group["sample_id"][0] = group["sample_id"][1]
+    assert main([*args, "validate", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "array 'sample_id' holds repeated or negative ids" in err
+    assert "invalid bevbuild-inputs/1 inputs (1 problem(s))" in err
