@@ -116,6 +116,7 @@ class ModelConfig:
     no_bias_above: int = 256  # learned decoder biases at resolutions up to this
     enc_blocks: str = ""  # encoder block string (both encoders)
     dec_blocks: str = ""  # decoder block string
+    condition_decoder: bool = False  # each decoder block adds a 1x1 map of Enc_phi(x) there
     # --- optimisation ---
     batch_size: int = 2  # maps a step, all processes; [train] batch_size, when set, replaces it
     lr: float = 1.5e-4  # AdamW learning rate after warm-up

@@ -194,6 +194,9 @@ class DecoderBlock(nn.Module):
         self.mix = None
         if layer.mixin is not None and widths[layer.mixin] != w:
             self.mix = _conv(widths[layer.mixin], w, 1)
+        # `condition_decoder`: the posterior-matching encoder's activation at this resolution
+        # (what x shows), mapped by a 1x1 convolution that starts at zero, joins the state.
+        self.cond = _conv(w, w, 1, zero=True) if cfg.condition_decoder else None
 
     def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
         return out[:, : self.zdim], out[:, self.zdim :]
@@ -206,10 +209,17 @@ class DecoderBlock(nn.Module):
         source: str,
         temperature: float,
         noise: Noise | None = None,
+        cond: Tensor | None = None,
     ) -> tuple[Tensor, BlockStats]:
         """`source`: which distribution z is drawn from: "oracle" (training), "pm"
         (conditional sampling) or "prior" (unconditional, at `temperature`). `noise` draws
-        the oracle latents' noise (default: torch's global RNG)."""
+        the oracle latents' noise (default: torch's global RNG). `cond`: the posterior-
+        matching encoder's activation, added first (through `self.cond`) in a conditioned
+        decoder."""
+        if self.cond is not None:
+            if cond is None:
+                raise ValueError("a conditioned decoder block needs the encoding of x")
+            x = x + self.cond(cond)
         p = self.prior(x)
         zd = self.zdim
         p_mu, p_logsig, x_prior = p[:, :zd], p[:, zd : 2 * zd], p[:, 2 * zd :]
@@ -270,7 +280,10 @@ class Decoder(nn.Module):
         source: str,
         temperature: float = 1.0,
         noise: Noise | None = None,
+        cond: dict[int, Tensor] | None = None,
     ) -> tuple[Tensor, list[BlockStats]]:
+        """`cond`: the posterior-matching encoder's activations of x by resolution, which a
+        conditioned decoder (`condition_decoder`) adds in every block."""
         like = next(self.parameters())
         states: dict[int, Tensor] = {}
         stats: list[BlockStats] = []
@@ -285,7 +298,8 @@ class Decoder(nn.Module):
                 x = x + F.interpolate(up, scale_factor=block.res // block.mixin, mode="nearest")
             act = acts[block.res] if acts is not None else None
             act_pm = acts_pm[block.res] if acts_pm is not None else None
-            x, s = block(x, act, act_pm, source, temperature, noise)
+            c = cond[block.res] if cond is not None else None
+            x, s = block(x, act, act_pm, source, temperature, noise, c)
             states[block.res] = x
             stats.append(s)
         return states[self.image_size] * self.gain + self.bias, stats
@@ -347,7 +361,9 @@ class HVAE(nn.Module):
         """Training pass: z from the oracle posterior of x*, with both KL terms."""
         acts = self.encoder(future, self.embedding_table)
         acts_pm = self.encoder_pm(present, self.embedding_table)
-        features, stats = self.decoder(future.shape[0], acts, acts_pm, "oracle", noise=noise)
+        features, stats = self.decoder(
+            future.shape[0], acts, acts_pm, "oracle", noise=noise, cond=self._cond(acts_pm)
+        )
         kl_prior = torch.stack([s.kl_prior for s in stats], 1)
         kl_pm = torch.stack([s.kl_pm for s in stats], 1)
         return ForwardOutput(features, kl_prior, kl_pm)
@@ -384,10 +400,31 @@ class HVAE(nn.Module):
     def project(self, features: Tensor) -> Tensor:
         return self.decoder.project(features)
 
-    def reconstruct(self, future: Tensor) -> Tensor:
-        """x̂* decoded from the oracle posterior of x* (a diagnostic: the upper bound)."""
+    def _cond(self, acts_pm: dict[int, Tensor] | None) -> dict[int, Tensor] | None:
+        """What a conditioned decoder adds (the encoding of x); None for the paper's."""
+        return acts_pm if self.cfg.condition_decoder else None
+
+    def _empty_x_acts(self, n: int) -> dict[int, Tensor] | None:
+        """A conditioned decoder's encoding of a map with nothing observed (all zero), for
+        draws that have no x: unconditional ones."""
+        if not self.cfg.condition_decoder:
+            return None
+        like = next(self.parameters())
+        s = self.cfg.image_size
+        empty = like.new_zeros(1, self.in_channels, s, s)
+        acts = self.encoder_pm(empty, self.embedding_table)
+        return {r: a.expand(n, -1, -1, -1) for r, a in acts.items()}
+
+    def reconstruct(self, future: Tensor, present: Tensor | None = None) -> Tensor:
+        """x̂* decoded from the oracle posterior of x* (a diagnostic: the upper bound); a
+        conditioned decoder also reads `present` (nothing observed when not given)."""
         acts = self.encoder(future, self.embedding_table)
-        return self.project(self.decoder(future.shape[0], acts, None, "oracle")[0])
+        b = future.shape[0]
+        if present is None:
+            cond = self._empty_x_acts(b)
+        else:
+            cond = self._cond(self.encoder_pm(present, self.embedding_table))
+        return self.project(self.decoder(b, acts, None, "oracle", cond=cond)[0])
 
     def sample(self, present: Tensor, n: int = 1) -> Tensor:
         """(B, n, D, H, W): n draws per map from the posterior-matching encoder, in one
@@ -403,12 +440,14 @@ class HVAE(nn.Module):
         b = present.shape[0]
         acts_pm = self.encoder_pm(present, None if dense else self.embedding_table)
         acts_pm = {r: a.repeat_interleave(n, dim=0) for r, a in acts_pm.items()}
-        features, _ = self.decoder(b * n, None, acts_pm, "pm")
+        features, _ = self.decoder(b * n, None, acts_pm, "pm", cond=self._cond(acts_pm))
         return features.view(b, n, *features.shape[1:])
 
     def unconditional(self, n: int, temperature: float = 0.8) -> Tensor:
-        """(n, D, H, W) drawn from the prior, latents scaled by `temperature`."""
-        return self.project(self.decoder(n, None, None, "prior", temperature)[0])
+        """(n, D, H, W) drawn from the prior, latents scaled by `temperature` (a conditioned
+        decoder conditioned on a map with nothing observed)."""
+        cond = self._empty_x_acts(n)
+        return self.project(self.decoder(n, None, None, "prior", temperature, cond=cond)[0])
 
 
 def count_parameters(module: nn.Module) -> int:
