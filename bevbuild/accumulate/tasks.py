@@ -20,7 +20,7 @@ import numpy as np
 
 from ..taxonomy import rows_of
 from .bev import FineMap
-from .binning import bin_sample
+from .binning import CountsBinner, bin_sample_plain
 from .dynamic import fit_dynamic
 from .ground_removal import registration_mask
 from .jobs import AccumulateJob, OdometryJob
@@ -156,6 +156,9 @@ def accumulate_task(job: AccumulateJob, report: Report | None = None) -> dict[st
     row = int(job.offset)
     saturated = 0
     peak_entries = peak_cached = 0
+    binner = None  # counts on an even grid: one binner, its buffers kept from sample to sample
+    if not dense and grid.size % 2 == 0:
+        binner = CountsBinner(grid, depth, params.shape[1])
 
     def frame_map(k: int) -> FineMap:
         delta = None
@@ -200,9 +203,12 @@ def accumulate_task(job: AccumulateJob, report: Report | None = None) -> dict[st
             cache.clear()
         s0, p0, e0 = s, p, e
         peak_entries = max(peak_entries, len(a_map) + len(b_map))
-        maps_p, maps_f, sat = bin_sample(
-            a_map, b_map, poses[p], params[j], grid, depth, dense=dense
-        )
+        if binner is not None:
+            maps_p, maps_f, sat = binner(a_map, b_map, poses[p], params[j])
+        else:
+            maps_p, maps_f, sat = bin_sample_plain(
+                a_map, b_map, poses[p], params[j], grid, depth, dense=dense
+            )
         saturated += sat
         writer.write(row, maps_p, maps_f)
         row += len(maps_p)

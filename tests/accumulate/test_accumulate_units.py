@@ -1,5 +1,5 @@
 """Units of the accumulate stage: the fine world map, the augmentation transform and its
-sampling, the fused binning path, against direct computations."""
+sampling, the fused binning path and the counts binner, against direct computations."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from bevbuild.accumulate import augment as aug
-from bevbuild.accumulate.bev import FineMap, cell_index_xy, key_labels
+from bevbuild.accumulate.bev import FineMap, Grid, cell_index_xy, key_labels
+from bevbuild.accumulate.binning import CountsBinner, bin_sample_plain
 from bevbuild.recipe import AugmentConfig
 
 
@@ -97,3 +98,71 @@ def test_fused_augmented_cells_equal_the_reference_path(grid, res):
         got = aug.augmented_cells(xy[:, 0], xy[:, 1], p, grid * res, grid, res)
         np.testing.assert_array_equal(got, ref)
         assert (got < 0).any() and (got >= 0).any()
+
+
+def _window_maps(rng, cell=0.078125, spread=60.0):
+    """Two window maps of random weighted points around an ego off the origin."""
+    maps = []
+    for n in (30000, 20000):
+        xy = rng.uniform(-spread, spread, (n, 2)) + [310.0, -45.0]
+        maps.append(FineMap.from_points(xy, cell, label=rng.integers(0, 29, n)))
+    return maps
+
+
+def _binned_directly(m, pose, copy, grid, classes):
+    """Independent: each entry's ego-frame centroid, its cell (the documented transform),
+    np.bincount of the entries' point counts into cell x class."""
+    yaw = np.arctan2(pose[1, 0], pose[0, 0])
+    d = m.centroids() - pose[:2, 3]
+    x = np.cos(yaw) * d[:, 0] + np.sin(yaw) * d[:, 1]
+    y = np.cos(yaw) * d[:, 1] - np.sin(yaw) * d[:, 0]
+    if aug.is_identity(copy):
+        cells = cell_index_xy(x, y, grid.size, grid.resolution)
+    else:
+        x, y = x.astype(np.float32), y.astype(np.float32)
+        cells = aug.augmented_cells(x, y, copy, grid.span, grid.size, grid.resolution)
+    inside = cells >= 0
+    flat = cells[inside] * classes + key_labels(m.keys[inside])
+    n = grid.size * grid.size * classes
+    counts = np.bincount(flat, weights=m.count[inside], minlength=n)
+    return counts.reshape(grid.size, grid.size, classes)
+
+
+@pytest.mark.parametrize("size, res", [(128, 0.5), (256, 0.3125)])
+def test_counts_binner_equals_a_direct_bincount_of_each_copy(size, res):
+    rng = np.random.default_rng(size)
+    grid = Grid(size, res, res / 4)
+    a_map, b_map = _window_maps(rng, grid.fine)
+    pose = np.eye(4)
+    pose[:2, :2] = [[np.cos(0.7), -np.sin(0.7)], [np.sin(0.7), np.cos(0.7)]]
+    pose[:2, 3] = [305.0, -40.0]
+    params = np.vstack([aug.IDENTITY, aug.sample_augmentations(rng, 4, AugmentConfig(), 64.0)])
+    binner = CountsBinner(grid, 29, len(params))
+    for _ in range(2):  # buffers reused: the second sample is binned from clean counts
+        presents, futures, saturated = binner(a_map, b_map, pose, params)
+        assert saturated == 0
+        for c, copy in enumerate(params):
+            x = _binned_directly(a_map, pose, copy, grid, 29)
+            np.testing.assert_array_equal(presents[c], x)
+            x_star = x + _binned_directly(b_map, pose, copy, grid, 29)
+            np.testing.assert_array_equal(futures[c], x_star)
+    plain = bin_sample_plain(a_map, b_map, pose, params, grid, 29, dense=False)
+    for got, want in zip((presents, futures, saturated), plain, strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_counts_binner_saturates_as_the_plain_path():
+    rng = np.random.default_rng(3)
+    grid = Grid(64, 0.5, 0.125)
+    a_map, b_map = _window_maps(rng, grid.fine, spread=10.0)
+    pose = np.eye(4)
+    pose[:2, 3] = [310.0, -45.0]
+    heavy = FineMap.from_points(np.array([[310.1, -45.1]]), grid.fine, label=np.array([5]))
+    heavy.count[:] = 70000  # one entry of more points than a uint16 count holds
+    a_map = a_map.combined([heavy], [])
+    params = np.vstack([aug.IDENTITY, aug.sample_augmentations(rng, 2, AugmentConfig(), 32.0)])
+    got = CountsBinner(grid, 29, len(params))(a_map, b_map, pose, params)
+    want = bin_sample_plain(a_map, b_map, pose, params, grid, 29, dense=False)
+    assert want[2] >= 2 * len(params)  # x and x* of every copy
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g, w)
