@@ -111,12 +111,16 @@ class Lidar:
         self._height = np.zeros(256)
         self._bounds = np.zeros((3, 2, 2, 256))  # axis, part, (low, high), label
         self._part_ok = np.zeros((2, 256), bool)
+        self._extent = np.zeros((3, 2, 256))  # axis, (low, high), label: all parts, grown
         for lab, (length, width, height) in SIZE.items():
             cx, cy, z0, z1, pl, pw = body_parts(lab).T
             self._bounds[0, :, :, lab] = np.stack([cx - pl / 2, cx + pl / 2], 1)
             self._bounds[1, :, :, lab] = np.stack([cy - pw / 2, cy + pw / 2], 1)
             self._bounds[2, :, :, lab] = np.stack([z0, z1], 1)
             self._part_ok[:, lab] = pl > 0
+            box = self._bounds[..., lab][:, pl > 0]  # (axis, part, low/high)
+            self._extent[:, 0, lab] = box[:, :, 0].min(1) - FAN_MARGIN_M
+            self._extent[:, 1, lab] = box[:, :, 1].max(1) + FAN_MARGIN_M
             self._radius[lab] = math.hypot(length, width) / 2 + 0.2
             self._height[lab] = height
 
@@ -262,14 +266,15 @@ class Lidar:
         hi = np.where(top > 0, top / close, top / (d + r))
         b0 = np.searchsorted(self._tan_el, lo, "left")
         n = np.searchsorted(self._tan_el, hi, "right") - b0
-        n = np.where(self._fan_meets(cc, x, y, z0, labels, origin, rot), np.maximum(n, 0), 0)
-        total = int(n.sum())
-        if not total:
-            return None
         # each pair where the object is when its column fires: heading and its cos, sin
         dyaw = (objects.yaw[1] - objects.yaw[0] + np.pi) % (2 * np.pi) - np.pi
         yaw = objects.yaw[0][kk] + a[cc] * dyaw[kk]
         cos, sin = np.cos(yaw), np.sin(yaw)
+        meets = self._fan_meets(cc, x, y, z0, cos, sin, labels, origin, rot)
+        n = np.where(meets, np.maximum(n, 0), 0)
+        total = int(n.sum())
+        if not total:
+            return None
         # the rays to test, pair by pair, the pairs grouped by label so that each group's boxes
         # are constants; `pair` is each ray's pair
         by_label = np.argsort(labels, kind="stable")
@@ -277,13 +282,18 @@ class Lidar:
         pair = np.repeat(by_label, n_sorted)
         first = np.repeat(np.cumsum(n_sorted) - n_sorted, n_sorted)
         ray = cc[pair] * ch + b0[pair] + (np.arange(total) - first)
+        # a box nearer than the static hit is at least d - r away: rays that hit the static
+        # world before that (the road in front of a car, say) cannot see the object
+        t_static = t_hit.take(ray)
+        seen = t_static > (d - r - FAN_MARGIN_M).take(pair)
+        ray, pair, t_static = ray[seen], pair[seen], t_static[seen]
         r6 = rays.take(ray, axis=0).T.astype(np.float64, order="C")  # (6, P): long rows
-        best = np.empty(total)
+        best = np.empty(len(ray))
         ray_label = labels.take(pair)  # ascending
-        for lab in np.unique(labels):
+        for lab in np.unique(ray_label):
             i0, i1 = np.searchsorted(ray_label, [lab, lab + 1])
             best[i0:i1] = self._nearest_box(r6[:, i0:i1], pair[i0:i1], x, y, z0, cos, sin, lab)
-        better = best < np.minimum(t_hit.take(ray), sensor.max_range_m)
+        better = best < np.minimum(t_static, sensor.max_range_m)
         if not better.any():
             return None
         ray, best, k = ray[better], best[better], kk[pair[better]]
@@ -294,24 +304,26 @@ class Lidar:
         t_hit[ray] = best
         return ray, objects.label[k], objects.instance[k]
 
-    def _fan_meets(self, cc, x, y, z0, labels, origin, rot) -> np.ndarray:
-        """Whether the rays of column cc can meet the object at (x, y, z0) at all. A column's
-        rays lie in one plane through its origin (spanned by its azimuth and the sensor's up
-        axis) and go forward in it; the object lies within an upright cylinder (its bounding
-        radius, 0.2 m above and below): a plane that misses the cylinder, or a cylinder behind,
-        means no ray of the column hits (exact up to float32 rays, far inside FAN_MARGIN_M)."""
-        fwd, normal = self._fwd[cc], self._normal[cc]  # sensor frame
-        fwd = np.einsum("pij,pj->pi", rot[cc], fwd)
-        normal = np.einsum("pij,pj->pi", rot[cc], normal)
-        qx, qy = x - origin[cc, 0], y - origin[cc, 1]
-        z_lo = z0 - 0.2 - origin[cc, 2]
-        z_hi = z0 + self._height[labels] + 0.2 - origin[cc, 2]
-        radius = self._radius[labels] + FAN_MARGIN_M
-        s = normal[:, 0] * qx + normal[:, 1] * qy
-        s_lo = s + np.minimum(normal[:, 2] * z_lo, normal[:, 2] * z_hi)
-        s_hi = s + np.maximum(normal[:, 2] * z_lo, normal[:, 2] * z_hi)
-        ahead = fwd[:, 0] * qx + fwd[:, 1] * qy + np.maximum(fwd[:, 2] * z_lo, fwd[:, 2] * z_hi)
-        return (s_lo <= radius) & (s_hi >= -radius) & (ahead >= -radius)
+    def _fan_meets(self, cc, x, y, z0, cos, sin, labels, origin, rot) -> np.ndarray:
+        """Whether the rays of column cc can meet the object at (x, y, z0) heading (cos, sin).
+        A column's rays lie in one plane through its origin (spanned by its azimuth and the
+        sensor's up axis) and go forward in it: a plane with all eight corners of the object's
+        bounding box (grown by FAN_MARGIN_M) on one side, or all of them behind, means no ray of
+        the column hits (exact up to the float32 rays, which stray < 1e-4 m from the plane)."""
+        fwd = np.einsum("pij,pj->pi", rot[cc], self._fwd[cc])  # world, per pair
+        normal = np.einsum("pij,pj->pi", rot[cc], self._normal[cc])
+        ext = self._extent[:, :, labels]  # (axis, low/high, pair)
+        bx = ext[0][[0, 1, 1, 0]]  # (corner, pair): the footprint's four corners
+        by = ext[1][[0, 0, 1, 1]]
+        cx = x - origin[cc, 0] + cos * bx - sin * by  # corners from the column's origin
+        cy = y - origin[cc, 1] + sin * bx + cos * by
+        cz = z0 - origin[cc, 2] + ext[2]  # (low/high, pair)
+        side = normal[:, 0] * cx + normal[:, 1] * cy  # (corner, pair), before z
+        ahead = fwd[:, 0] * cx + fwd[:, 1] * cy
+        side_z, ahead_z = normal[:, 2] * cz, fwd[:, 2] * cz
+        lo = side.min(0) + side_z.min(0)
+        hi = side.max(0) + side_z.max(0)
+        return (lo <= 0) & (hi >= 0) & (ahead.max(0) + ahead_z.max(0) >= 0)
 
     def _nearest_box(self, r6, pair, x, y, z0, cos, sin, lab) -> np.ndarray:
         """The nearest box-part hit (inf: none) of rays r6 (6, P) with objects of one label,

@@ -1,0 +1,94 @@
+"""generate-world's fast paths: the LiDAR's culls of moving-object tests drop only misses."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from bevbuild.carla_tags import BUS, CAR, PEDESTRIAN, TRUCK
+from bevbuild.recipe import SensorConfig
+
+
+def _tilted_poses() -> tuple[np.ndarray, np.ndarray]:
+    """A sweep on a slope (3° pitch, 2° roll) that moves 1.2 m and turns 2° in it."""
+    pose0 = np.eye(4)
+    pose0[:3, :3] = Rotation.from_euler("zyx", [0.4, -0.052, 0.035]).as_matrix()
+    pose0[:3, 3] = [812.3, -240.7, 11.8]
+    pose1 = pose0.copy()
+    pose1[:3, :3] = Rotation.from_euler("zyx", [0.435, -0.05, 0.03]).as_matrix()
+    pose1[:3, 3] += pose0[:3, 0] * 1.2
+    return pose0, pose1
+
+
+def test_the_column_cull_drops_only_columns_none_of_whose_rays_hit():
+    """Every (object, column) pair the plane test drops has no ray hitting the object's
+    boxes (all of the column's beams tested, on a tilted, moving sensor), with objects all
+    around, alongside the sensor included."""
+    from bevbuild.world.lidar import Lidar
+
+    lidar = Lidar(SensorConfig(channels=32, azimuth_steps=256))
+    pose0, pose1 = _tilted_poses()
+    rays, origin, rot = lidar.rays(pose0, pose1)
+    rng = np.random.default_rng(7)
+    k = 60
+    labels = rng.choice([CAR, TRUCK, BUS, PEDESTRIAN], k).astype(np.uint16)
+    bearing = rng.uniform(-np.pi, np.pi, k)
+    dist = np.concatenate([rng.uniform(2.0, 5.0, 20), rng.uniform(5.0, 40.0, k - 20)])
+    x = pose0[0, 3] + dist * np.cos(bearing)
+    y = pose0[1, 3] + dist * np.sin(bearing)
+    z0 = pose0[2, 3] - 1.8 + rng.uniform(-0.6, 0.6, k)
+    yaw = rng.uniform(-np.pi, np.pi, k)
+
+    steps, ch = 256, 32
+    kk = np.repeat(np.arange(k), steps)  # every pair
+    cc = np.tile(np.arange(steps), k)
+    cos, sin = np.cos(yaw[kk]), np.sin(yaw[kk])
+    meets = lidar._fan_meets(cc, x[kk], y[kk], z0[kk], cos, sin, labels[kk], origin, rot)
+    assert 0.05 < meets.mean() < 0.5  # the cull drops most pairs, not all
+
+    r6 = rays.T.astype(np.float64)
+    col_rays = (cc[:, None] * ch + np.arange(ch)).reshape(-1)  # each pair's whole column
+    pair = np.repeat(np.arange(len(kk)), ch)
+    hit_any = np.zeros(len(kk), bool)
+    for lab in (CAR, TRUCK, BUS, PEDESTRIAN):
+        sel = labels[kk][pair] == lab
+        best = lidar._nearest_box(
+            r6[:, col_rays[sel]], pair[sel], x[kk], y[kk], z0[kk], cos, sin, lab
+        )
+        np.logical_or.at(hit_any, pair[sel], np.isfinite(best))
+    assert hit_any.sum() > 500  # the objects are seen ...
+    assert not (hit_any & ~meets).any()  # ... and never by a column the test dropped
+
+
+def test_moving_hits_do_not_depend_on_the_column_cull(monkeypatch):
+    """A town's sweeps: the moving-object hits with the plane test and with it switched off
+    (every candidate column tested) are the same, bit for bit."""
+    from bevbuild.recipe import SequenceSpec
+    from bevbuild.world.lidar import Lidar, StaticScene
+    from bevbuild.world.sequence import build_world
+    from bevbuild.world.traffic import Traffic
+
+    sensor = SensorConfig(channels=16, azimuth_steps=256)
+    spec = SequenceSpec(name="t", scenario="town", seed=3, frames=20)
+    layout, ground, mesh = build_world(spec, sensor)
+    static = StaticScene(mesh)
+    traffic = Traffic(layout, ground, 3, sensor.rate_hz, sensor.max_range_m)
+    lidar = Lidar(sensor)
+    moving = 0
+    for _ in range(20):
+        start, end = traffic.step()
+        pose0, pose1 = (traffic.sensor_pose(s, sensor.mount_height_m) for s in (start, end))
+        objects = traffic.objects_between(start, end)
+        rays, origin, rot = lidar.rays(pose0, pose1)
+        t_static, _ = static.cast(rays)
+        culled, every = t_static.copy(), t_static.copy()
+        got = lidar._hit_moving(rays, origin, rot, objects, culled)
+        with monkeypatch.context() as m:
+            m.setattr(Lidar, "_fan_meets", lambda self, cc, *a: np.ones(len(cc), bool))
+            want = lidar._hit_moving(rays, origin, rot, objects, every)
+        assert np.array_equal(culled.view(np.uint32), every.view(np.uint32))
+        assert (got is None) == (want is None)
+        if got is not None:
+            assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+            moving += len(got[0])
+    assert moving > 100
