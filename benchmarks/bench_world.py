@@ -8,7 +8,11 @@ speed: a town (seed 1) with a 64x1024 sensor. `generate` is the steady frame rat
 `generate_sequence` (traffic step, sweep, log write; world building excluded, timed apart);
 `bare` is `RaycastingScene.cast_rays` alone, on the same static scene, with the same rays
 (the sweep's rays, rebuilt from the logged poses). Rounds alternate between the two, so both
-see the same machine load; the ratio is taken per round.
+see the same machine load; the ratio is taken per round. On a shared machine the load moves
+between the two halves of a round: from round 1 on, the bare casts also run just before the
+sequence (on the previous round's log: the same sequence, byte for byte), and `ratio_bracketed`
+divides by the mean of the two bare rates. `*_cpu_ms` are CPU seconds of the whole process a
+frame (all threads: the casts' TBB workers, the log writer), which the load moves far less.
 
 memory: peak RSS of a whole run at --short and at --long frames, each in a fresh process.
 
@@ -34,27 +38,37 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 
-def _generate(frames: int, out: Path, channels=64, steps=1024, seed=1) -> tuple[float, float, dict]:
-    """(world build seconds, steady frames/s, summary) of one town sequence."""
+def _generate(
+    frames: int, out: Path, channels=64, steps=1024, seed=1
+) -> tuple[float, float, dict, float]:
+    """(world build seconds, steady frames/s, summary, CPU ms a steady frame) of one town
+    sequence."""
     from bevbuild.recipe import SensorConfig, SequenceSpec
     from bevbuild.world import generate_sequence
 
     stamps: dict[int, float] = {}
+    cpu: dict[int, float] = {}
+
+    def on_frame(n: int) -> None:
+        stamps[n] = time.perf_counter()
+        cpu[n] = time.process_time()
+
     start = time.perf_counter()
     summary = generate_sequence(
         SequenceSpec(name="bench", scenario="town", seed=seed, frames=frames),
         SensorConfig(channels=channels, azimuth_steps=steps),
         out,
-        on_frame=lambda n: stamps.__setitem__(n, time.perf_counter()),
+        on_frame=on_frame,
     )
     # the first frame carries the world build; the steady rate runs from frame 1 to the last
     build = stamps[1] - start
     fps = (frames - 1) / (stamps[frames] - stamps[1])
-    return build, fps, summary
+    return build, fps, summary, 1000 * (cpu[frames] - cpu[1]) / (frames - 1)
 
 
-def _bare_rate(log_dir: Path) -> tuple[float, int]:
-    """cast_rays frames/s on the sequence's static scene, with each sweep's own rays."""
+def _bare_rate(log_dir: Path) -> tuple[float, int, float]:
+    """cast_rays frames/s on the sequence's static scene, with each sweep's own rays (and the
+    scene's triangles, the casts' CPU ms a frame)."""
     from bevbuild.logs import LogReader
     from bevbuild.recipe import SensorConfig, SequenceSpec
     from bevbuild.world.lidar import Lidar, StaticScene
@@ -70,36 +84,48 @@ def _bare_rate(log_dir: Path) -> tuple[float, int]:
     static = StaticScene(mesh)
     lidar = Lidar(sensor)
     poses = log.poses
-    elapsed = 0.0
+    elapsed = cpu = 0.0
     n = len(poses) - 1
     for i in range(n):
         rays, _, _ = lidar.rays(poses[i], poses[i + 1])
         tensor = static.o3d.core.Tensor(rays)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         static.scene.cast_rays(tensor, nthreads=0)
         elapsed += time.perf_counter() - t0
-    return n / elapsed, len(mesh)
+        cpu += time.process_time() - c0
+    return n / elapsed, len(mesh), 1000 * cpu / n
 
 
 def speed(frames: int, rounds: int) -> dict:
     rows = []
-    for r in range(rounds):
-        with tempfile.TemporaryDirectory() as tmp:
-            out = Path(tmp) / "bench"
-            build, fps, summary = _generate(frames, out)
-            bare, triangles = _bare_rate(out)
-        rows.append(
-            {
-                "round": r,
-                "build_s": build,
-                "generate_fps": fps,
-                "bare_fps": bare,
-                "ratio": fps / bare,
-                "points_per_frame": summary["points"] / frames,
-                "triangles": triangles,
-            }
-        )
-        print(json.dumps(rows[-1]), flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        previous = None
+        for r in range(rounds):
+            out = Path(tmp) / f"bench-{r}"
+            before = _bare_rate(previous)[0] if previous is not None else None
+            build, fps, summary, generate_cpu = _generate(frames, out)
+            bare, triangles, bare_cpu = _bare_rate(out)
+            bracket = bare if before is None else (before + bare) / 2
+            rows.append(
+                {
+                    "round": r,
+                    "build_s": build,
+                    "generate_fps": fps,
+                    "bare_fps": bare,
+                    "ratio": fps / bare,
+                    "bare_fps_before": before if before is not None else bare,
+                    "ratio_bracketed": fps / bracket,
+                    "generate_cpu_ms": generate_cpu,
+                    "bare_cpu_ms": bare_cpu,
+                    "points_per_frame": summary["points"] / frames,
+                    "triangles": triangles,
+                    "load": os.getloadavg()[0],
+                }
+            )
+            print(json.dumps(rows[-1]), flush=True)
+            if previous is not None:
+                shutil.rmtree(previous)
+            previous = out
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0] if k != "round"}
     return {"frames": frames, "rounds": rows, "median": med, "load": os.getloadavg()}
 

@@ -97,9 +97,13 @@ def generate_sequence(
         extra={"world": world},
     ) as writer:
         with BackgroundWriter(writer) as background:
+            last_end, pose1 = None, None
             for f in range(spec.frames):
                 start, end = traffic.step()
-                pose0 = traffic.sensor_pose(start, sensor.mount_height_m)
+                # a sweep starts where the last one ended: that pose is computed once
+                if start["ego"] != last_end:
+                    pose1 = traffic.sensor_pose(start, sensor.mount_height_m)
+                pose0, last_end = pose1, end["ego"]
                 pose1 = traffic.sensor_pose(end, sensor.mount_height_m)
                 rng = np.random.default_rng([spec.seed, 0x5EED, f])
                 sweep = lidar.scan(static, pose0, pose1, traffic.objects_between(start, end), rng)
