@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from highway_env.road.lane import CircularLane, SineLane, StraightLane
 from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 
@@ -140,12 +141,31 @@ def _curve_limit(radius: float, distance: float) -> float:
 
 class NearRoad(Road):
     """A highway-env Road whose vehicles only look for neighbours within PERCEPTION metres
-    (highway-env projects every vehicle of the road onto the lane, for every vehicle)."""
+    (highway-env projects every vehicle of the road onto the lane, for every vehicle), and
+    only at those inside the lane's box (`lane_box`)."""
 
     PERCEPTION = 120.0
 
     def refresh(self) -> None:
         self._xy = np.array([v.position for v in self.vehicles]).reshape(-1, 2)
+
+    def lane_box(self, lane) -> tuple[np.ndarray, np.ndarray]:
+        """(low, high) corners of a box holding every position `lane.on_lane(..., margin=1)`
+        accepts: its centre line sampled every 0.5 m from VEHICLE_LENGTH before its start to
+        VEHICLE_LENGTH past its end, grown by half its width, the margin and 1 m of slack (the
+        lanes whose local coordinates invert `position` exactly; any other lane: no box)."""
+        boxes = self.__dict__.setdefault("_boxes", {})
+        box = boxes.get(id(lane))
+        if box is None:
+            box = (np.full(2, -np.inf), np.full(2, np.inf))
+            if type(lane) in (StraightLane, SineLane, CircularLane):
+                ends = lane.VEHICLE_LENGTH
+                s = np.linspace(-ends, lane.length + ends, int((lane.length + 2 * ends) / 0.5) + 2)
+                centre = np.array([lane.position(float(v), 0.0) for v in s])
+                grow = lane.width / 2 + 1.0 + 1.0
+                box = (centre.min(0) - grow, centre.max(0) + grow)
+            boxes[id(lane)] = box
+        return box
 
     def neighbour_vehicles(self, vehicle, lane_index=None):
         lane_index = lane_index or vehicle.lane_index
@@ -154,7 +174,12 @@ class NearRoad(Road):
         lane = self.network.get_lane(lane_index)
         s = lane.local_coordinates(vehicle.position)[0]
         s_front = s_rear = v_front = v_rear = None
-        near = np.flatnonzero(np.abs(self._xy - vehicle.position).max(1) < self.PERCEPTION)
+        low, high = self.lane_box(lane)
+        near = np.flatnonzero(
+            (np.abs(self._xy - vehicle.position).max(1) < self.PERCEPTION)
+            & (self._xy >= low).all(1)
+            & (self._xy <= high).all(1)
+        )
         for i in near:
             v = self.vehicles[i]
             if v is vehicle:

@@ -92,3 +92,29 @@ def test_moving_hits_do_not_depend_on_the_column_cull(monkeypatch):
             assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
             moving += len(got[0])
     assert moving > 100
+
+
+def test_a_lanes_box_holds_every_position_on_the_lane():
+    """NearRoad skips vehicles outside a lane's box: every position highway-env's on_lane
+    (margin 1 m, as neighbour_vehicles asks) accepts is inside it, on straight, sine and
+    circular lanes (a town's and the racetrack's)."""
+    from bevbuild.world.roads import build_layout
+    from bevbuild.world.vehicles import NearRoad
+
+    rng = np.random.default_rng(3)
+    kinds, boxed = set(), 0
+    for scenario in ("town", "racetrack"):
+        layout = build_layout(scenario, 2, 10.0, 120.0)
+        road = NearRoad(network=layout.network, np_random=np.random.default_rng(0))
+        for _, lane in layout.lanes():
+            low, high = road.lane_box(lane)
+            kinds.add(type(lane).__name__)
+            boxed += bool(np.isfinite(low).all())
+            s = rng.uniform(-8.0, lane.length + 8.0, 300)
+            lateral = rng.uniform(-lane.width / 2 - 2.0, lane.width / 2 + 2.0, 300)
+            on = np.array([lane.position(a, b) for a, b in zip(s, lateral, strict=True)])
+            accepted = np.array([lane.on_lane(p, margin=1) for p in on])
+            assert accepted.any()
+            assert ((on[accepted] >= low) & (on[accepted] <= high)).all()
+    assert {"StraightLane", "CircularLane"} <= kinds
+    assert boxed > 10
