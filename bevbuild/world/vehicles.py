@@ -142,12 +142,20 @@ def _curve_limit(radius: float, distance: float) -> float:
 class NearRoad(Road):
     """A highway-env Road whose vehicles only look for neighbours within PERCEPTION metres
     (highway-env projects every vehicle of the road onto the lane, for every vehicle), and
-    only at those inside the lane's box (`lane_box`)."""
+    only at those inside the lane's box (`lane_box`). Vehicles do not move between `refresh`
+    and their steps: a vehicle's coordinates on a lane are computed once in between."""
 
     PERCEPTION = 120.0
 
     def refresh(self) -> None:
         self._xy = np.array([v.position for v in self.vehicles]).reshape(-1, 2)
+        self._local: dict = {}  # (lane, vehicle) -> lane.local_coordinates(vehicle.position)
+
+    def _local_coordinates(self, lane, vehicle) -> tuple[float, float]:
+        key = (id(lane), id(vehicle))
+        if key not in self._local:
+            self._local[key] = lane.local_coordinates(vehicle.position)
+        return self._local[key]
 
     def lane_box(self, lane) -> tuple[np.ndarray, np.ndarray]:
         """(low, high) corners of a box holding every position `lane.on_lane(..., margin=1)`
@@ -172,7 +180,7 @@ class NearRoad(Road):
         if not lane_index:
             return None, None
         lane = self.network.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
+        s = self._local_coordinates(lane, vehicle)[0]
         s_front = s_rear = v_front = v_rear = None
         low, high = self.lane_box(lane)
         near = np.flatnonzero(
@@ -184,7 +192,7 @@ class NearRoad(Road):
             v = self.vehicles[i]
             if v is vehicle:
                 continue
-            s_v, lat_v = lane.local_coordinates(v.position)
+            s_v, lat_v = self._local_coordinates(lane, v)
             if not lane.on_lane(v.position, s_v, lat_v, margin=1):
                 continue
             if s <= s_v and (s_front is None or s_v <= s_front):

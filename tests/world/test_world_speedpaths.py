@@ -118,3 +118,32 @@ def test_a_lanes_box_holds_every_position_on_the_lane():
             assert ((on[accepted] >= low) & (on[accepted] <= high)).all()
     assert {"StraightLane", "CircularLane"} <= kinds
     assert boxed > 10
+
+
+def test_neighbours_are_highway_envs_own():
+    """NearRoad's neighbour search (lane boxes, coordinates computed once a step) finds the
+    same front and rear vehicles as highway-env's Road.neighbour_vehicles, which projects every
+    vehicle onto the lane (the perception radius lifted), on every lane next to each vehicle."""
+    from highway_env.road.road import Road
+
+    from bevbuild.recipe import SequenceSpec
+    from bevbuild.world.sequence import build_world
+    from bevbuild.world.traffic import Traffic
+
+    spec = SequenceSpec(name="h", scenario="highway", seed=4, frames=30)
+    layout, ground, _ = build_world(spec, SensorConfig(channels=4, azimuth_steps=16))
+    traffic = Traffic(layout, ground, 4, 10.0, 80.0)
+    road = traffic.road
+    road.PERCEPTION = np.inf
+    checked = found = 0
+    for _ in range(30):
+        traffic.step()
+        road.refresh()
+        for v in road.vehicles:
+            for lane_index in {v.lane_index, *road.network.side_lanes(v.lane_index)}:
+                got = road.neighbour_vehicles(v, lane_index)
+                want = Road.neighbour_vehicles(road, v, lane_index)
+                assert got[0] is want[0] and got[1] is want[1]
+                checked += 1
+                found += (got[0] is not None) + (got[1] is not None)
+    assert checked > 500 and found > 200
