@@ -61,7 +61,7 @@ def bushes(wb: WorldBuilder, x, y, rng) -> None:
     if not k:
         return
     r = rng.uniform(0.7, 1.6, k)
-    z = wb.ground.height(x, y)
+    z = wb.ground.footing(x, y, 0.7 * r)  # where the crown's underside meets the ground
     inst = wb.mb.new_instances(k)
     v, t, o = blobs(x, y, z + r * 0.5, r, r * rng.uniform(0.8, 1.3, k), r * 0.8, rng, 0.3)
     wb.mb.add(v, t, VEGETATION, inst[o])
@@ -177,10 +177,12 @@ def vertical_run(
     s1=None,
     post=(0.1, 0.0),
     off_road=True,
+    thickness=None,
 ):
-    """A fence, wall or rail along an edge, RUN_THICKNESS[label] thick, with posts every
-    `post_every` metres; post = (size, offset outward of the run's centre line). With
-    `off_road` the run is cut where it would cross a road (a ramp leaving the edge)."""
+    """A fence, wall, rail or kerb along an edge, `thickness` (default RUN_THICKNESS[label])
+    thick, with posts every `post_every` metres; post = (size, offset outward of the run's
+    centre line). With `off_road` the run is cut where it would cross a road (a ramp leaving
+    the edge)."""
     s0 = edge.s0 if s0 is None else s0
     s1 = edge.s1 if s1 is None else s1
     s = wb.clip_s(edge.lane, s0, s1)
@@ -188,7 +190,7 @@ def vertical_run(
         return
     inst = wb.mb.new_instances(1)
     lat = edge.side * (edge.offset + d)
-    half = RUN_THICKNESS[label] / 2
+    half = (RUN_THICKNESS[label] if thickness is None else thickness) / 2
     free = np.ones(len(s), dtype=bool)
     if off_road:  # on a road at its centre line and 1 m further out: it crosses one (the
         # raster's cells reach past the edge of the road the run follows)

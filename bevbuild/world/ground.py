@@ -32,6 +32,16 @@ class Ground:
         arg = x[..., None] * self.k[:, 0] + y[..., None] * self.k[:, 1] + self.phase
         return (self.amplitude * np.sin(arg)).sum(-1)
 
+    def footing(self, x, y, radius) -> np.ndarray:
+        """The height an object of `radius` stands at: its centre's (at 5 % at most, the
+        0.1-0.6 m an object's base reaches below the ground covers its downhill side)."""
+        return self.height(x, y)
+
+    def rough(self, x, y, margin=0.0) -> np.ndarray:
+        """Whether the land at (x, y) is not smooth (within `margin`): never here, the
+        rolling ground is (`Embankments` has slopes)."""
+        return np.zeros(np.broadcast(np.asarray(x), np.asarray(y)).shape, dtype=bool)
+
     def gradient(self, x, y) -> tuple[np.ndarray, np.ndarray]:
         x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
         arg = x[..., None] * self.k[:, 0] + y[..., None] * self.k[:, 1] + self.phase

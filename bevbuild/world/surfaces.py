@@ -81,7 +81,9 @@ def markings(wb: WorldBuilder) -> None:
 
 
 def terrain(wb: WorldBuilder) -> None:
-    """Terrain over the world, 5 cm under the roads; cells far from every road are left out."""
+    """Terrain over the world, 5 cm under the roads, following `wb.ground` (on highways the
+    embankments): a 4 m grid, 1 m cells where the land is not smooth (`rough`: the
+    embankments' slopes); cells far from every road are left out."""
     x0, y0, x1, y1 = wb.layout.extent
     step = 4.0
     xs = np.arange(x0, x1 + step, step)
@@ -95,5 +97,26 @@ def terrain(wb: WorldBuilder) -> None:
     coarse = wb.coarse_roads(step)
     dist = distance_transform_edt(~coarse) * step
     keep_cell = dist[:-1, :-1] < 150.0
-    keep = np.concatenate([keep_cell.reshape(-1), keep_cell.reshape(-1)])
+    # a cell is rough where any of it is: within half its diagonal of its centre
+    centre_x, centre_y = xx[:-1, :-1] + step / 2, yy[:-1, :-1] + step / 2
+    fine = keep_cell & wb.ground.rough(centre_x, centre_y, margin=step / math.sqrt(2) + 0.1)
+    coarse_cell = (keep_cell & ~fine).reshape(-1)
+    keep = np.concatenate([coarse_cell, coarse_cell])
     wb.mb.add(np.stack([xx, yy, zz], -1), tri[keep], TERRAIN)
+    if fine.any():
+        _fine_terrain(wb, xs, ys, fine, step)
+
+
+def _fine_terrain(wb: WorldBuilder, xs, ys, cells, step, parts=4) -> None:
+    """The grid cells `cells` ((ny-1, nx-1) bool) as `parts` x `parts` cells each. Their outer
+    edges meet coarse cells only where the land is smooth (not `rough`): no visible cracks."""
+    i, j = np.nonzero(cells)
+    u = np.linspace(0.0, step, parts + 1)
+    gx = xs[j][:, None, None] + u[None, None, :]  # (K, parts+1, parts+1): rows along y
+    gy = ys[i][:, None, None] + u[None, :, None]
+    gx, gy = np.broadcast_arrays(gx, gy)
+    gz = wb.ground.height(gx, gy) - TERRAIN_DROP
+    n = (parts + 1) ** 2
+    tri = grid_triangles(parts + 1, parts + 1)
+    tri = (tri[None] + n * np.arange(len(i))[:, None, None]).reshape(-1, 3)
+    wb.mb.add(np.stack([gx, gy, gz], -1), tri, TERRAIN)

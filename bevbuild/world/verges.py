@@ -23,8 +23,9 @@ from .layout import Edge
 from .occupancy import runs
 
 
-def verge(wb: WorldBuilder, e: Edge, rng, start: float) -> None:
-    """Bushes, trees, a fence or noise wall, signs and the odd building beyond an edge."""
+def verge(wb: WorldBuilder, e: Edge, rng, start: float, base: float = 0.0) -> None:
+    """Bushes, trees, a fence or noise wall, signs and the odd building beyond an edge;
+    fences and walls from `base` above the ground (below 0: into the terrain)."""
     length = e.s1 - e.s0
     s = np.sort(rng.uniform(e.s0, e.s1, int(length / 4)))
     xy, _ = wb.edge_points(e, s, start + rng.uniform(0.5, 6, len(s)))
@@ -40,9 +41,9 @@ def verge(wb: WorldBuilder, e: Edge, rng, start: float) -> None:
             if kind < 0.25:  # a noise barrier: panels between H-beams every 4 m
                 height = float(rng.uniform(3.0, 4.5))
                 post = (0.25, -0.25)  # the beams stand proud on the road side
-                vertical_run(wb, e, start + 1.0, 0.0, height, WALL, 4.0, a, b, post)
+                vertical_run(wb, e, start + 1.0, base, height, WALL, 4.0, a, b, post)
             elif kind < 0.75:
-                vertical_run(wb, e, start + rng.uniform(8, 16), 0.0, 1.8, FENCE, 3.0, a, b)
+                vertical_run(wb, e, start + rng.uniform(8, 16), base, 1.8, FENCE, 3.0, a, b)
     s = np.arange(e.s0 + rng.uniform(20, 120), e.s1 - 5, rng.uniform(150, 300))
     xy, h = wb.edge_points(e, s, start + 0.5)
     signs(wb, xy[:, 0], xy[:, 1], h, rng, height=3.0)
@@ -53,7 +54,7 @@ def verge(wb: WorldBuilder, e: Edge, rng, start: float) -> None:
         d = float(rng.uniform(25, 60))
         (cx, cy), yaw = wb.edge_points(e, float(sk), d)
         size = rng.uniform(8, 18, 2)
-        z0 = float(wb.ground.height(cx, cy)) - 0.6
+        z0 = float(wb.ground.footing(cx, cy, float(np.hypot(*size)) / 2)) - 0.6
         place_box(
             wb, cx, cy, size[0], size[1], float(yaw), z0, z0 + float(rng.uniform(4, 10)), BUILDING
         )
