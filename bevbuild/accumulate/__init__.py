@@ -22,6 +22,7 @@ for open-vocabulary logs); the training split augmented. Modules:
 - `ground_removal`: the points registered (not ground: by label, or geometric).
 - `dynamic`: the `dynamic` filter's fit.
 - `samples`: present frames and their windows.
+- `reading`: `SweepReader`, a log's sweeps with only the columns accumulate uses.
 - `sweeps`: one sweep as a fine world map (filtered, in the world frame).
 - `bev`: the grid, the fine world map and the binning primitives.
 - `binning`: one sample's x and x* for every augmented copy.

@@ -123,13 +123,16 @@ class FineMap:
     def combined(self, add: list[FineMap], remove: list[FineMap]) -> FineMap:
         """This map plus the entries of `add` minus those of `remove` (which must be in it).
 
-        Linear in the size of the map: the delta is aggregated, then merged by binary search.
+        Counts maps: one stable sort of all the entries (`_merged`); open-vocabulary maps: the
+        delta is aggregated, then merged by binary search (float sums in a fixed order).
         """
         parts = [(m, 1) for m in add if len(m)] + [(m, -1) for m in remove if len(m)]
         if not parts:
             return self
         if len(parts) == 1 and parts[0][1] == 1 and len(self) == 0:
             return parts[0][0]
+        if self.emb is None:
+            return self._merged(parts)
         dkeys = np.concatenate([m.keys for m, _ in parts])
         uniq, inv = np.unique(dkeys, return_inverse=True)
         n = len(uniq)
@@ -174,6 +177,26 @@ class FineMap:
             if emb is not None:
                 emb = emb[keep]
         return FineMap(keys, count, sx, sy, self.cell, emb)
+
+    def _merged(self, parts: list[tuple[FineMap, int]]) -> FineMap:
+        """`combined` of a counts map: every part's entries (each part sorted) in one stable
+        sort, which runs over the sorted parts, and summed per key (integers: exact)."""
+        every = ([(self, 1)] if len(self) else []) + parts
+        keys = np.concatenate([m.keys for m, _ in every])
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        first = np.empty(len(keys), bool)
+        first[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=first[1:])
+        starts = np.flatnonzero(first)
+
+        def summed(name: str) -> np.ndarray:
+            values = [getattr(m, name) if sign > 0 else -getattr(m, name) for m, sign in every]
+            return np.add.reduceat(np.concatenate(values)[order], starts)
+
+        count, sx, sy = summed("count"), summed("sx"), summed("sy")
+        keep = count > 0
+        return FineMap(keys[starts][keep], count[keep], sx[keep], sy[keep], self.cell)
 
     def centroid_xy(self) -> tuple[np.ndarray, np.ndarray]:
         """World x and y (n,) of each entry's points' centroid."""

@@ -189,7 +189,21 @@ def estimate_poses(
     called for each, after registration. `threads`: KISS-ICP's registration threads; 1 (the
     default) gives the same poses to the last bit on every run, 0 (all cores) does not: its
     multi-threaded reductions add up in a varying order (poses differ by up to ~1e-14)."""
-    odo = make_odometry(method, max_range, threads, deskew_period)
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread (the ground's plane fit): two on a busy 2-core machine only wait
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _estimate_poses(
+            frames,
+            make_odometry(method, max_range, threads, deskew_period),
+            mount_height,
+            max_range,
+            select,
+            on_frame,
+        )
+
+
+def _estimate_poses(frames, odo, mount_height, max_range, select, on_frame) -> np.ndarray:
     geometric = None  # Patchwork++, made on the first sweep whose labels say nothing
     poses: list[np.ndarray] = []
     for frame in frames:

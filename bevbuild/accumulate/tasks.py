@@ -37,10 +37,10 @@ Report = Callable[[int], None]
 def odometry_task(job: OdometryJob, report: Report | None = None) -> dict[str, Any]:
     """Poses (estimated or ground truth), their errors, the label histogram and the dynamic
     filter of one log; `report(1)` per frame read."""
-    from ..logs import LogReader
     from ..taxonomy import Taxonomy
+    from .reading import SweepReader
 
-    reader = LogReader(job.log)
+    reader = SweepReader(job.log)
     t0 = time.perf_counter()
     first = reader[0].xyz if len(reader) else None
     mount = mount_height(reader.meta, first)
@@ -52,11 +52,16 @@ def odometry_task(job: OdometryJob, report: Report | None = None) -> dict[str, A
     select = registration_mask(tax, lookup)
     hist = np.zeros(job.num_classes, np.int64) if lookup is not None else None
 
+    if lookup is not None:
+        is_class = lookup >= 0
+
     def count(frame) -> None:
-        if hist is not None:
-            rows = rows_of(lookup, frame.label)
-            _check_labels(reader, frame.frame, frame.label, rows, tax)
-            hist[:] += np.bincount(rows, minlength=len(hist))
+        if hist is not None:  # by label id, then by class: one pass over the sweep
+            ids = np.bincount(np.minimum(frame.label, len(lookup) - 1), minlength=len(lookup))
+            if ids[~is_class].any():
+                rows = rows_of(lookup, frame.label)
+                _check_labels(reader, frame.frame, frame.label, rows, tax)
+            np.add.at(hist, lookup[is_class], ids[is_class])
         if report is not None:
             report(1)
 
@@ -136,11 +141,20 @@ def _check_labels(reader, frame: int, labels: np.ndarray, rows: np.ndarray, tax)
 def accumulate_task(job: AccumulateJob, report: Report | None = None) -> dict[str, Any]:
     """Accumulate one sequence's samples and write them into its split's store; `report(n)`
     as frames are read."""
+    from threadpoolctl import threadpool_limits
+
+    # one BLAS thread (a pool's workers have one already): the sweeps' (N, 3) @ (3, 3) world
+    # transform took 10-20x longer with two threads on a busy 2-core machine; same values
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _accumulate(job, report)
+
+
+def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
     from ..dataset import MapWriter
-    from ..logs import LogReader
+    from .reading import SweepReader
 
     t0, cpu0 = time.perf_counter(), time.process_time()
-    reader = LogReader(job.log)
+    reader = SweepReader(job.log)
     writer = MapWriter(job.store)
     grid = job.grid
     poses = np.asarray(job.poses)
