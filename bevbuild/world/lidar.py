@@ -8,7 +8,8 @@ sweep's and the next one's), so the scan has real rolling-shutter motion.
 
 Moving objects (vehicles, pedestrians) are boxes intersected analytically, each posed where
 it is at the instant the ray fires (linearly between its poses at the sweep's start and
-end); only rays within an object's azimuth and elevation extent are tested.
+end); only the columns whose plane of rays meets an object's box are tested, and of their
+rays those whose static hit lies beyond the object.
 
 Points are written in the sensor frame of the sweep's pose (motion compensated: the
 world point is exact for that pose) unless `motion_compensated` is off, in which case each
@@ -102,17 +103,15 @@ class Lidar:
         self.period = 1.0 / sensor.rate_hz
         self.column_time = np.arange(steps) / steps * self.period
         self.ray_time = np.repeat(self.column_time, ch).astype(np.float32)
-        self._tan_el = np.tan(elevation)
         # a column's rays lie in the plane of its azimuth and the sensor's up axis (sensor frame)
         self._fwd = np.stack([ca, sa, np.zeros(steps)], 1)
         self._normal = np.stack([-sa, ca, np.zeros(steps)], 1)
-        # per label: the boxes of its body, its bounding radius and height
+        # per label: the boxes of its body and its bounding radius
         self._radius = np.zeros(256)
-        self._height = np.zeros(256)
         self._bounds = np.zeros((3, 2, 2, 256))  # axis, part, (low, high), label
         self._part_ok = np.zeros((2, 256), bool)
         self._extent = np.zeros((3, 2, 256))  # axis, (low, high), label: all parts, grown
-        for lab, (length, width, height) in SIZE.items():
+        for lab, (length, width, _height) in SIZE.items():
             cx, cy, z0, z1, pl, pw = body_parts(lab).T
             self._bounds[0, :, :, lab] = np.stack([cx - pl / 2, cx + pl / 2], 1)
             self._bounds[1, :, :, lab] = np.stack([cy - pw / 2, cy + pw / 2], 1)
@@ -122,7 +121,6 @@ class Lidar:
             self._extent[:, 0, lab] = box[:, :, 0].min(1) - FAN_MARGIN_M
             self._extent[:, 1, lab] = box[:, :, 1].max(1) + FAN_MARGIN_M
             self._radius[lab] = math.hypot(length, width) / 2 + 0.2
-            self._height[lab] = height
 
     def column_poses(self, pose0: np.ndarray, pose1: np.ndarray):
         """Sensor position (steps, 3) and rotation (steps, 3, 3) at each column's firing time."""
@@ -231,8 +229,9 @@ class Lidar:
 
     def _hit_moving(self, rays, origin, rot, objects, t_hit):
         """Intersect the rays with the moving objects' boxes, each posed exactly where it is
-        when the ray fires. Only rays within an object's azimuth and elevation extent (as
-        seen from the sensor at that instant) are tested. Where a box is nearer than t_hit
+        when the ray fires. Only the columns whose plane of rays meets the object (as seen
+        from the sensor at that instant) are tested, and of those the rays whose static hit
+        is beyond the object's nearest extent. Where a box is nearer than t_hit
         (and in range), t_hit is set to it; returns those rays (ascending) with the objects'
         labels and instances (None: no such ray)."""
         if objects is None or not len(objects.label):
@@ -257,15 +256,13 @@ class Lidar:
         r = self._radius[objects.label[kk]]
         near = d < sensor.max_range_m + r
         kk, cc, x, y, d, r = kk[near], cc[near], x[near], y[near], d[near], r[near]
-        # beams that can meet the object: its elevation band from this column's origin
+        # every beam of a column that meets the object is tested (an elevation band in the
+        # world frame missed real returns where the sensor is tilted on a slope); rays whose
+        # static hit is nearer than the object are dropped below
         z0 = objects.z[0][kk] + a[cc] * (objects.z[1] - objects.z[0])[kk]
         labels = objects.label[kk]
-        close = np.maximum(d - r, 0.3)
-        lo = (z0 - 0.2 - origin[cc, 2]) / close
-        top = z0 + self._height[labels] + 0.2 - origin[cc, 2]
-        hi = np.where(top > 0, top / close, top / (d + r))
-        b0 = np.searchsorted(self._tan_el, lo, "left")
-        n = np.searchsorted(self._tan_el, hi, "right") - b0
+        b0 = np.zeros(len(kk), np.int64)
+        n = np.full(len(kk), ch, np.int64)
         # each pair where the object is when its column fires: heading and its cos, sin
         dyaw = (objects.yaw[1] - objects.yaw[0] + np.pi) % (2 * np.pi) - np.pi
         yaw = objects.yaw[0][kk] + a[cc] * dyaw[kk]

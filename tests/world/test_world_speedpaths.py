@@ -147,3 +147,49 @@ def test_neighbours_are_highway_envs_own():
                 checked += 1
                 found += (got[0] is not None) + (got[1] is not None)
     assert checked > 500 and found > 200
+
+
+def test_moving_hits_equal_every_ray_against_every_object_on_sloping_ground():
+    """On the rolling ground the sensor tilts with the road: the culled intersection of the
+    moving boxes equals testing every ray of the sweep against every object near it."""
+    from bevbuild.recipe import SequenceSpec
+    from bevbuild.world.lidar import Lidar, StaticScene
+    from bevbuild.world.sequence import build_world
+    from bevbuild.world.traffic import Traffic
+
+    spec = SequenceSpec(name="slope", scenario="town", seed=1, frames=40)
+    sensor = SensorConfig(channels=32, azimuth_steps=512)
+    layout, ground, mesh = build_world(spec, sensor)
+    static, lidar = StaticScene(mesh), Lidar(sensor)
+    traffic = Traffic(layout, ground, 1, 10, 80)
+    a = lidar.column_time / lidar.period
+    col = np.repeat(np.arange(sensor.azimuth_steps), sensor.channels)
+    hits = tilted = 0
+    for _ in range(spec.frames):
+        s, e = traffic.step()
+        p0, p1 = traffic.sensor_pose(s, 1.8), traffic.sensor_pose(e, 1.8)
+        tilted += abs(p0[2, 0]) > 0.005  # the sensor's forward axis pitched by > 0.3°
+        objects = traffic.objects_between(s, e)
+        rays, origin, rot = lidar.rays(p0, p1)
+        t_static, _ = static.cast(rays)
+        t_culled = t_static.copy()
+        lidar._hit_moving(rays, origin, rot, objects, t_culled)
+        best = np.full(len(rays), np.inf)
+        r6 = rays.T.astype(np.float64)
+        dyaw = (objects.yaw[1] - objects.yaw[0] + np.pi) % (2 * np.pi) - np.pi
+        for k in range(len(objects.label)):
+            x = objects.x[0, k] + a[col] * (objects.x[1, k] - objects.x[0, k])
+            y = objects.y[0, k] + a[col] * (objects.y[1, k] - objects.y[0, k])
+            z = objects.z[0, k] + a[col] * (objects.z[1, k] - objects.z[0, k])
+            yaw = objects.yaw[0, k] + a[col] * dyaw[k]
+            every = np.arange(len(rays))
+            lab = int(objects.label[k])
+            best = np.minimum(
+                best, lidar._nearest_box(r6, every, x, y, z, np.cos(yaw), np.sin(yaw), lab)
+            )
+        better = best < np.minimum(t_static.astype(np.float64), sensor.max_range_m)
+        t_every = t_static.copy()
+        t_every[better] = best[better]
+        hits += int(better.sum())
+        np.testing.assert_array_equal(t_culled, t_every)
+    assert hits > 1000 and tilted > 0  # objects were hit, from a tilted sensor
