@@ -11,16 +11,17 @@ class SweepReader(LogReader):
     """`LogReader` reading only the columns accumulate uses (x, y, z, t and label or
     embedding: no instance ids, `Frame.instance` is None), on the calling thread, each
     column copied once; the same checks (a non-finite coordinate is the same error, raised
-    by `LogReader`). Two thirds of the time of a full frame read (1.14 against 1.72 ms on
-    32 x 1024 sweeps), which was a twentieth of KISS-ICP's time a sweep."""
+    by `LogReader`). About 70 % of the time of a full frame read on 32 x 1024 sweeps, which
+    was a twentieth of KISS-ICP's time a sweep."""
 
     def __init__(self, path):
         super().__init__(path)
         import pyarrow.parquet as pq
 
-        # memory-mapped, without pre-buffering: a row group of 5 columns in 0.95 ms, 1.36 ms
-        # with the defaults (pyarrow 26)
-        self._pf = pq.ParquetFile(self.path / "points.parquet", memory_map=True, pre_buffer=False)
+        # without pre-buffering: a row group of 5 columns in 1.17 ms, 1.36 with the defaults
+        # (pyarrow 26); not memory-mapped, which was faster still (0.95 ms) but put the file's
+        # pages in the process's resident memory, growing with the log
+        self._pf = pq.ParquetFile(self.path / "points.parquet", pre_buffer=False)
 
     def __getitem__(self, i: int) -> Frame:
         if not -len(self) <= i < len(self):
