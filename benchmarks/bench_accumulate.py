@@ -108,9 +108,11 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
             on_frame=register_bare,
         )
         stage = (time.perf_counter() - t0 - bare[0], time.process_time() - c0 - bare[1])
-        np.testing.assert_allclose(icp.last_pose, est[-1], atol=1e-9)  # the same points
         out["rounds"].append(
             {
+                # 0 when the stage registers as the bare loop does (a first-motion search
+                # for the second sweep, say, moves the poses)
+                "last_pose_apart_m": float(np.linalg.norm(icp.last_pose[:3, 3] - est[-1][:3, 3])),
                 "load": load,
                 "stage_frames_per_s": len(reader) / stage[0],
                 "bare_frames_per_s": len(reader) / bare[0],
