@@ -71,16 +71,23 @@ def _half(delta: np.ndarray) -> np.ndarray:
 class KissOdometry:
     """KISS-ICP, one sweep (its non-ground points) at a time.
 
+    The second sweep is registered from the best of a small search of motions
+    (`initial_motion.first_motion`), not from KISS-ICP's first guess of none: a highway ego
+    already at speed locked onto standing still from it (86-100 % on highway seeds 1, 2, merge 1).
+
     With `deskew` (raw sweeps), KISS-ICP's own motion compensation by point time: it registers
     each sweep in the sensor frame of mid-sweep, so the pose returned is moved back by half the
     sweep's motion to the sweep's start, the log's pose convention.
     """
+
+    SEARCH_FIRST_MOTION = True
 
     def __init__(self, max_range: float, threads: int = 1, deskew: bool = False):
         from kiss_icp.kiss_icp import KissICP
 
         self.icp = KissICP(kiss_icp_config(max_range, threads, deskew))
         self.deskew = deskew
+        self.search = self.SEARCH_FIRST_MOTION  # until the first sweep registered against a map
 
     def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The pose of a sweep from its points to register (non-ground) and their times."""
@@ -89,6 +96,11 @@ class KissOdometry:
         if len(points) < 10:  # nothing to match: constant-velocity prediction
             self.icp.last_pose = self.icp.last_pose @ self.icp.last_delta
         else:
+            if self.search and not self.icp.local_map.empty():
+                from .initial_motion import first_motion
+
+                self.icp.last_delta = first_motion(self.icp, points, times)
+                self.search = False
             self.icp.register_frame(points, times)
         pose = self.icp.last_pose.copy()
         if self.deskew:
