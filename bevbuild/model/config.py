@@ -247,6 +247,7 @@ SMALL = PAPER.replace(  # what differs from `paper`
     skip_threshold=50.0,  # catches explosions only; a lower one could stall training
     free_bits=16.0,
     class_balance=1.0,  # else vegetation and road marking are never drawn (docs/model.md)
+    condition_decoder=True,  # keeps what x shows: All mIoU 59.6 -> 77.1 urban (docs/model.md)
     iterations=3000,
     cpu_threads=1,  # a 2nd thread gains nothing at batch 2; it is the DataLoader's core
     notes="sized for `make demo`: 8 minutes on 2 CPU cores",
