@@ -19,6 +19,7 @@ for open-vocabulary logs); the training split augmented. Modules:
 - `resume`: `Partial` (`bev/.partial/`, what a cut-off run finished) and `digest`.
 - `sensor_meta`: sensor facts a log may not state (mount height, range, period, deskew).
 - `odometry`: poses and trajectory errors (ATE, KITTI relative errors).
+- `initial_motion`: KISS-ICP's first motion, searched once a sequence (no ground truth).
 - `ground_removal`: the points registered (not ground: by label, or geometric).
 - `dynamic`: the `dynamic` filter's fit.
 - `samples`: present frames and their windows.
