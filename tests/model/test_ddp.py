@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -153,7 +154,9 @@ def test_free_bits_act_on_the_whole_batch_and_time_budgets_stop_together(tmp_pat
     script = tmp_path / "ddp_fit.py"
     script.write_text(_SCRIPT.format(tests=str(TESTS)))
     run = _torchrun(str(script), str(tmp_path / "multi"), str(free_bits))
-    assert run.stdout.split().count("done") == 2, (run.stdout, run.stderr[-2000:])
+    # the two ranks print at once: their lines may interleave ("rank 1 donerank 0 done")
+    ranks = sorted(re.findall(r"rank (\d+) done", run.stdout))
+    assert ranks == ["0", "1"], (run.stdout, run.stderr[-2000:])
 
     cfg = TINY.replace(free_bits=free_bits)
     fit(tmp_path / "single", cfg, ds, steps=3, seed=3, progress=False)
