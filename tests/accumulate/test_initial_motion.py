@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fixtures.accumulate import acc_kiss_odometry
 
 from bevbuild.accumulate import initial_motion
 from bevbuild.accumulate.odometry import KissOdometry
@@ -34,25 +35,8 @@ def fast_highway(tmp_path_factory):
     return path
 
 
-def _odometry(log):
-    from bevbuild.accumulate.jobs import OdometryJob
-    from bevbuild.accumulate.tasks import odometry_task
-
-    job = OdometryJob(
-        name="highway",
-        log=str(log),
-        method="kiss-icp",
-        num_classes=29,
-        taxonomy="carla",
-        filter_dynamic=False,
-        max_per_class=1000,
-        seed=0,
-    )
-    return odometry_task(job)
-
-
 def test_a_highway_start_at_speed_tracks(fast_highway, monkeypatch):
-    found = _odometry(fast_highway)
+    found = acc_kiss_odometry(fast_highway, "highway")
     gt, est = found["gt"], found["estimate"]
     travel = np.linalg.norm(gt[-1, :3, 3] - gt[0, :3, 3])
     assert travel > 80.0  # at speed from the start
@@ -61,11 +45,14 @@ def test_a_highway_start_at_speed_tracks(fast_highway, monkeypatch):
 
     # from KISS-ICP's own first guess (no motion) the same log locks onto standing still
     monkeypatch.setattr(KissOdometry, "SEARCH_FIRST_MOTION", False)
-    locked = _odometry(fast_highway)
+    locked = acc_kiss_odometry(fast_highway, "highway")
     assert locked["errors"]["rel_translation_pct"] > 50.0, locked["errors"]
     assert np.linalg.norm(locked["estimate"][-1, :3, 3] - gt[0, :3, 3]) < 0.2 * travel
 
 
 def test_the_search_gives_the_same_poses_on_every_run(fast_highway):
-    first, again = _odometry(fast_highway)["estimate"], _odometry(fast_highway)["estimate"]
+    first, again = (
+        acc_kiss_odometry(fast_highway, "highway")["estimate"],
+        acc_kiss_odometry(fast_highway, "highway")["estimate"],
+    )
     np.testing.assert_array_equal(first, again)

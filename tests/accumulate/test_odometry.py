@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fixtures.accumulate import acc_make_log
+from fixtures.accumulate import acc_kiss_odometry, acc_make_log
 
 from bevbuild.accumulate.ground_removal import non_ground
 from bevbuild.accumulate.odometry import (
@@ -194,21 +194,7 @@ def test_kiss_icp_deskews_raw_sweeps(tmp_path):
 def test_kiss_icp_on_a_generated_town(town_log):
     """The issue's acceptance: KISS-ICP (the stage's own odometry task) on a generated town
     sequence (tests/_fixtures_world.py) stays below 1 % relative translation error."""
-    from bevbuild.accumulate.jobs import OdometryJob
-    from bevbuild.accumulate.tasks import odometry_task
-
-    result = odometry_task(
-        OdometryJob(
-            name="town",
-            log=str(town_log),
-            method="kiss-icp",
-            num_classes=29,
-            taxonomy="carla",
-            filter_dynamic=False,
-            max_per_class=1000,
-            seed=0,
-        )
-    )
+    result = acc_kiss_odometry(town_log, "town")
     assert result["has_gt"] and result["errors"]["rel_translation_pct"] < 1.0, result["errors"]
 
 
