@@ -13,7 +13,8 @@
 - size (with bev): bytes per sample on disk against dense float16 D = 384 maps (x and x*).
 - memory: peak RSS of a whole accumulate (KISS-ICP, quickstart grid) at 200 and 2,000 frames.
 - paper: ~7,000 augmented training and ~180 evaluation samples at 256 x 256 from generated
-  logs, generate-world included, 2 workers; wall time, peak RSS, disk.
+  logs, generate-world included, 2 workers, KISS-ICP poses (as pipelines/paper.toml); wall
+  time, peak RSS, disk.
 
 Logs are generated once into --work (default /tmp/bevbuild-bench-accumulate) and reused.
 """
@@ -407,7 +408,7 @@ def bench_paper(work: Path) -> dict:
                 for n, s, seed, f in PAPER_WORLD
             ],
         },
-        "accumulate": _recipe({}, poses="open3d")["accumulate"],
+        "accumulate": _recipe({}, poses="kiss-icp")["accumulate"],  # as paper.toml
     }
     import tomli_w
 
