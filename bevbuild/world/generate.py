@@ -35,18 +35,21 @@ class SequenceJob:
     spec: SequenceSpec
     sensor: SensorConfig
     path: Path
+    cast_ahead: bool | None = None  # None: where the process has a spare core (casting.py)
 
 
 def run_sequence(job: SequenceJob, report: Callable[[int], None] | None) -> dict:
     """One job: `generate_sequence`, reporting frames done every 10 frames and at the end."""
     if report is None:
-        return generate_sequence(job.spec, job.sensor, job.path)
+        return generate_sequence(job.spec, job.sensor, job.path, cast_ahead=job.cast_ahead)
 
     def on_frame(done: int) -> None:
         if done % 10 == 0 or done == job.spec.frames:
             report(done)
 
-    return generate_sequence(job.spec, job.sensor, job.path, on_frame=on_frame)
+    return generate_sequence(
+        job.spec, job.sensor, job.path, on_frame=on_frame, cast_ahead=job.cast_ahead
+    )
 
 
 def generate_world(
@@ -98,6 +101,7 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
     their `results` as they complete; a bar per sequence, moved every 5 frames and at the end."""
     from ..executor import run_jobs
     from ..progress import bar
+    from .casting import spare_cores
 
     with bar(progress) as frames_bar:
         tasks = [frames_bar.add_task(f"{s.name} ({s.scenario})", total=s.frames) for s in specs]
@@ -109,7 +113,14 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
         for i, r in enumerate(results):
             if r is not None:
                 show(i, specs[i].frames)
-        jobs = [SequenceJob(specs[i], sensor, ws.log(specs[i].name).absolute()) for i in todo]
+        # a sequence casts one sweep ahead in a second process only where cores are left over
+        # once every sequence running at once has one (on 2 cores: a sequence alone)
+        ahead = None
+        if run["executor"] == "local":
+            ahead = spare_cores() >= 2 * max(1, min(run["workers"], len(todo)))
+        jobs = [
+            SequenceJob(specs[i], sensor, ws.log(specs[i].name).absolute(), ahead) for i in todo
+        ]
         names = [f"sequence {specs[i].name!r}" for i in todo]
         on_progress = (lambda k, done: show(todo[k], done)) if progress else None
         done_jobs = run_jobs(

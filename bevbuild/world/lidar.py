@@ -130,12 +130,20 @@ class Lidar:
         r = pose0[:3, :3][None] @ Rotation.from_rotvec(alpha[:, None] * rel[None]).as_matrix()
         return p, r
 
-    def rays(self, pose0: np.ndarray, pose1: np.ndarray):
+    @property
+    def n_rays(self) -> int:
+        return self.sensor.azimuth_steps * self.sensor.channels
+
+    def rays(self, pose0: np.ndarray, pose1: np.ndarray, out: np.ndarray | None = None):
         """A sweep's (steps * channels, 6) float32 rays (origin, direction) in firing order,
-        and the sensor position and rotation at each column's firing time (`column_poses`)."""
+        and the sensor position and rotation at each column's firing time (`column_poses`).
+        `out`: an (steps * channels, 6) float32 array to write the rays into."""
         steps, ch = self.sensor.azimuth_steps, self.sensor.channels
         origin, rot = self.column_poses(pose0, pose1)
-        rays = np.empty((steps, ch, 6), np.float32)
+        if out is None:
+            rays = np.empty((steps, ch, 6), np.float32)
+        else:
+            rays = out.reshape(steps, ch, 6)
         np.matmul(self.dirs, rot.transpose(0, 2, 1).astype(np.float32), out=rays[..., 3:])
         for axis, coord in enumerate(origin.astype(np.float32).T):  # faster than a broadcast
             rays[..., axis] = coord[:, None]
@@ -151,9 +159,25 @@ class Lidar:
     ) -> Sweep:
         """One sweep from pose0 (this sweep's start) towards pose1 (the next sweep's start),
         with the moving objects' poses at the same two instants."""
-        sensor = self.sensor
         rays, origin, rot = self.rays(pose0, pose1)
         t_hit, prim = static.cast(rays)
+        return self.finish(static.mesh, pose0, (rays, origin, rot), t_hit, prim, objects, rng)
+
+    def finish(
+        self,
+        mesh: Mesh,
+        pose0: np.ndarray,
+        rays_of_sweep: tuple[np.ndarray, np.ndarray, np.ndarray],
+        t_hit: np.ndarray,
+        prim: np.ndarray,
+        objects: DynamicObjects | None,
+        rng: np.random.Generator,
+    ) -> Sweep:
+        """The sweep from its rays (`rays_of_sweep`: rays, origin, rotation) and their cast on the
+        static mesh (t_hit, which this changes where a moving object is nearer, and the
+        primitive ids): the moving objects, dropout, range noise, labels."""
+        sensor = self.sensor
+        rays, origin, rot = rays_of_sweep
         moving = self._hit_moving(rays, origin, rot, objects, t_hit)
 
         keep = (t_hit < sensor.max_range_m) & (t_hit > MIN_RANGE_M)
@@ -175,8 +199,8 @@ class Lidar:
             xyz = self._dirs_t.take(idx, axis=1) * r
         # misses carry an invalid primitive id, clipped: a miss kept here was a moving object's
         hit = prim.take(idx)
-        label = static.mesh.label.take(hit, mode="clip")
-        instance = static.mesh.instance.take(hit, mode="clip")
+        label = mesh.label.take(hit, mode="clip")
+        instance = mesh.instance.take(hit, mode="clip")
         if moving is not None:
             ray, moving_label, moving_instance = moving
             kept_ray = keep.take(ray)

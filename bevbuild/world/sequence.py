@@ -58,24 +58,31 @@ def generate_sequence(
     path: str | Path,
     *,
     on_frame: Callable[[int], None] | None = None,
+    cast_ahead: bool | None = None,
 ) -> dict:
     """Generate one sequence into `path` (written to a temporary folder, renamed when done).
+
+    `cast_ahead`: cast each sweep in a second process one sweep ahead (casting.py); the default
+    does where this process has a spare core. The log is the same either way.
 
     The world is labelled with CARLA's tags, whatever taxonomy a recipe names: the log says
     `taxonomy = "carla"`, and the later stages map from there."""
     from ..logs import LogWriter
     from ..taxonomy import Taxonomy
     from .background_writer import BackgroundWriter
+    from .casting import caster, spare_cores
     from .figure import write_topdown
-    from .lidar import Lidar, StaticScene
+    from .lidar import Lidar
     from .traffic import Traffic
 
     started = time.perf_counter()
     path = Path(path)
     tax = Taxonomy.load("carla")
     layout, ground, mesh = build_world(spec, sensor)
-    static = StaticScene(mesh)
     lidar = Lidar(sensor)
+    if cast_ahead is None:
+        cast_ahead = spare_cores() >= 2
+    ahead = cast_ahead and spec.frames > 1
     traffic = Traffic(layout, ground, spec.seed, sensor.rate_hz, sensor.max_range_m)
 
     counts = np.zeros(max(len(tax.classes), 256), np.int64)
@@ -86,35 +93,52 @@ def generate_sequence(
         "static_triangles": len(mesh),
         "lanes": len(layout.lanes()),
     }
-    with LogWriter(
-        path,
-        sequence=spec.name,
-        source="procedural",
-        taxonomy="carla",
-        sensor={**sensor.model_dump(mode="json"), "model": "spinning, clockwise from behind"},
-        seed=spec.seed,
-        generator=generator_config(spec, sensor),
-        extra={"world": world},
-    ) as writer:
-        with BackgroundWriter(writer) as background:
-            last_end, pose1 = None, None
-            for f in range(spec.frames):
-                start, end = traffic.step()
-                # a sweep starts where the last one ended: that pose is computed once
-                if start["ego"] != last_end:
-                    pose1 = traffic.sensor_pose(start, sensor.mount_height_m)
-                pose0, last_end = pose1, end["ego"]
-                pose1 = traffic.sensor_pose(end, sensor.mount_height_m)
-                rng = np.random.default_rng([spec.seed, 0x5EED, f])
-                sweep = lidar.scan(static, pose0, pose1, traffic.objects_between(start, end), rng)
-                background.write_frame(
-                    f, f / sensor.rate_hz, pose0, sweep.xyz, sweep.t, sweep.instance, sweep.label
-                )
-                counts += np.bincount(sweep.label, minlength=len(counts))[: len(counts)]
-                n_points += len(sweep.xyz)
-                path_xy[f] = pose0[:2, 3]
-                if on_frame is not None:
-                    on_frame(f + 1)
+    with (
+        LogWriter(
+            path,
+            sequence=spec.name,
+            source="procedural",
+            taxonomy="carla",
+            sensor={**sensor.model_dump(mode="json"), "model": "spinning, clockwise from behind"},
+            seed=spec.seed,
+            generator=generator_config(spec, sensor),
+            extra={"world": world},
+        ) as writer,
+        caster(mesh, lidar.n_rays, ahead) as cast,
+        BackgroundWriter(writer) as background,
+    ):
+        last_end, pose1 = None, None
+
+        def submit(f: int):
+            """Step the traffic to sweep f, make its rays and hand them to the caster."""
+            nonlocal last_end, pose1
+            start, end = traffic.step()
+            # a sweep starts where the last one ended: that pose is computed once
+            if start["ego"] != last_end:
+                pose1 = traffic.sensor_pose(start, sensor.mount_height_m)
+            pose0, last_end = pose1, end["ego"]
+            pose1 = traffic.sensor_pose(end, sensor.mount_height_m)
+            rays = lidar.rays(pose0, pose1, out=cast.rays_buffer(f))
+            cast.submit(f)
+            return pose0, rays, traffic.objects_between(start, end)
+
+        # sweep f + 1 is cast (with CastAhead, in the other process) while f is finished here
+        pending = submit(0)
+        for f in range(spec.frames):
+            pose0, rays, objects = pending
+            if f + 1 < spec.frames:
+                pending = submit(f + 1)
+            t_hit, prim = cast.result(f)
+            rng = np.random.default_rng([spec.seed, 0x5EED, f])
+            sweep = lidar.finish(mesh, pose0, rays, t_hit, prim, objects, rng)
+            background.write_frame(
+                f, f / sensor.rate_hz, pose0, sweep.xyz, sweep.t, sweep.instance, sweep.label
+            )
+            counts += np.bincount(sweep.label, minlength=len(counts))[: len(counts)]
+            n_points += len(sweep.xyz)
+            path_xy[f] = pose0[:2, 3]
+            if on_frame is not None:
+                on_frame(f + 1)
         steps = np.linalg.norm(np.diff(path_xy, axis=0), axis=1)
         names = [c.name for c in tax.classes]
         labels = {names[i]: int(counts[i]) for i in np.flatnonzero(counts) if i < len(names)}

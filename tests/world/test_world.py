@@ -551,7 +551,7 @@ def test_a_failure_midway_leaves_nothing_half_written(tmp_path, monkeypatch):
 
     recipe = load_recipe(recipe_file(tmp_path, [("a", "town", 1), ("b", "town", 2)], frames=8))
     ws = Workspace(tmp_path / "ws")
-    real = lidar.Lidar.scan
+    real = lidar.Lidar.finish
     calls = {"n": 0}
 
     def failing(self, *args, **kwargs):
@@ -560,7 +560,7 @@ def test_a_failure_midway_leaves_nothing_half_written(tmp_path, monkeypatch):
             raise RuntimeError("boom")
         return real(self, *args, **kwargs)
 
-    monkeypatch.setattr(lidar.Lidar, "scan", failing)
+    monkeypatch.setattr(lidar.Lidar, "finish", failing)
     with pytest.raises(RuntimeError):
         generate_world(ws, recipe, workers=1, progress=False)
     assert ws.sequences() == ["a"]  # the finished one is complete, the other absent
