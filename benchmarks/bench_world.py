@@ -1,6 +1,6 @@
 """generate-world speed and memory. Results: benchmarks/README.md.
 
-    .venv/bin/python benchmarks/bench_world.py speed [--frames 200] [--rounds 3]
+    .venv/bin/python benchmarks/bench_world.py speed [--frames 200] [--rounds 3] [--no-inline]
     .venv/bin/python benchmarks/bench_world.py memory [--short 200] [--long 2000]
     .venv/bin/python benchmarks/bench_world.py quickstart
 
@@ -12,7 +12,10 @@ see the same machine load; the ratio is taken per round. On a shared machine the
 between the two halves of a round: from round 1 on, the bare casts also run just before the
 sequence (on the previous round's log: the same sequence, byte for byte), and `ratio_bracketed`
 divides by the mean of the two bare rates. `*_cpu_ms` are CPU seconds of the whole process a
-frame (all threads: the casts' TBB workers, the log writer), which the load moves far less.
+frame (all threads: the casts' TBB workers, the log writer), which the load moves far less,
+plus the casting process's. `generate` runs as the stage runs a sequence alone on this
+machine: with a spare core, casting one sweep ahead in a second process (world/casting.py);
+`inline` (unless --no-inline) is the same sequence cast in this process, as before.
 
 memory: peak RSS of a whole run at --short and at --long frames, each in a fresh process.
 
@@ -39,10 +42,12 @@ HERE = Path(__file__).resolve().parent
 
 
 def _generate(
-    frames: int, out: Path, channels=64, steps=1024, seed=1
+    frames: int, out: Path, channels=64, steps=1024, seed=1, cast_ahead: bool | None = None
 ) -> tuple[float, float, dict, float]:
     """(world build seconds, steady frames/s, summary, CPU ms a steady frame) of one town
-    sequence."""
+    sequence. `cast_ahead` as `generate_sequence`'s (None: the default, a spare core decides).
+    The CPU is this process's over the steady frames plus, with the cast ahead, the casting
+    process's whole run (its own world build excluded: it has none) over the frames."""
     from bevbuild.recipe import SensorConfig, SequenceSpec
     from bevbuild.world import generate_sequence
 
@@ -53,17 +58,22 @@ def _generate(
         stamps[n] = time.perf_counter()
         cpu[n] = time.process_time()
 
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     summary = generate_sequence(
         SequenceSpec(name="bench", scenario="town", seed=seed, frames=frames),
         SensorConfig(channels=channels, azimuth_steps=steps),
         out,
         on_frame=on_frame,
+        cast_ahead=cast_ahead,
     )
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    child_cpu = (after.ru_utime - children.ru_utime) + (after.ru_stime - children.ru_stime)
     # the first frame carries the world build; the steady rate runs from frame 1 to the last
     build = stamps[1] - start
     fps = (frames - 1) / (stamps[frames] - stamps[1])
-    return build, fps, summary, 1000 * (cpu[frames] - cpu[1]) / (frames - 1)
+    cpu_ms = 1000 * ((cpu[frames] - cpu[1]) / (frames - 1) + child_cpu / frames)
+    return build, fps, summary, cpu_ms
 
 
 def _bare_rate(log_dir: Path) -> tuple[float, int, float]:
@@ -96,7 +106,7 @@ def _bare_rate(log_dir: Path) -> tuple[float, int, float]:
     return n / elapsed, len(mesh), 1000 * cpu / n
 
 
-def speed(frames: int, rounds: int) -> dict:
+def speed(frames: int, rounds: int, compare_inline: bool = True) -> dict:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         previous = None
@@ -104,6 +114,10 @@ def speed(frames: int, rounds: int) -> dict:
             out = Path(tmp) / f"bench-{r}"
             before = _bare_rate(previous)[0] if previous is not None else None
             build, fps, summary, generate_cpu = _generate(frames, out)
+            if compare_inline:  # the same sequence cast in this process, as before casting.py
+                inline = Path(tmp) / f"inline-{r}"
+                _, inline_fps, _, inline_cpu = _generate(frames, inline, cast_ahead=False)
+                shutil.rmtree(inline)
             bare, triangles, bare_cpu = _bare_rate(out)
             bracket = bare if before is None else (before + bare) / 2
             rows.append(
@@ -116,6 +130,15 @@ def speed(frames: int, rounds: int) -> dict:
                     "bare_fps_before": before if before is not None else bare,
                     "ratio_bracketed": fps / bracket,
                     "generate_cpu_ms": generate_cpu,
+                    **(
+                        {
+                            "inline_fps": inline_fps,
+                            "inline_ratio": inline_fps / bare,
+                            "inline_cpu_ms": inline_cpu,
+                        }
+                        if compare_inline
+                        else {}
+                    ),
                     "bare_cpu_ms": bare_cpu,
                     "points_per_frame": summary["points"] / frames,
                     "triangles": triangles,
@@ -171,6 +194,9 @@ def main() -> None:
     s = sub.add_parser("speed")
     s.add_argument("--frames", type=int, default=200)
     s.add_argument("--rounds", type=int, default=3)
+    s.add_argument(
+        "--no-inline", action="store_true", help="skip the same sequence cast in-process"
+    )
     m = sub.add_parser("memory")
     m.add_argument("--short", type=int, default=200)
     m.add_argument("--long", type=int, default=2000)
@@ -179,7 +205,7 @@ def main() -> None:
     r.add_argument("frames", type=int)
     a = p.parse_args()
     if a.what == "speed":
-        print(json.dumps(speed(a.frames, a.rounds)["median"], indent=2))
+        print(json.dumps(speed(a.frames, a.rounds, not a.no_inline)["median"], indent=2))
     elif a.what == "memory":
         print(json.dumps(memory(a.short, a.long), indent=2))
     elif a.what == "quickstart":
