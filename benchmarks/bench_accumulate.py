@@ -101,7 +101,7 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
         load = os.getloadavg()[0]
         t0, c0 = time.perf_counter(), time.process_time()
         est = estimate_poses(
-            SweepReader(path),
+            SweepReader(path, times=False),  # as odometry_task reads a log it does not deskew
             "kiss-icp",
             80.0,
             1.8,

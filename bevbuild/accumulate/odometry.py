@@ -68,6 +68,9 @@ def _half(delta: np.ndarray) -> np.ndarray:
     return out
 
 
+_NO_TIMES = np.zeros(0)  # KISS-ICP's timestamps where it does not deskew
+
+
 class KissOdometry:
     """KISS-ICP, one sweep (its non-ground points) at a time.
 
@@ -89,10 +92,13 @@ class KissOdometry:
         self.deskew = deskew
         self.search = self.SEARCH_FIRST_MOTION  # until the first sweep registered against a map
 
-    def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """The pose of a sweep from its points to register (non-ground) and their times."""
+    def register(self, xyz: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        """The pose of a sweep from its points to register (non-ground) and their times
+        (None without `deskew`: KISS-ICP does not use them then)."""
         points = np.ascontiguousarray(xyz, dtype=np.float64)
-        times = np.ascontiguousarray(t, dtype=np.float64)
+        if t is None and self.deskew:
+            raise ValueError("deskewing needs the points' times")
+        times = _NO_TIMES if t is None else np.ascontiguousarray(t, dtype=np.float64)
         if len(points) < 10:  # nothing to match: constant-velocity prediction
             self.icp.last_pose = self.icp.last_pose @ self.icp.last_delta
         else:
@@ -147,7 +153,7 @@ class Open3dOdometry:
         pc.normals = o3d.utility.Vector3dVector(normals)
         return pc.voxel_down_sample(self.voxel)
 
-    def register(self, xyz: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def register(self, xyz: np.ndarray, t: np.ndarray | None) -> np.ndarray:
         reg = self.o3d.pipelines.registration
         cloud = self._cloud(xyz)
         pose = self.pose @ self.delta  # constant velocity
@@ -193,14 +199,15 @@ def estimate_poses(
     on_frame: Callable[[object], None] | None = None,
 ) -> np.ndarray:
     """(N, 4, 4) sensor->world poses relative to the first sweep, streaming over `frames`
-    (objects with `.xyz` and `.t`). `select(frame)` is the (N,) mask of the points to register;
-    without `select`, or for a sweep where it keeps every point (labels that mark nothing as
-    ground), Patchwork++ removes the ground. With `deskew_period` (s, the sweep
-    period) raw sweeps are motion-compensated by their point times (KISS-ICP; Open3D ICP
-    registers sweeps as they are, as the paper did, against its local map). `on_frame(frame)` is
-    called for each, after registration. `threads`: KISS-ICP's registration threads; 1 (the
-    default) gives the same poses to the last bit on every run, 0 (all cores) does not: its
-    multi-threaded reductions add up in a varying order (poses differ by up to ~1e-14)."""
+    (objects with `.xyz` and `.t`; `.t` may be None without `deskew_period`). `select(frame)`
+    is the (N,) mask of the points to register; without `select`, or for a sweep where it
+    keeps every point (labels that mark nothing as ground), Patchwork++ removes the ground.
+    With `deskew_period` (s, the sweep period) raw sweeps are motion-compensated by their
+    point times (KISS-ICP; Open3D ICP registers sweeps as they are, as the paper did, against
+    its local map). `on_frame(frame)` is called for each, after registration. `threads`:
+    KISS-ICP's registration threads; 1 (the default) gives the same poses to the last bit on
+    every run, 0 (all cores) does not: its multi-threaded reductions add up in a varying
+    order (poses differ by up to ~1e-14)."""
     from threadpoolctl import threadpool_limits
 
     # one BLAS thread (the ground's plane fit): two on a busy 2-core machine only wait
@@ -226,7 +233,10 @@ def _estimate_poses(frames, odo, mount_height, max_range, select, on_frame) -> n
 
                 geometric = PatchworkGround(mount_height, max_range)
             keep = geometric.mask(frame.xyz)
-        poses.append(odo.register(frame.xyz[keep], frame.t[keep]))
+        # by index, not by mask: a fifth of the time of xyz[keep] (and of t[keep])
+        idx = np.flatnonzero(keep)
+        t = None if frame.t is None else frame.t.take(idx)
+        poses.append(odo.register(frame.xyz.take(idx, axis=0), t))
         if on_frame is not None:
             on_frame(frame)
     return np.stack(poses) if poses else np.zeros((0, 4, 4))

@@ -12,10 +12,15 @@ class SweepReader(LogReader):
     embedding: no instance ids, `Frame.instance` is None), on the calling thread, each
     column copied once; the same checks (a non-finite coordinate is the same error, raised
     by `LogReader`). About 70 % of the time of a full frame read on 32 x 1024 sweeps, which
-    was a twentieth of KISS-ICP's time a sweep."""
+    was a twentieth of KISS-ICP's time a sweep.
 
-    def __init__(self, path):
+    `times=False` leaves the point times out too (`Frame.t` is None): odometry without
+    deskewing does not use them (KISS-ICP ignores them when it does not deskew), and the
+    column is an eighth of a sweep's reading."""
+
+    def __init__(self, path, times: bool = True):
         super().__init__(path)
+        self.times = bool(times)
         import pyarrow.parquet as pq
 
         # without pre-buffering: a row group of 5 columns in 1.17 ms, 1.36 with the defaults
@@ -31,12 +36,15 @@ class SweepReader(LogReader):
         if rg is None:
             return super().__getitem__(i)
         what = "label" if self.embedding_dim is None else "embedding"
-        table = self._pf.read_row_group(rg, columns=["x", "y", "z", "t", what], use_threads=False)
+        columns = ["x", "y", "z", "t", what] if self.times else ["x", "y", "z", what]
+        table = self._pf.read_row_group(rg, columns=columns, use_threads=False)
         xyz = np.empty((table.num_rows, 3), np.float32)
         for k, c in enumerate("xyz"):
             xyz[:, k] = table.column(c).to_numpy()
-        t = np.array(table.column("t").to_numpy(), np.float32)  # (owned and writable)
-        if not (np.isfinite(xyz).all() and np.isfinite(t).all()):
+        t = None
+        if self.times:
+            t = np.array(table.column("t").to_numpy(), np.float32)  # (owned and writable)
+        if not (np.isfinite(xyz).all() and (t is None or np.isfinite(t).all())):
             return super().__getitem__(i)  # (raises the log's error)
         pose = None if np.isnan(self.poses[i]).any() else self.poses[i]
         out = Frame(int(self.frame_ids[i]), float(self.timestamps[i]), pose, xyz, t, None)

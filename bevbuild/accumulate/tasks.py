@@ -41,6 +41,8 @@ def odometry_task(job: OdometryJob, report: Report | None = None) -> dict[str, A
     from .reading import SweepReader
 
     reader = SweepReader(job.log)
+    # the points' times only to deskew (the stage's registration uses them for nothing else)
+    reader.times = needs_deskew(reader.meta, job.deskew)
     t0 = time.perf_counter()
     first = reader[0].xyz if len(reader) else None
     mount = mount_height(reader.meta, first)

@@ -205,6 +205,23 @@ def test_kiss_icp_gives_the_same_poses_to_the_last_bit_on_every_run(scene_log):
     assert runs[0].tobytes() == runs[1].tobytes()
 
 
+def test_kiss_icp_without_point_times_gives_the_same_poses(scene_log):
+    """Phase 1 reads no point times where it does not deskew (`SweepReader(times=False)`):
+    the same points and labels, `t` None, and KISS-ICP's poses the same to the last bit."""
+    from bevbuild.accumulate.reading import SweepReader
+
+    full, bare = SweepReader(scene_log.path), SweepReader(scene_log.path, times=False)
+    for i in (0, len(full) - 1):
+        a, b = full[i], bare[i]
+        assert b.t is None and a.t is not None
+        assert a.xyz.tobytes() == b.xyz.tobytes() and a.label.tobytes() == b.label.tobytes()
+    with_times = estimate_poses(full, "kiss-icp", 60.0, 1.8, select=_semantic_select())
+    without = estimate_poses(bare, "kiss-icp", 60.0, 1.8, select=_semantic_select())
+    assert with_times.tobytes() == without.tobytes()
+    with pytest.raises(ValueError, match="times"):
+        estimate_poses(bare, "kiss-icp", 60.0, 1.8, deskew_period=0.1)
+
+
 def _accumulate_kiss(root, acc_workspace, **accumulate_section):
     import shutil
 
