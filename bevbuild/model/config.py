@@ -117,6 +117,7 @@ class ModelConfig:
     enc_blocks: str = ""  # encoder block string (both encoders)
     dec_blocks: str = ""  # decoder block string
     condition_decoder: bool = False  # each decoder block adds a 1x1 map of Enc_phi(x) there
+    condition_dropout: float = 0.0  # training maps whose conditioning is zeroed (0: always on)
     # --- optimisation ---
     batch_size: int = 2  # maps a step, all processes; [train] batch_size, when set, replaces it
     lr: float = 1.5e-4  # AdamW learning rate after warm-up
@@ -178,6 +179,10 @@ class ModelConfig:
             seen.add(layer.res)
         if dec[-1].res != self.image_size:
             raise ValueError(f"decoder ends at {dec[-1].res}, not the image size")
+        if not 0.0 <= self.condition_dropout < 1.0:
+            raise ValueError("condition_dropout must be in [0, 1)")
+        if self.condition_dropout and not self.condition_decoder:
+            raise ValueError("condition_dropout needs condition_decoder")
         if self.skip_threshold <= self.grad_clip:
             raise ValueError("skip_threshold must be above grad_clip")
 

@@ -361,8 +361,9 @@ class HVAE(nn.Module):
         """Training pass: z from the oracle posterior of x*, with both KL terms."""
         acts = self.encoder(future, self.embedding_table)
         acts_pm = self.encoder_pm(present, self.embedding_table)
+        cond = self._dropped(self._cond(acts_pm), noise)
         features, stats = self.decoder(
-            future.shape[0], acts, acts_pm, "oracle", noise=noise, cond=self._cond(acts_pm)
+            future.shape[0], acts, acts_pm, "oracle", noise=noise, cond=cond
         )
         kl_prior = torch.stack([s.kl_prior for s in stats], 1)
         kl_pm = torch.stack([s.kl_pm for s in stats], 1)
@@ -403,6 +404,18 @@ class HVAE(nn.Module):
     def _cond(self, acts_pm: dict[int, Tensor] | None) -> dict[int, Tensor] | None:
         """What a conditioned decoder adds (the encoding of x); None for the paper's."""
         return acts_pm if self.cfg.condition_decoder else None
+
+    def _dropped(self, cond: dict[int, Tensor] | None, noise: Noise | None):
+        """`condition_dropout` in training: each map's conditioning zeroed (at every block)
+        with that probability, so that the latents must carry what the decoder needs; its
+        draw comes from `noise` (the step's latent noise, so DDP and resumes match)."""
+        p = self.cfg.condition_dropout
+        if cond is None or p <= 0 or not self.training:
+            return cond
+        like = cond[max(cond)][:, :1, :1, :1]
+        eps = noise(like) if noise is not None else torch.randn_like(like)
+        keep = (0.5 * (1 + torch.erf(eps / math.sqrt(2))) >= p).to(like.dtype)  # U(0,1) >= p
+        return {r: a * keep for r, a in cond.items()}
 
     def _empty_x_acts(self, n: int) -> dict[int, Tensor] | None:
         """A conditioned decoder's encoding of a map with nothing observed (all zero), for
