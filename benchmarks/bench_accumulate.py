@@ -53,10 +53,13 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
     mask, KISS-ICP) against a bare `KissICP.register_frame` loop on the same points held in
     memory, interleaved sweep by sweep (the bare loop registers sweep i in the stage's
     `on_frame` of sweep i, its time taken out of the stage's), so both see the same load;
-    wall and CPU time. The whole `odometry_task` (the label histogram and the dynamic
+    wall and CPU time; also without the stage's first-motion search (once a sequence, for
+    the second sweep, its `import scipy.spatial` included in a fresh process: the ratio of
+    the sweeps after it). The whole `odometry_task` (the label histogram and the dynamic
     filter's fit too) once, alone."""
     from kiss_icp.kiss_icp import KissICP
 
+    import bevbuild.accumulate.initial_motion as initial_motion
     from bevbuild.accumulate.ground_removal import registration_mask
     from bevbuild.accumulate.jobs import OdometryJob
     from bevbuild.accumulate.odometry import (
@@ -86,9 +89,20 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
             )
         )
     out: dict = {"frames": len(reader), "rounds": []}
+    first_motion = initial_motion.first_motion
+    search = [0.0]
+
+    def timed_first_motion(*args):
+        t0 = time.perf_counter()
+        try:
+            return first_motion(*args)
+        finally:
+            search[0] += time.perf_counter() - t0
+
     for _ in range(rounds):
         icp = KissICP(kiss_icp_config(80.0))
         bare = [0.0, 0.0]
+        search[0] = 0.0
         pending = iter(inputs)
 
         def register_bare(frame) -> None:
@@ -100,14 +114,18 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
 
         load = os.getloadavg()[0]
         t0, c0 = time.perf_counter(), time.process_time()
-        est = estimate_poses(
-            SweepReader(path, times=False),  # as odometry_task reads a log it does not deskew
-            "kiss-icp",
-            80.0,
-            1.8,
-            select=registration_mask(tax, lookup),
-            on_frame=register_bare,
-        )
+        initial_motion.first_motion = timed_first_motion  # (KissOdometry imports it at its call)
+        try:
+            est = estimate_poses(
+                SweepReader(path, times=False),  # as odometry_task reads a log it does not deskew
+                "kiss-icp",
+                80.0,
+                1.8,
+                select=registration_mask(tax, lookup),
+                on_frame=register_bare,
+            )
+        finally:
+            initial_motion.first_motion = first_motion
         stage = (time.perf_counter() - t0 - bare[0], time.process_time() - c0 - bare[1])
         out["rounds"].append(
             {
@@ -119,6 +137,8 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
                 "bare_frames_per_s": len(reader) / bare[0],
                 "ratio_wall": bare[0] / stage[0],
                 "ratio_cpu": bare[1] / stage[1],
+                "first_motion_s": search[0],
+                "ratio_wall_after_first_motion": bare[0] / (stage[0] - search[0]),
             }
         )
     job = OdometryJob(
@@ -143,6 +163,7 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
         "bare_frames_per_s": mean["bare_frames_per_s"],
         "ratio": mean["ratio_wall"],
         "ratio_cpu": mean["ratio_cpu"],
+        "ratio_after_first_motion": mean["ratio_wall_after_first_motion"],
         "task_frames_per_s_alone": len(reader) / task_seconds,
         "task_same_poses": bool(np.allclose(task["estimate"], reader.poses[0] @ est, atol=1e-9)),
         **trajectory_errors(relative_to_first(reader.poses), est),
