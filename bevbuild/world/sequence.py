@@ -23,7 +23,7 @@ if TYPE_CHECKING:
     from .layout import RoadLayout
     from .mesh import Mesh
 
-WORLD_VERSION = 3  # bump when the same spec would give other bytes
+WORLD_VERSION = 4  # bump when the same spec would give other bytes
 FIGURE_NAME = "topdown.png"
 
 
