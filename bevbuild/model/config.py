@@ -230,21 +230,22 @@ PAPER = ModelConfig(
     notes="ov_bev256: 180k iterations, 4 days on 6 A6000 (batch 2 per GPU)",
 )
 
-# The quickstart model: 64x64 maps (the 128 grid with [train] downsample = 2), D = 384.
-# Tuned on the quickstart's own data for `make demo` (8 minutes on 2 CPU cores, about 1000+
-# steps): batch 2 (as the paper) learns faster per second than 4 or 8, and 16 free nats per
-# block and map keep the latents in use early (see docs/model.md).
+# The quickstart model: 128x128 maps (the grid's own 0.5 m cells, [train] downsample = 1),
+# D = 384. Tuned on the quickstart's own data for `make demo` (about 10 minutes on 2 CPU cores):
+# batch 2 (as the paper) learns faster per second than 4 or 8, and 16 free nats per block and
+# map keep the latents in use early (see docs/model.md). The 128 level is one narrow block
+# each side (width 16): it keeps what 1 m cells lost, kerbs and road markings (docs/model.md).
 SMALL = PAPER.replace(  # what differs from `paper`
     name="small",
-    image_size=64,
+    image_size=128,
     dim=384,
     width=48,
-    custom_width="64:32,32:48,16:64,8:64,4:64,1:64",
+    custom_width="128:16,64:32,32:48,16:64,8:64,4:64,1:64",
     zdim=8,
     bottleneck_multiple=0.5,
     no_bias_above=64,
-    enc_blocks="64x1,64d2,32x2,32d2,16x3,16d2,8x3,8d2,4x2,4d4,1x2",
-    dec_blocks="1x1,4m1,4x2,8m4,8x3,16m8,16x3,32m16,32x2,64m32",
+    enc_blocks="128d2,64x1,64d2,32x2,32d2,16x3,16d2,8x3,8d2,4x2,4d4,1x2",
+    dec_blocks="1x1,4m1,4x2,8m4,8x3,16m8,16x3,32m16,32x2,64m32,128m64",
     lr=2e-3,
     warmup_iters=50,
     ema_rate=0.99,
@@ -255,7 +256,7 @@ SMALL = PAPER.replace(  # what differs from `paper`
     condition_decoder=True,  # keeps what x shows: All mIoU 59.6 -> 77.1 urban (docs/model.md)
     iterations=3000,
     cpu_threads=1,  # a 2nd thread gains nothing at batch 2; it is the DataLoader's core
-    notes="sized for `make demo`: 8 minutes on 2 CPU cores",
+    notes="sized for `make demo`: about 10 minutes on 2 CPU cores",
 )
 
 # Tests: 16x16 maps, a handful of blocks, D = 384 (the shipped MiniLM embeddings).
