@@ -114,10 +114,10 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
             if r is not None:
                 show(i, specs[i].frames)
         # a sequence casts one sweep ahead in a second process only where cores are left over
-        # once every sequence running at once has one (on 2 cores: a sequence alone)
-        ahead = None
-        if run["executor"] == "local":
-            ahead = spare_cores() >= 2 * max(1, min(run["workers"], len(todo)))
+        # once every sequence running at once has one (on 2 cores: a sequence alone); Ray
+        # tasks share their node's cores as a local pool does, and cast in-process
+        concurrent = max(1, min(run["workers"], len(todo)))
+        ahead = run["executor"] == "local" and spare_cores() >= 2 * concurrent
         jobs = [
             SequenceJob(specs[i], sensor, ws.log(specs[i].name).absolute(), ahead) for i in todo
         ]
