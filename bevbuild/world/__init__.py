@@ -9,9 +9,10 @@ Roads: `roads` (`build_layout`) over `layout` (the `RoadLayout`), `lanes` (lane 
 The static world: `scene` (`build_static_world`) over `builder` (its state), `mesh`,
 `primitives`, `lane_strips`, `occupancy`, `surfaces`, `furniture` and the dressings
 `town_dressing`, `highway_dressing`, `verges`, `embankments` (the land beside a highway).
-The rest: `ground`, `bodies` (vehicle and
-pedestrian bodies), `traffic` over `vehicles` and `pedestrians`, `lidar`, `figure`. The tag
-ids every part labels with are `bevbuild/carla_tags.py`. Map: docs/world.md.
+The rest: `ground`, `bodies` (vehicle and pedestrian bodies), `traffic` over `vehicles` and
+`pedestrians`, `lidar`, `casting` (the casts, in-process or one sweep ahead in a second
+process), `figure`. The tag ids every part labels with are `bevbuild/carla_tags.py`. Map:
+docs/world.md.
 """
 
 from ..recipe import SCENARIOS

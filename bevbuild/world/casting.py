@@ -96,20 +96,18 @@ def serve(path: str, n_rays: int, n_vertices: int, n_triangles: int) -> None:
     casts that slot's rays into its t_hit and primitive ids and writes the byte back."""
     import sys
 
-    from ..open3d_loader import open3d
+    from .lidar import StaticScene
 
-    o3d = open3d()
     a = _arrays(path, _layout(n_rays, n_vertices, n_triangles), "r+")
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(a["vertices"]), o3d.core.Tensor(a["triangles"]))
+    # the same scene and cast as InlineCaster's; the labels stay with the caller
+    none = np.zeros(0, np.uint32)
+    static = StaticScene(Mesh(a["vertices"], a["triangles"], none.astype(np.uint16), none))
     stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
     stdout.write(b"r")
     stdout.flush()
     while slot := stdin.read(1):
         k = slot[0]
-        out = scene.cast_rays(o3d.core.Tensor.from_numpy(a["rays"][k]), nthreads=0)
-        a["t_hit"][k] = out["t_hit"].numpy()
-        a["prim"][k] = out["primitive_ids"].numpy()
+        a["t_hit"][k], a["prim"][k] = static.cast(a["rays"][k])
         stdout.write(slot)
         stdout.flush()
 
