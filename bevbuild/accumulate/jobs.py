@@ -69,3 +69,9 @@ class AccumulateJob:
     points: SweepFilter  # which points of each sweep are accumulated
     deskew: bool  # whether sweeps are deskewed by the motion to the next pose
     num_classes: int  # the taxonomy's classes (the depth of a counts map)
+
+
+def frame_span(job: AccumulateJob) -> int:
+    """The frames `tasks.accumulate_task` reads for `job`: its first sample's first past
+    frame to its last sample's last future frame (what its progress reports add up to)."""
+    return int(job.end[-1]) - int(job.start[0]) + 1 if len(job.present) else 0

@@ -18,7 +18,7 @@ from .augment import IDENTITY, sample_augmentations
 from .bev import Grid, fine_cell
 from .dynamic import fit_dynamic
 from .inputs import check_length
-from .jobs import AccumulateJob, SweepFilter
+from .jobs import AccumulateJob, SweepFilter, frame_span
 
 
 @dataclass
@@ -188,7 +188,7 @@ def run_accumulation(splits: list[Split], metas, partial, pool, bars) -> float:
     split's manifest once its rows are written. Returns the phase's seconds."""
     todo = [j for s in splits for j in s.todo]
     split_of = {str(s.store): s for s in splits}
-    frames = {j.name: metas[j.name]["frames"] for j in todo}
+    frames = {j.name: frame_span(j) for j in todo}
     t_phase = time.perf_counter()
     with bars.phase("accumulate", frames) as on_progress:
         for i, res in pool.run(tasks.accumulate_task, todo, frames, on_progress):

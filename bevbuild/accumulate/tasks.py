@@ -141,8 +141,8 @@ def _check_labels(reader, frame: int, labels: np.ndarray, rows: np.ndarray, tax)
 
 
 def accumulate_task(job: AccumulateJob, report: Report | None = None) -> dict[str, Any]:
-    """Accumulate one sequence's samples and write them into its split's store; `report(n)`
-    as frames are read."""
+    """Accumulate a sequence's samples (all, or a run of them: `job.present` etc.) and write
+    them into its split's store; `report(n)` as frames are read: `frame_span(job)` in all."""
     from threadpoolctl import threadpool_limits
 
     # one BLAS thread (a pool's workers have one already): the sweeps' (N, 3) @ (3, 3) world
@@ -166,7 +166,7 @@ def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
     dim = len(job.points.dynamic) if dense else None
     depth = dim if dense else job.num_classes
     cache: dict[int, FineMap] = {}
-    loaded = -1
+    loaded = int(start[0]) - 1 if len(start) else -1  # (a job may begin mid-sequence)
     a_map, b_map = FineMap.empty(grid.fine, dim), FineMap.empty(grid.fine, dim)
     s0, p0, e0 = 0, -1, -1
     row = int(job.offset)
@@ -228,8 +228,6 @@ def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
         saturated += sat
         writer.write(row, maps_p, maps_f)
         row += len(maps_p)
-    if report is not None and loaded + 1 < len(reader):
-        report(len(reader) - loaded - 1)
     return {
         "name": job.name,
         "samples": row - int(job.offset),
