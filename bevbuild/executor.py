@@ -270,12 +270,12 @@ _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 @dataclass(frozen=True)
 class _JobUnit:
-    """One job wherever it runs: its function, the job, its index and the progress channel
-    (None where progress cannot be reported)."""
+    """One job wherever it runs: its function, the job, its index (or key) and the progress
+    channel (None where progress cannot be reported)."""
 
     fn: Callable[[Any, Report | None], Any]
     job: Any
-    index: int
+    index: Any
     channel: Any
 
 
@@ -339,3 +339,164 @@ def run_jobs(
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+
+
+# ---- a queue of jobs that grows as results come in -----------------------------------------
+
+
+@dataclass(frozen=True)
+class Task:
+    """One job of a `TaskQueue`: `fn(job, report)` (module-level, picklable, as `run_jobs`);
+    `key` (hashable, picklable) tags its result and its progress; `name` goes into the message
+    when a worker dies; the highest `priority` waiting runs first."""
+
+    fn: Callable[[Any, Report | None], Any]
+    job: Any
+    key: Any
+    name: str
+    priority: float = 0.0
+
+
+class TaskQueue:
+    """Jobs run as they are added, highest priority first, at most `workers` at a time: in
+    this process (local, one worker), in a spawn process pool of `workers`, or as Ray tasks
+    of one CPU (Ray schedules them itself, in the order they are added). `run()` yields (key,
+    result) as each job completes, and the loop's body may `add` the jobs that were waiting
+    for that result: one set of workers for work that depends on other work.
+
+    As `run_jobs`: a job that fails does not stop the others (those already added or added
+    later), then the first failure is raised; an interrupt, or a caller that stops
+    iterating, cancels what has not started; `report(n)` reaches `on_progress(key, n)` in
+    this process (None on Ray: count a job when it completes); `single_thread_blas` gives a
+    local pool's workers one BLAS thread each."""
+
+    def __init__(
+        self,
+        *,
+        executor: str = "local",
+        workers: int = 1,
+        ray_address: str | None = None,
+        on_progress: Callable[[Any, int], None] | None = None,
+        single_thread_blas: bool = False,
+    ):
+        check_executor(executor)
+        self.executor, self.workers, self.ray_address = executor, max(1, workers), ray_address
+        self.on_progress, self.single_thread_blas = on_progress, single_thread_blas
+        self._waiting: list[tuple[float, int, Task]] = []  # a heap: -priority, then order added
+        self._added = 0
+
+    @property
+    def reports_progress(self) -> bool:
+        """Whether jobs report progress as they go (not on Ray)."""
+        return self.executor == "local"
+
+    def add(self, task: Task) -> None:
+        import heapq
+
+        heapq.heappush(self._waiting, (-task.priority, self._added, task))
+        self._added += 1
+
+    def _next(self) -> Task:
+        import heapq
+
+        return heapq.heappop(self._waiting)[2]
+
+    def run(self) -> Iterator[tuple[Any, Any]]:
+        in_process = self.executor == "local" and self.workers <= 1
+        pool = self.executor == "local" and not in_process
+        limit = self.single_thread_blas and pool
+        saved = {k: os.environ.get(k) for k in _THREAD_VARS}
+        if limit:  # the spawned workers start with it (they are started as jobs are added)
+            os.environ.update({k: "1" for k in _THREAD_VARS})
+        try:
+            # (a Manager queue is started for a pool only: `units` > 1 says "not in process")
+            units = 1 if in_process else 2
+            with progress_channel(
+                self.on_progress, executor=self.executor, workers=self.workers, units=units
+            ) as channel:
+                if in_process:
+                    yield from self._in_process(channel)
+                elif pool:
+                    yield from self._pool(channel)
+                else:
+                    yield from self._ray()
+        finally:
+            if limit:
+                for k, v in saved.items():
+                    if v is None:
+                        os.environ.pop(k, None)
+                    else:
+                        os.environ[k] = v
+
+    def _in_process(self, channel) -> Iterator[tuple[Any, Any]]:
+        failure = None
+        while self._waiting:
+            task = self._next()
+            try:
+                result = _run_job(_JobUnit(task.fn, task.job, task.key, channel))
+            except Exception as exc:  # the others still run; KeyboardInterrupt stops all
+                failure = failure or exc
+                continue
+            yield task.key, result
+        if failure is not None:
+            raise failure
+
+    def _pool(self, channel) -> Iterator[tuple[Any, Any]]:
+        ctx = multiprocessing.get_context("spawn")
+        pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+        failure = None
+        running: dict[Any, Task] = {}
+        try:
+            while self._waiting or running:
+                while self._waiting and len(running) < self.workers:
+                    task = self._next()
+                    unit = _JobUnit(task.fn, task.job, task.key, channel)
+                    running[pool.submit(_run_job, unit)] = task
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    task = running.pop(fut)
+                    try:
+                        result = fut.result()
+                    except BrokenProcessPool:
+                        raise BevbuildError(
+                            f"a worker process died while running {task.name} (out of memory?)"
+                        ) from None
+                    except Exception as exc:
+                        failure = failure or exc
+                        continue
+                    yield task.key, result
+        finally:
+            pool.shutdown(wait=True, cancel_futures=True)
+        if failure is not None:
+            raise failure
+
+    def _ray(self) -> Iterator[tuple[Any, Any]]:
+        with _ray_session(self.workers, self.ray_address) as ray:
+            remote = ray.remote(num_cpus=1)(_run_job)
+            refs: dict[Any, Task] = {}
+            failure = None
+            try:
+                while self._waiting or refs:
+                    while self._waiting:
+                        task = self._next()
+                        refs[remote.remote(_JobUnit(task.fn, task.job, task.key, None))] = task
+                    done, _ = ray.wait(list(refs), num_returns=1)
+                    for ref in done:
+                        task = refs.pop(ref)
+                        try:
+                            result = ray.get(ref)
+                        except ray.exceptions.RayTaskError as exc:
+                            failure = failure or _cause(exc)
+                            continue
+                        except ray.exceptions.RayError as exc:
+                            failure = failure or BevbuildError(
+                                f"Ray could not run {task.name}: {type(exc).__name__}",
+                                self.ray_address or "ray",
+                            )
+                            continue
+                        yield task.key, result
+            finally:
+                for ref in refs:
+                    ray.cancel(ref)
+            if failure is not None:
+                raise failure

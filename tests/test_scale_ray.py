@@ -116,14 +116,21 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
     from bevbuild import executor
 
     on_ray: list[int] = []  # units that went through the Ray executor, per call
-    real = executor.run_units
+    queued: list[str] = []  # the kinds of the jobs a TaskQueue ran on Ray
+    real, real_queue = executor.run_units, executor.TaskQueue._ray
 
     def spy(fn, units, **kwargs):
         if kwargs.get("executor") == "ray":
             on_ray.append(len(units))
         yield from real(fn, units, **kwargs)
 
+    def queue_spy(self):
+        for key, result in real_queue(self):
+            queued.append(key[0])
+            yield key, result
+
     monkeypatch.setattr(executor, "run_units", spy)
+    monkeypatch.setattr(executor.TaskQueue, "_ray", queue_spy)
     path = write_recipe(tmp_path)
     ws = tmp_path / "ws"
     common = ["-w", str(ws), "-p", str(path)]
@@ -136,7 +143,9 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
     assert "samples in 2 split(s)" in capsys.readouterr().out
     assert_same_datasets(reference, ws)
     assert not (ws / "bev" / ".partial").exists()
-    assert on_ray == [3, 3, 3]  # generate-world, odometry, accumulation: a task per sequence
+    assert on_ray == [3]  # generate-world: a task per sequence
+    # accumulate: a task per sequence for each phase (these are too short to be cut)
+    assert sorted(queued) == ["accumulate"] * 3 + ["odometry"] * 3
     # a recipe that asks for Ray is the same recipe to `bevbuild run`
     ray_recipe = parse_recipe(
         {
@@ -236,33 +245,34 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
     monkeypatch.setattr(tasks, "odometry_task", odometry)
     monkeypatch.setattr(tasks, "accumulate_task", accumulate_one)
 
-    # 1. the odometry of one sequence fails: the others' is kept, no dataset is written
+    # 1. the odometry of one sequence fails (odometry runs longest first): the others' is
+    # kept, the split that does not wait for it is accumulated meanwhile, none is published
     fail = {"odometry": "ray-c"}
     with pytest.raises(RuntimeError, match="odometry failed"):
         accumulate(ws, recipe(), progress=False)
-    assert calls["odometry"] == NAMES and calls["accumulate"] == []
+    assert calls == {"odometry": ["ray-a", "ray-c", "ray-b"], "accumulate": ["ray-a", "ray-b"]}
     assert sorted(p.name for p in (partial / "odometry").iterdir()) == ["ray-a.npz", "ray-b.npz"]
     assert not ws.dataset("train").exists() and not ws.dataset("eval").exists()
 
-    # 2. interrupted while accumulating the second training sequence
+    # 2. interrupted while accumulating the last sequence
     calls = {"odometry": [], "accumulate": []}
-    fail = {"accumulate": "ray-b"}
+    fail = {"accumulate": "ray-c"}
     with pytest.raises(KeyboardInterrupt):
         accumulate(ws, recipe(), progress=False)
-    assert calls == {"odometry": ["ray-c"], "accumulate": ["ray-a", "ray-b"]}
+    assert calls == {"odometry": ["ray-c"], "accumulate": ["ray-c"]}
     assert sorted(p.name for p in ws.bev.iterdir()) == [".partial"]  # no split published
 
     # 3. the rerun does the rest only, and ends with the datasets of an uninterrupted run
     calls = {"odometry": [], "accumulate": []}
     fail = {}
     result = accumulate(ws, recipe(), progress=False)
-    assert calls == {"odometry": [], "accumulate": ["ray-b", "ray-c"]}
-    assert result["resumed"] == {"odometry": NAMES, "accumulate": ["ray-a"]}
+    assert calls == {"odometry": [], "accumulate": ["ray-c"]}
+    assert result["resumed"] == {"odometry": NAMES, "accumulate": ["ray-a", "ray-b"]}
     assert set(result["sequences"]) == set(NAMES)
     assert_same_datasets(reference, ws.root)
     assert not partial.exists()  # nothing kept once the splits are complete
 
-    # 4. what an interrupted run of another recipe left is not reused
+    # 4. what an interrupted run of another recipe left is not reused where it differs
     calls = {"odometry": [], "accumulate": []}
     fail = {"accumulate": "ray-b"}
     other = dict(RECIPE, seed=6)  # other augmentations
@@ -271,5 +281,45 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
     calls = {"odometry": [], "accumulate": []}
     fail = {}
     accumulate(ws, recipe(), progress=False)
-    assert calls == {"odometry": NAMES, "accumulate": NAMES}  # (the seed is in both phases)
+    # the seed is in both phases' jobs, but an evaluation split has no augmentation: the rows
+    # of ray-c, which the other recipe's run finished, are the same rows and are kept
+    assert {k: sorted(v) for k, v in calls.items()} == {
+        "odometry": NAMES,
+        "accumulate": ["ray-a", "ray-b"],
+    }
     assert_same_datasets(reference, ws.root)
+
+
+def test_sequences_cut_into_parts_give_the_same_datasets_and_resume_by_part(
+    reference, tmp_path, monkeypatch
+):
+    """A sequence accumulated as runs of its samples writes the rows of one uncut job; an
+    interrupt keeps the parts that were written, and the rerun does the rest only."""
+    from bevbuild.accumulate import sample_phase
+
+    monkeypatch.setattr(sample_phase, "PART_FRAMES", 6)  # 16-24 frames: 2-4 parts each
+    ws = Workspace(tmp_path / "ws")
+    ws.root.mkdir()
+    ws.logs.symlink_to(reference / "logs")
+    real_accumulate = tasks.accumulate_task
+    parts: list[tuple[str, int]] = []
+
+    def accumulate_one(job, report=None):
+        parts.append((job.name, int(job.offset)))
+        if len(parts) == stop_at:
+            raise KeyboardInterrupt
+        return real_accumulate(job, report)
+
+    monkeypatch.setattr(tasks, "accumulate_task", accumulate_one)
+    stop_at = 4
+    with pytest.raises(KeyboardInterrupt):
+        accumulate(ws, recipe(), progress=False)
+    first = list(parts)
+    assert len({name for name, _ in first}) < len(first)  # some sequence came in parts
+    parts.clear()
+    stop_at = 0
+    accumulate(ws, recipe(), progress=False)
+    assert parts[0] == first[-1] and not set(parts) & set(first[:-1])  # the rest only
+    assert_same_datasets(reference, ws.root)
+    rows = sorted(first[:-1] + parts)
+    assert len(rows) == len(set(rows)) > len(NAMES)

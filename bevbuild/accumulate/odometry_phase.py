@@ -6,13 +6,11 @@ is flagged and the recipe says so, or none: left out)."""
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from . import tasks
 from .jobs import OdometryJob
 
 
@@ -52,28 +50,6 @@ def odometry_jobs(recipe, names: list[str], logs: Path, method: str, num_classes
         )
         for name in names
     ]
-
-
-def run_odometry(jobs: list[OdometryJob], metas, partial, pool, bars, method, cfg) -> Odometry:
-    """Run the jobs an earlier run did not finish (each result kept in `partial` until the
-    splits are complete), then decide each sequence's poses."""
-    t_phase = time.perf_counter()
-    results, todo = partial.odometry(jobs)
-    out = Odometry(results, resumed=sorted(results))
-    frames = {j.name: metas[j.name]["frames"] for j in todo}
-    with bars.phase(f"odometry ({method})", frames) as on_progress:
-        for i, r in pool.run(tasks.odometry_task, todo, frames, on_progress):
-            partial.save_odometry(todo[i], r)  # kept until the splits are complete
-            results[r["name"]] = r
-    out.seconds = time.perf_counter() - t_phase
-    for job in jobs:
-        entry, used = odometry_entry(results[job.name], method, cfg)
-        out.entries[job.name] = entry
-        if used is None:
-            out.excluded.append(job.name)
-        else:
-            out.poses[job.name] = used
-    return out
 
 
 def _finite(value):

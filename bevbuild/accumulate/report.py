@@ -9,25 +9,42 @@ from .odometry_phase import odometry_fallback
 
 
 class Bars:
-    """Progress bars per phase (frames of every sequence), or nothing."""
+    """Progress bars, one a phase (the frames of its jobs), shown together while `showing()`:
+    `add(phase, title, n)` adds n frames to a phase's total (its bar appears with the first),
+    `advance(phase, n)` counts n done; nothing is shown when not `enabled`."""
 
     def __init__(self, enabled: bool):
         self.enabled = enabled
+        self._shown = None
+        self._bars: dict[str, tuple[int, int]] = {}  # phase -> (rich task id, total)
 
-    def phase(self, title: str, frames: dict[str, int]):
-        """A context yielding `on_progress(index, n)` (n frames more done), or None."""
+    @contextlib.contextmanager
+    def showing(self):
         if not self.enabled:
-            return contextlib.nullcontext(None)
+            yield self
+            return
+        from ..progress import bar
 
-        @contextlib.contextmanager
-        def run():
-            from ..progress import bar
+        with bar() as shown:
+            self._shown = shown
+            try:
+                yield self
+            finally:
+                self._shown = None
 
-            with bar() as shown:
-                task = shown.add_task(title, total=sum(frames.values()))
-                yield lambda index, n: shown.advance(task, n)
+    def add(self, phase: str, title: str, frames: int) -> None:
+        if self._shown is None:
+            return
+        if phase in self._bars:
+            task, total = self._bars[phase]
+            self._shown.update(task, total=total + frames)
+        else:
+            task, total = self._shown.add_task(title, total=frames), 0
+        self._bars[phase] = (task, total + frames)
 
-        return run()
+    def advance(self, phase: str, n: int) -> None:
+        if self._shown is not None and phase in self._bars:
+            self._shown.advance(self._bars[phase][0], n)
 
 
 def warn_fallback(entries: dict[str, dict]) -> None:

@@ -5,7 +5,6 @@ published once every sequence is in."""
 
 from __future__ import annotations
 
-import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -13,18 +12,23 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import BevbuildError
-from . import tasks
 from .augment import IDENTITY, sample_augmentations
 from .bev import Grid, fine_cell
 from .dynamic import fit_dynamic
 from .inputs import check_length
 from .jobs import AccumulateJob, SweepFilter, frame_span
 
+# A phase-2 job reads about this many frames at most: a longer sequence is accumulated as runs
+# of its samples, so that the workers finish together (each run reads its first window's
+# frames again: on the paper's worlds, a few % more reading)
+PART_FRAMES = 600
+
 
 @dataclass
 class Split:
-    """One split being built: its store in `bev/.partial/` and the store's key, its jobs,
-    the results of the sequences in the store, and its summary."""
+    """One split being built: its store in `bev/.partial/` and the store's key, its jobs
+    (one a sequence), the results of the parts of them whose rows are in the store (by
+    `part_key`), and its summary."""
 
     name: str
     store: Path
@@ -35,7 +39,59 @@ class Split:
 
     @property
     def todo(self) -> list[AccumulateJob]:
-        return [j for j in self.jobs if j.name not in self.done]
+        """The parts of its jobs still to accumulate."""
+        return [p for j in self.jobs for p in parts(j) if part_key(p) not in self.done]
+
+    def finished(self, name: str) -> bool:
+        """Whether every part of sequence `name` is in the store."""
+        return all(part_key(p) in self.done for j in self.jobs if j.name == name for p in parts(j))
+
+    def results(self) -> dict[str, dict]:
+        """{sequence: result} of its sequences in the store, their parts' results combined."""
+        out = {}
+        for job in self.jobs:
+            got = [self.done.get(part_key(p)) for p in parts(job)]
+            if all(got):
+                out[job.name] = combined_results(got)
+        return out
+
+
+def parts(job: AccumulateJob) -> list[AccumulateJob]:
+    """`job` as runs of its samples of about PART_FRAMES frames each (itself if it is no
+    longer): the same rows, so the same store, whichever way it is cut."""
+    from dataclasses import replace
+
+    n = max(1, round(frame_span(job) / PART_FRAMES))
+    if n == 1:
+        return [job]
+    cuts = np.searchsorted(job.present, job.start[0] + frame_span(job) * np.arange(1, n) / n)
+    bounds = [0, *sorted({int(c) for c in cuts if 0 < c < len(job.present)}), len(job.present)]
+    copies = job.augmentation.shape[1]
+    return [
+        replace(
+            job,
+            offset=job.offset + a * copies,
+            present=job.present[a:b],
+            start=job.start[a:b],
+            end=job.end[a:b],
+            augmentation=job.augmentation[a:b],
+        )
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True)
+    ]
+
+
+def part_key(job: AccumulateJob) -> str:
+    """What a split's manifest records a part by: its sequence and first row."""
+    return f"{job.name}@{job.offset}"
+
+
+def combined_results(results: list[dict]) -> dict:
+    """One sequence's result from those of its parts (`tasks.accumulate_task`'s)."""
+    out = {}
+    for key in results[0]:
+        values = [r[key] for r in results]
+        out[key] = max(values) if key.startswith("peak") else sum(values)
+    return out
 
 
 def sample_windows(ws, recipe, tax, names: list[str], odometry) -> tuple[dict, dict]:
@@ -183,22 +239,6 @@ def open_split(split, jobs, arrays, n, attrs, recipe, tax, mode, partial) -> Spl
     return Split(split, store, key, jobs, kept)
 
 
-def run_accumulation(splits: list[Split], metas, partial, pool, bars) -> float:
-    """Accumulate every sequence not yet in its split's store; each is recorded in the
-    split's manifest once its rows are written. Returns the phase's seconds."""
-    todo = [j for s in splits for j in s.todo]
-    split_of = {str(s.store): s for s in splits}
-    frames = {j.name: frame_span(j) for j in todo}
-    t_phase = time.perf_counter()
-    with bars.phase("accumulate", frames) as on_progress:
-        for i, res in pool.run(tasks.accumulate_task, todo, frames, on_progress):
-            # the task has written every row of its sequence: now it is in the split
-            split = split_of[todo[i].store]
-            split.done[res["name"]] = {k: v for k, v in res.items() if k != "name"}
-            partial.add(split.name, split.key, split.done)
-    return time.perf_counter() - t_phase
-
-
 def finish_splits(splits: list[Split], recipe, ws, partial) -> dict[str, dict]:
     """Record each split's saturated cells and size, publish it in place of the old one;
     returns {sequence: result} in split order, resumed ones included."""
@@ -207,10 +247,11 @@ def finish_splits(splits: list[Split], recipe, ws, partial) -> dict[str, dict]:
     per_sequence = {}
     for split in splits:
         saturated = 0
+        results = split.results()
         for name in recipe.splits[split.name]:
-            if name in split.done:
-                per_sequence[name] = split.done[name]
-                saturated += split.done[name]["saturated_cells"]
+            if name in results:
+                per_sequence[name] = results[name]
+                saturated += results[name]["saturated_cells"]
         zarr.open_group(str(split.store), mode="r+").attrs["saturated_cells"] = saturated
         split.summary["bytes"] = sum(
             f.stat().st_size for f in Path(split.store).rglob("*") if f.is_file()

@@ -4,7 +4,6 @@ the samples and split stores, phase 2 (accumulation), publish, report."""
 from __future__ import annotations
 
 import time
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -36,7 +35,6 @@ def accumulate(
     {"odometry", "accumulate": [sequences an earlier run had finished]}, "phase_seconds":
     {"odometry", "accumulate"}, "seconds"}.
     """
-    from ..atomic import clean_stale
     from ..executor import resolve_settings, session
     from ..taxonomy import Taxonomy
     from . import odometry_phase as phase1
@@ -45,7 +43,7 @@ def accumulate(
     from .memory import check_fits
     from .report import Bars, print_tables, warn_fallback
     from .resume import Partial
-    from .running import TaskPool
+    from .running import TaskPool, run_stage
 
     t_start = time.perf_counter()
     cfg = recipe.accumulate
@@ -64,19 +62,10 @@ def accumulate(
         recipe.source,
     )
     partial = Partial(ws.bev)
-    with session(pool.executor, pool.workers, pool.ray_address):  # one Ray for both phases
-        jobs = phase1.odometry_jobs(
-            recipe, logs.names, Path(ws.root).absolute() / "logs", method, len(tax)
-        )
-        odometry = phase1.run_odometry(jobs, logs.metas, partial, pool, bars, method, cfg)
-        windows, dynamic = phase2.sample_windows(ws, recipe, tax, logs.names, odometry)
-        clean_stale(ws.bev)
-        built = phase2.build_splits(
-            ws, recipe, tax, method, logs.mode, split_names, windows, dynamic, odometry, partial
-        )
-        resumed = [j.name for s in built for j in s.jobs if j.name in s.done]
-        seconds = phase2.run_accumulation(built, logs.metas, partial, pool, bars)
-        per_sequence = phase2.finish_splits(built, recipe, ws, partial)
+    with session(pool.executor, pool.workers, pool.ray_address), bars.showing():
+        run = run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars)
+    odometry, built = run.odometry, run.splits
+    per_sequence = phase2.finish_splits(built, recipe, ws, partial)
     phase1.write_odometry_report(ws.odometry, odometry.entries)
     recipe.write_resolved(ws.bev)
     partial.finish(logs.names)
@@ -85,8 +74,8 @@ def accumulate(
         "sequences": per_sequence,
         "odometry": odometry.entries,
         "excluded": odometry.excluded,
-        "resumed": {"odometry": odometry.resumed, "accumulate": resumed},
-        "phase_seconds": {"odometry": odometry.seconds, "accumulate": seconds},
+        "resumed": {"odometry": odometry.resumed, "accumulate": run.resumed},
+        "phase_seconds": run.seconds,
         "seconds": time.perf_counter() - t_start,
     }
     if progress:
