@@ -1,7 +1,7 @@
 """Phase 2 as this process runs it: each sequence's sample windows and dynamic filter, each
 split's store (its layout: per-sample arrays and attributes, created or resumed in
-`resume.Partial`), one accumulation job per sequence not yet in its store, and the splits
-published once every sequence is in."""
+`resume.Partial`), its accumulation jobs (a sequence each, cut into `parts`; those not yet
+in its store are `Split.todo`), and the splits published once every sequence is in."""
 
 from __future__ import annotations
 

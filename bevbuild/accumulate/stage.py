@@ -1,5 +1,6 @@
-"""The accumulate stage, as a table of contents: check what a run reads, phase 1 (odometry),
-the samples and split stores, phase 2 (accumulation), publish, report."""
+"""The accumulate stage, as a table of contents: check what a run reads, run phase 1
+(odometry) and phase 2 (the samples, split stores and accumulation) on one queue, publish,
+report."""
 
 from __future__ import annotations
 
@@ -24,8 +25,10 @@ def accumulate(
 ) -> dict[str, Any]:
     """Build `ws.dataset(split)` for every split (or those named) and write `ws.odometry`.
 
-    Each phase is one unit of work per sequence, run by `executor` (default the recipe's:
-    local, `workers` processes; or ray). What a cut-off run finished is kept under
+    Odometry is one unit of work per sequence, accumulation one per run of a sequence's
+    samples, each split's started once its sequences' odometry is in (`running.run_stage`),
+    run by `executor` (default the recipe's: local, `workers` processes; or ray); the two
+    phases' seconds overlap. What a cut-off run finished is kept under
     `WORKSPACE/bev/.partial/` (resume.Partial) until its splits are complete, and a rerun
     does only the rest.
 
