@@ -66,9 +66,11 @@ class Partial:
     - `odometry/<sequence>.npz`: the phase-1 result of a sequence, with the digest of its job
       and log (bevbuild.npz_tree: JSON and plain arrays, read without pickle, so a file
       planted there cannot run code; one that is not a tree of this job is recomputed);
-    - `<split>.zarr`: the split's store while it is built (the final layout; renamed into
-      place when every sequence is in) and `<split>.json`: the digest of its layout and the
-      results of the sequences whose rows are completely written.
+    - `<split>/<sequence>.zarr`: the rows of a sequence in a split, in a store of their own
+      (the split's layout, rows from 0), and `<split>/<sequence>.json`: its digest and the
+      results of its parts whose rows are completely written;
+    - `<split>.zarr`: the split assembled from them once every sequence is in, renamed into
+      place when every split is.
 
     A digest that differs (another recipe, another log, another version) starts that part
     afresh; `finish` removes what a complete run used.
@@ -123,53 +125,95 @@ class Partial:
 
     # -- phase 2 --
 
-    def store(self, split: str) -> Path:
-        return self.root / f"{split}.zarr"
+    def sequence_store(self, split: str, name: str) -> Path:
+        return self.root / split / f"{name}.zarr"
 
-    def _manifest(self, split: str) -> Path:
-        return self.root / f"{split}.json"
+    def _sequence_manifest(self, split: str, name: str) -> Path:
+        return self.root / split / f"{name}.json"
 
     @staticmethod
-    def layout_key(layout: dict, jobs: list[AccumulateJob]) -> str:
-        """The digest of a split's store (its shape, per-sample arrays) and of its jobs."""
-        return digest({"layout": layout, "jobs": [log_identity(j) for j in jobs]})
+    def sequence_key(layout: dict, job: AccumulateJob) -> str:
+        """The digest of a sequence's rows of a split: their layout (per-sample arrays) and
+        their job."""
+        return digest({"layout": layout, "job": log_identity(job)})
 
-    def resume(self, split: str, key: str) -> dict[str, dict] | None:
-        """{sequence: result} of the sequences already in the split's store if it was begun
-        with this key; else None, with any other store of the split removed."""
+    def resume_sequence(self, split: str, name: str, key: str) -> dict[str, dict] | None:
+        """{part: result} of the parts of the sequence's rows already written if their store
+        was begun with this key; else None, with any other store of them removed."""
         import json
 
         from ..atomic import remove
 
         try:
-            state = json.loads(self._manifest(split).read_text())
+            state = json.loads(self._sequence_manifest(split, name).read_text())
         except (OSError, ValueError):
             state = None
-        if isinstance(state, dict) and state.get("key") == key and self.store(split).is_dir():
+        store = self.sequence_store(split, name)
+        if isinstance(state, dict) and state.get("key") == key and store.is_dir():
             return dict(state.get("done", {}))
-        remove(self._manifest(split))
-        remove(self.store(split))
+        remove(self._sequence_manifest(split, name))
+        remove(store)
         return None
 
-    def begin(self, split: str, key: str) -> None:
-        """Record that the split's store is created (call once it is, arrays and all)."""
-        self._write(split, key, {})
+    def begin_sequence(self, split: str, name: str, key: str) -> None:
+        """Record that the sequence's store is created (call once it is)."""
+        self.add_parts(split, name, key, {})
 
-    def add(self, split: str, key: str, done: dict[str, dict]) -> None:
-        """Record the sequences whose rows are completely written."""
-        self._write(split, key, done)
-
-    def _write(self, split: str, key: str, done: dict) -> None:
+    def add_parts(self, split: str, name: str, key: str, done: dict[str, dict]) -> None:
+        """Record the parts whose rows are completely written."""
         from ..atomic import write_json
 
-        write_json(self._manifest(split), {"key": key, "done": done})
+        write_json(self._sequence_manifest(split, name), {"key": key, "done": done})
+
+    def store(self, split: str) -> Path:
+        return self.root / f"{split}.zarr"
+
+    def assemble(
+        self,
+        split: str,
+        sequences: list[tuple[Path, int]],
+        *,
+        grid: int,
+        mode: str,
+        embedding_table: np.ndarray,
+        attrs: dict,
+        arrays: dict[str, np.ndarray],
+    ) -> Path:
+        """The split's store (made afresh) from its sequences' stores ((path, rows), in order):
+        their chunk files linked in under the split's row numbers, so the bytes are theirs."""
+        import os
+        import shutil
+
+        from ..atomic import remove
+        from ..dataset import create_store, map_names, write_sample_arrays
+
+        store = self.store(split)
+        remove(store)
+        remove(self.root / f"{split}.json")  # (the manifest of an older version)
+        n = sum(rows for _, rows in sequences)
+        create_store(store, n=n, grid=grid, mode=mode, embedding_table=embedding_table, attrs=attrs)
+        if n:
+            write_sample_arrays(store, arrays)
+        offset = 0
+        for path, rows in sequences:
+            for name in map_names(mode):
+                for chunk in (path / name).glob("c.*"):
+                    first, rest = chunk.name.split(".", 2)[1:]
+                    target = store / name / f"c.{offset + int(first)}.{rest}"
+                    try:
+                        os.link(chunk, target)
+                    except OSError:  # a filesystem without hard links
+                        shutil.copyfile(chunk, target)
+            offset += rows
+        return store
 
     def publish(self, split: str, dest: str | Path) -> None:
-        """Move the complete store to `dest` (replacing what is there), forget its manifest."""
+        """Move the complete store to `dest` (replacing what is there), then drop its
+        sequences' stores."""
         from ..atomic import remove, replace_dir
 
         replace_dir(self.store(split), dest)
-        remove(self._manifest(split))
+        remove(self.root / split)
 
     def finish(self, sequences: list[str]) -> None:
         """Drop the odometry of `sequences` (their splits are complete) and empty folders."""

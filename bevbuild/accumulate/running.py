@@ -1,10 +1,10 @@
-"""How the stage's jobs run: the odometry of every sequence, and each split's accumulation as
-soon as the odometry of its sequences is in, on one set of workers
+"""How the stage's jobs run: the odometry of every sequence, and the accumulation of each
+sequence's rows as soon as its odometry is in, on one set of workers
 (`bevbuild.executor.TaskQueue`).
 
-Odometry comes first, longest sequence first: it cannot be cut, and a split waits for all
-of its sequences. Accumulation is cut into runs of samples (`sample_phase.parts`) that fill
-the workers while the last odometry runs and share the rest between them. What a run
+Odometry comes first, longest sequence first: it cannot be cut, and the accumulation of a
+sequence waits for it. Accumulation is cut into runs of samples (`sample_phase.parts`) that
+fill the workers while the last odometry runs and share the rest between them. What a run
 finished is kept in `resume.Partial` as it completes (a sequence's odometry, a part's rows),
 so a run cut off anywhere resumes with the rest.
 """
@@ -35,19 +35,22 @@ class TaskPool:
 
 @dataclass
 class Run:
-    """What the stage ran: the odometry (`odometry_phase.Odometry`), the splits
-    (`sample_phase.Split`, in the order asked), the sequences whose rows an earlier run had
-    written, and each phase's seconds (they overlap)."""
+    """What the stage ran: the odometry (`odometry_phase.Odometry`), every sequence's rows of
+    each split (`sample_phase.Staged` by (split, sequence)), the dynamic filters, the
+    sequences whose rows an earlier run had written, and each phase's seconds (they
+    overlap)."""
 
     odometry: phase1.Odometry
-    splits: list[phase2.Split]
+    staged: dict[tuple[str, str], phase2.Staged]
+    dynamic: dict[str, dict]
     resumed: list[str]
     seconds: dict[str, float] = field(default_factory=dict)
 
 
 def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -> Run:
-    """Odometry of every sequence of `logs.names`, then every split of `split_names`, each
-    accumulated into its store in `partial` once its sequences' poses are decided."""
+    """Odometry of every sequence of `logs.names`; each sequence's rows of every split of
+    `split_names` it is in, accumulated into their store in `partial` once its poses are
+    decided."""
     from ..atomic import clean_stale
     from ..executor import Task, TaskQueue
 
@@ -67,11 +70,8 @@ def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -
         single_thread_blas=True,
     )
     frames = {}  # key -> the frames its bar counts (Ray: counted when the job completes)
-    waiting = {s: set(recipe.splits[s]) - set(results) for s in split_names}
-    splits: dict[str, phase2.Split] = {}
-    split_of: dict[tuple, phase2.Split] = {}
+    staged: dict[tuple[str, str], phase2.Staged] = {}
     windows, dynamic = {}, {}
-    resumed_parts: list[str] = []
     seconds = {"odometry": 0.0, "accumulate": 0.0}
     t_acc: float | None = None
 
@@ -88,39 +88,41 @@ def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -
                     out.poses[job.name] = used
         return out
 
-    def ready(split: str) -> None:
-        """The split's sequences have their poses: its store, and its parts to the queue."""
+    def ready(name: str) -> None:
+        """The sequence's poses are in: its rows of each split, and their parts to the queue."""
         nonlocal t_acc
         odometry = decided()
-        names = [n for n in recipe.splits[split] if n not in windows]
-        w, d = phase2.sample_windows(ws, recipe, tax, names, odometry)
+        w, d = phase2.sample_windows(ws, recipe, tax, [name], odometry)
+        if name not in w:  # left out (its odometry was flagged)
+            return
         windows.update(w)
         dynamic.update(d)
-        (built,) = phase2.build_splits(
-            ws, recipe, tax, method, logs.mode, [split], windows, dynamic, odometry, partial
-        )
-        splits[split] = built
-        resumed_parts.extend(j.name for j in built.jobs if built.finished(j.name))
-        todo_parts = built.todo
-        t_acc = time.perf_counter() if t_acc is None and todo_parts else t_acc
-        for part in todo_parts:
-            key = ("accumulate", phase2.part_key(part), split)
-            frames[key] = frame_span(part)
-            split_of[key] = built
-            bars.add("accumulate", "accumulate", frames[key])
-            name = f"sequence {part.name!r} (rows {part.offset}-)"
-            queue.add(Task(tasks.accumulate_task, part, key, name, priority=frames[key]))
+        for split in split_names:
+            if name not in recipe.splits[split]:
+                continue
+            rows = phase2.stage_sequence(
+                ws, split, name, recipe, tax, logs.mode, windows, dynamic, odometry, partial
+            )
+            staged[(split, name)] = rows
+            todo_parts = rows.todo
+            t_acc = time.perf_counter() if t_acc is None and todo_parts else t_acc
+            for part in todo_parts:
+                key = ("accumulate", phase2.part_key(part), split)
+                frames[key] = frame_span(part)
+                bars.add("accumulate", "accumulate", frames[key])
+                label = f"sequence {part.name!r} (rows {part.offset}-)"
+                queue.add(Task(tasks.accumulate_task, part, key, label, priority=frames[key]))
 
     for job in sorted(todo, key=lambda j: -logs.metas[j.name]["frames"]):
         key = ("odometry", job.name)
         frames[key] = logs.metas[job.name]["frames"]
         bars.add("odometry", f"odometry ({method})", frames[key])
-        name = f"sequence {job.name!r}"
-        queue.add(Task(tasks.odometry_task, job, key, name, ODOMETRY_FIRST + frames[key]))
+        label = f"sequence {job.name!r}"
+        queue.add(Task(tasks.odometry_task, job, key, label, ODOMETRY_FIRST + frames[key]))
     jobs_by_name = {j.name: j for j in jobs}
-    for split in split_names:
-        if not waiting[split]:
-            ready(split)
+    for name in logs.names:
+        if name in results:
+            ready(name)
     for key, result in queue.run():
         if not queue.reports_progress:
             bars.advance(key[0], frames[key])
@@ -129,15 +131,12 @@ def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -
             partial.save_odometry(jobs_by_name[name], result)  # kept until the splits are in
             results[name] = result
             seconds["odometry"] = time.perf_counter() - t0
-            for split in split_names:
-                if name in waiting[split]:
-                    waiting[split].discard(name)
-                    if not waiting[split]:
-                        ready(split)
+            ready(name)
         else:
-            # the part has written every one of its rows: now they are in the split
-            built = split_of[key]
-            built.done[key[1]] = {k: v for k, v in result.items() if k != "name"}
-            partial.add(built.name, built.key, built.done)
+            # the part has written every one of its rows: now they are in the sequence's store
+            rows = staged[(key[2], result["name"])]
+            rows.done[key[1]] = {k: v for k, v in result.items() if k != "name"}
+            partial.add_parts(rows.split, rows.job.name, rows.key, rows.done)
             seconds["accumulate"] = time.perf_counter() - (t_acc or t0)
-    return Run(decided(), [splits[s] for s in split_names], sorted(set(resumed_parts)), seconds)
+    resumed_rows = sorted({n for (_, n), st in staged.items() if st.resumed})
+    return Run(decided(), staged, dynamic, resumed_rows, seconds)

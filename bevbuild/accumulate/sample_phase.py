@@ -1,12 +1,15 @@
-"""Phase 2 as this process runs it: each sequence's sample windows and dynamic filter, each
-split's store (its layout: per-sample arrays and attributes, created or resumed in
-`resume.Partial`), its accumulation jobs (a sequence each, cut into `parts`; those not yet
-in its store are `Split.todo`), and the splits published once every sequence is in."""
+"""Phase 2 as this process runs it: each sequence's sample windows and dynamic filter, as soon
+as its odometry is in; its rows of each split it is in, staged in a store of their own
+(`Staged`, created or resumed in `resume.Partial`) by jobs that are runs of its samples
+(`parts`); and each split assembled from its sequences' rows and published once every
+sequence is in. A sequence's rows depend on its own job alone, not on where they land in
+its split, so they are accumulated before the other sequences of the split have poses, and
+kept by a rerun whatever happened to the others."""
 
 from __future__ import annotations
 
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,35 +28,30 @@ PART_FRAMES = 600
 
 
 @dataclass
-class Split:
-    """One split being built: its store in `bev/.partial/` and the store's key, its jobs
-    (one a sequence), the results of the parts of them whose rows are in the store (by
-    `part_key`), and its summary."""
+class Staged:
+    """One sequence's rows of one split, in a store of their own (rows from 0): its job, its
+    per-sample arrays, the store's key, the results of the parts written (by `part_key`),
+    and whether an earlier run had written them all."""
 
-    name: str
-    store: Path
+    split: str
+    job: AccumulateJob
+    arrays: dict[str, np.ndarray]
     key: str
-    jobs: list[AccumulateJob]
     done: dict[str, dict]
-    summary: dict = field(default_factory=dict)
+    resumed: bool = False
+
+    @property
+    def rows(self) -> int:
+        return len(self.arrays["copy"])
 
     @property
     def todo(self) -> list[AccumulateJob]:
-        """The parts of its jobs still to accumulate."""
-        return [p for j in self.jobs for p in parts(j) if part_key(p) not in self.done]
+        """The parts of its job still to accumulate."""
+        return [p for p in parts(self.job) if part_key(p) not in self.done]
 
-    def finished(self, name: str) -> bool:
-        """Whether every part of sequence `name` is in the store."""
-        return all(part_key(p) in self.done for j in self.jobs if j.name == name for p in parts(j))
-
-    def results(self) -> dict[str, dict]:
-        """{sequence: result} of its sequences in the store, their parts' results combined."""
-        out = {}
-        for job in self.jobs:
-            got = [self.done.get(part_key(p)) for p in parts(job)]
-            if all(got):
-                out[job.name] = combined_results(got)
-        return out
+    def result(self) -> dict:
+        """The sequence's result (`tasks.accumulate_task`'s), its parts' combined."""
+        return combined_results([self.done[part_key(p)] for p in parts(self.job)])
 
 
 def parts(job: AccumulateJob) -> list[AccumulateJob]:
@@ -81,7 +79,7 @@ def parts(job: AccumulateJob) -> list[AccumulateJob]:
 
 
 def part_key(job: AccumulateJob) -> str:
-    """What a split's manifest records a part by: its sequence and first row."""
+    """What a sequence's manifest records a part by: its sequence and first row."""
     return f"{job.name}@{job.offset}"
 
 
@@ -122,140 +120,113 @@ def sample_windows(ws, recipe, tax, names: list[str], odometry) -> tuple[dict, d
     return windows, dynamic
 
 
-def build_splits(ws, recipe, tax, method, mode, split_names, windows, dynamic, odometry, partial):
-    """Every split's store, created or resumed, and its jobs (`Split`)."""
-    from .attributes import dataset_attrs
-
-    logs = Path(ws.root).absolute() / "logs"  # paths for the tasks: a Ray worker runs elsewhere
-    splits = []
-    for name in split_names:
-        seqs = list(recipe.splits[name])
-        store = partial.store(name)
-        jobs, arrays, n = split_jobs(
-            name, recipe, tax, mode, logs, store, windows, dynamic, odometry
-        )
-        attrs = dataset_attrs(
-            recipe, tax, recipe.accumulate, name, seqs, method, odometry.entries, dynamic, mode
-        )
-        split = open_split(name, jobs, arrays, n, attrs, recipe, tax, mode, partial)
-        split.summary.update(
-            path=str(ws.dataset(name)), samples=n, sequences=[s for s in seqs if s in windows]
-        )
-        splits.append(split)
-    return splits
-
-
-def split_jobs(split, recipe, tax, mode, logs: Path, store: Path, windows, dynamic, odometry):
-    """(the split's jobs, its per-sample arrays, its number of samples): every sample of its
-    sequences in order, `copies` rows each (the identity, then augmented copies drawn from
-    the recipe's seed and the sequence's name)."""
+def sequence_job(split, name, recipe, tax, mode, logs: Path, store: Path, w, dynamic, odometry):
+    """(the accumulation job of sequence `name`'s rows of `split`, from row 0 of `store`; their
+    per-sample arrays): every sample of its windows `w`, `copies` rows each (the identity,
+    then augmented copies drawn from the recipe's seed and the sequence's name)."""
     cfg = recipe.accumulate
     span = cfg.grid_size * cfg.resolution_m
     copies = 1 + (cfg.augment.copies if split == "train" else 0)
-    grid = Grid(cfg.grid_size, cfg.resolution_m, fine_cell(cfg, mode))
-    lookup = tax.label_lookup()
-    query = tax.query_embedding("dynamic")
-    jobs: list[AccumulateJob] = []
-    offset = 0
-    per: dict[str, list] = {k: [] for k in ("sequence_index", "frame", "pose")}
-    per["augmentation"], per["copy"] = [], []
-    for si, name in enumerate(recipe.splits[split]):
-        if name not in windows:
-            continue
-        w, odo = windows[name], odometry.results[name]
-        params = np.tile(IDENTITY, (len(w), copies, 1))
-        if copies > 1:
-            rng = np.random.default_rng([recipe.seed, zlib.crc32(name.encode())])
-            drawn = sample_augmentations(rng, len(w) * (copies - 1), cfg.augment, span)
-            params[:, 1:] = drawn.reshape(len(w), copies - 1, 6)
-        n = len(w) * copies
-        per["sequence_index"].append(np.full(n, si))
-        per["frame"].append(np.repeat(odo["frame_ids"][w.present], copies))
-        per["pose"].append(np.repeat(odometry.poses[name][w.present], copies, axis=0))
-        per["augmentation"].append(params.reshape(n, 6))
-        per["copy"].append(np.tile(np.arange(copies), len(w)))
-        points = SweepFilter(
-            mode=mode,
-            mount_height=odo["mount_height_m"],
-            max_height=cfg.max_height_m,
-            lookup=lookup,
-            keep=dynamic[name]["keep"],
-            dynamic=query,
-            tau=dynamic[name]["tau"] if mode == "dense" else None,
-            period_s=odo["period_s"],
-        )
-        jobs.append(
-            AccumulateJob(
-                name=name,
-                log=str(logs / name),
-                store=str(store),
-                offset=offset,
-                poses=odometry.poses[name],
-                present=w.present,
-                start=w.start,
-                end=w.end,
-                augmentation=params,
-                grid=grid,
-                points=points,
-                deskew=odo["deskew"],
-                num_classes=len(tax),
-            )
-        )
-        offset += n
-    arrays = {k: (np.concatenate(v) if v else np.zeros(0)) for k, v in per.items()}
-    if not per["pose"]:
-        arrays["pose"] = np.zeros((0, 4, 4))
-        arrays["augmentation"] = np.zeros((0, 6))
-    return jobs, arrays, offset
-
-
-def open_split(split, jobs, arrays, n, attrs, recipe, tax, mode, partial) -> Split:
-    """The split's store, resumed if an interrupted run began it with this layout and these
-    jobs, else created afresh (arrays and attributes)."""
-    import zarr
-
-    from ..dataset import create_store, write_sample_arrays
-
-    grid = recipe.accumulate.grid_size
-    store = partial.store(split)
-    layout = {
-        "n": n,
-        "grid": grid,
-        "mode": mode,
-        "embedding_table": tax.embedding_table,
-        "arrays": arrays,
+    odo = odometry.results[name]
+    params = np.tile(IDENTITY, (len(w), copies, 1))
+    if copies > 1:
+        rng = np.random.default_rng([recipe.seed, zlib.crc32(name.encode())])
+        drawn = sample_augmentations(rng, len(w) * (copies - 1), cfg.augment, span)
+        params[:, 1:] = drawn.reshape(len(w), copies - 1, 6)
+    n = len(w) * copies
+    arrays = {
+        "sequence_index": np.full(n, list(recipe.splits[split]).index(name)),
+        "frame": np.repeat(odo["frame_ids"][w.present], copies),
+        "pose": np.repeat(odometry.poses[name][w.present], copies, axis=0),
+        "augmentation": params.reshape(n, 6),
+        "copy": np.tile(np.arange(copies), len(w)),
     }
-    key = partial.layout_key(layout, jobs)
-    kept = partial.resume(split, key)
-    if kept is None:
+    points = SweepFilter(
+        mode=mode,
+        mount_height=odo["mount_height_m"],
+        max_height=cfg.max_height_m,
+        lookup=tax.label_lookup(),
+        keep=dynamic["keep"],
+        dynamic=tax.query_embedding("dynamic"),
+        tau=dynamic["tau"] if mode == "dense" else None,
+        period_s=odo["period_s"],
+    )
+    job = AccumulateJob(
+        name=name,
+        log=str(logs / name),
+        store=str(store),
+        offset=0,
+        poses=odometry.poses[name],
+        present=w.present,
+        start=w.start,
+        end=w.end,
+        augmentation=params,
+        grid=Grid(cfg.grid_size, cfg.resolution_m, fine_cell(cfg, mode)),
+        points=points,
+        deskew=odo["deskew"],
+        num_classes=len(tax),
+    )
+    return job, arrays
+
+
+def stage_sequence(ws, split, name, recipe, tax, mode, windows, dynamic, odometry, partial):
+    """Sequence `name`'s rows of `split`: their store, resumed if an interrupted run began it
+    for this same job, else created afresh (`Staged`)."""
+    from ..dataset import create_store
+
+    logs = Path(ws.root).absolute() / "logs"  # paths for the tasks: a Ray worker runs elsewhere
+    store = partial.sequence_store(split, name)
+    job, arrays = sequence_job(
+        split, name, recipe, tax, mode, logs, store, windows[name], dynamic[name], odometry
+    )
+    grid = recipe.accumulate.grid_size
+    layout = {"grid": grid, "mode": mode, "embedding_table": tax.embedding_table, "arrays": arrays}
+    key = partial.sequence_key(layout, job)
+    done = partial.resume_sequence(split, name, key)
+    staged = Staged(split, job, arrays, key, done or {})
+    if done is None:
+        n = staged.rows
         create_store(
-            store, n=n, grid=grid, mode=mode, embedding_table=tax.embedding_table, attrs=attrs
+            store, n=n, grid=grid, mode=mode, embedding_table=tax.embedding_table, attrs={}
         )
-        write_sample_arrays(store, arrays)
-        partial.begin(split, key)
-        kept = {}
-    else:
-        zarr.open_group(str(store), mode="r+").attrs.update(attrs)
-    return Split(split, store, key, jobs, kept)
+        partial.begin_sequence(split, name, key)
+    staged.resumed = not staged.todo
+    return staged
 
 
-def finish_splits(splits: list[Split], recipe, ws, partial) -> dict[str, dict]:
-    """Record each split's saturated cells and size, publish it in place of the old one;
-    returns {sequence: result} in split order, resumed ones included."""
-    import zarr
+def finish_splits(ws, recipe, tax, method, mode, split_names, staged, odometry, dynamic, partial):
+    """Assemble every split from its sequences' rows (`staged`: {(split, sequence): Staged}),
+    in the recipe's order, with its per-sample arrays, attributes, saturated cells; then
+    publish each in place of the old one. Returns ({split: summary}, {sequence: result})."""
+    from .attributes import dataset_attrs
 
-    per_sequence = {}
-    for split in splits:
-        saturated = 0
-        results = split.results()
-        for name in recipe.splits[split.name]:
-            if name in results:
-                per_sequence[name] = results[name]
-                saturated += results[name]["saturated_cells"]
-        zarr.open_group(str(split.store), mode="r+").attrs["saturated_cells"] = saturated
-        split.summary["bytes"] = sum(
-            f.stat().st_size for f in Path(split.store).rglob("*") if f.is_file()
+    summaries, per_sequence = {}, {}
+    for split in split_names:
+        seqs = list(recipe.splits[split])
+        parts_in = [staged[(split, s)] for s in seqs if (split, s) in staged]
+        results = {st.job.name: st.result() for st in parts_in}
+        per_sequence.update(results)
+        attrs = dataset_attrs(
+            recipe, tax, recipe.accumulate, split, seqs, method, odometry.entries, dynamic, mode
         )
-    for split in splits:  # every sequence is in: the split replaces the old one
-        partial.publish(split.name, ws.dataset(split.name))
-    return per_sequence
+        attrs["saturated_cells"] = sum(r["saturated_cells"] for r in results.values())
+        names = list(parts_in[0].arrays) if parts_in else []
+        arrays = {k: np.concatenate([st.arrays[k] for st in parts_in]) for k in names}
+        store = partial.assemble(
+            split,
+            [(Path(st.job.store), st.rows) for st in parts_in],
+            grid=recipe.accumulate.grid_size,
+            mode=mode,
+            embedding_table=tax.embedding_table,
+            attrs=attrs,
+            arrays=arrays,
+        )
+        summaries[split] = {
+            "path": str(ws.dataset(split)),
+            "samples": sum(st.rows for st in parts_in),
+            "sequences": [st.job.name for st in parts_in],
+            "bytes": sum(f.stat().st_size for f in store.rglob("*") if f.is_file()),
+        }
+    for split in split_names:  # every sequence is in: the split replaces the old one
+        partial.publish(split, ws.dataset(split))
+    return summaries, per_sequence

@@ -67,13 +67,15 @@ def accumulate(
     partial = Partial(ws.bev)
     with session(pool.executor, pool.workers, pool.ray_address), bars.showing():
         run = run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars)
-    odometry, built = run.odometry, run.splits
-    per_sequence = phase2.finish_splits(built, recipe, ws, partial)
+    odometry = run.odometry
+    summaries, per_sequence = phase2.finish_splits(
+        ws, recipe, tax, method, logs.mode, split_names, run.staged, odometry, run.dynamic, partial
+    )
     phase1.write_odometry_report(ws.odometry, odometry.entries)
     recipe.write_resolved(ws.bev)
     partial.finish(logs.names)
     result = {
-        "splits": {s.name: s.summary for s in built},
+        "splits": summaries,
         "sequences": per_sequence,
         "odometry": odometry.entries,
         "excluded": odometry.excluded,
