@@ -164,6 +164,39 @@ def test_registration_mask_keeps_no_ground_of_an_exact_plane():
     assert 0 < kept[:190].sum() < 190 and kept[190:].all()
 
 
+@pytest.mark.parametrize("extent_m", [60.0, 3000.0])  # cubes numbered densely, and not
+def test_ground_subsample_is_the_first_point_of_each_cube(extent_m):
+    from bevbuild.accumulate.ground_removal import ground_subsample
+
+    rng = np.random.default_rng(1)
+    xyz = rng.uniform(-extent_m, extent_m, (20000, 3)).astype(np.float32)
+    xyz[:, 2] = rng.normal(-1.8, 0.5, len(xyz))
+    xyz[5000:8000] = xyz[:3000]  # repeated points: the first of them counts
+    cubes = np.floor(xyz.astype(np.float64) / 2.0).astype(np.int64)
+    expected = np.sort(np.unique(cubes, axis=0, return_index=True)[1])
+    np.testing.assert_array_equal(ground_subsample(xyz, 2.0), expected)
+    assert ground_subsample(xyz[:0]).size == 0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_plane_rms_against_a_least_squares_solve(seed):
+    from bevbuild.accumulate.ground_removal import plane_rms
+
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(-40, 40, (5000, 2))
+    z = 0.02 * xy[:, 0] - 0.01 * xy[:, 1] - 1.8 + rng.normal(0, 0.01 * (seed + 1), len(xy))
+    xyz = np.c_[xy, z].astype(np.float32)
+    design = np.c_[xyz[:, :2].astype(np.float64), np.ones(len(xyz))]
+    coef = np.linalg.lstsq(design, xyz[:, 2].astype(np.float64), rcond=None)[0]
+    rms = np.sqrt(np.mean((xyz[:, 2] - design @ coef) ** 2))
+    assert plane_rms(xyz) == pytest.approx(rms, rel=1e-9)
+    line = np.c_[xy[:, 0], 2 * xy[:, 0], z].astype(np.float32)  # collinear x, y: singular
+    design = np.c_[line[:, :2].astype(np.float64), np.ones(len(line))]
+    coef = np.linalg.lstsq(design, line[:, 2].astype(np.float64), rcond=None)[0]
+    rms = np.sqrt(np.mean((line[:, 2] - design @ coef) ** 2))
+    assert plane_rms(line) == pytest.approx(rms, rel=1e-6)
+
+
 @pytest.mark.parametrize("method, bound_pct", [("kiss-icp", 1.5), ("open3d", 6.0)])
 def test_odometry_tracks_a_ray_cast_street(scene_log, method, bound_pct):
     gt = relative_to_first(scene_log.poses)
@@ -220,6 +253,31 @@ def test_kiss_icp_without_point_times_gives_the_same_poses(scene_log):
     assert with_times.tobytes() == without.tobytes()
     with pytest.raises(ValueError, match="times"):
         estimate_poses(bare, "kiss-icp", 60.0, 1.8, deskew_period=0.1)
+
+
+@pytest.mark.parametrize("raw", [False, True])
+def test_kiss_odometry_registers_as_kiss_icp_register_frame(tmp_path, raw, monkeypatch):
+    """`KissOdometry` runs `KissICP.register_frame`'s steps on KISS-ICP's own point vectors
+    (one conversion a sweep): the same poses to the last bit as the library's own call, on
+    sweeps as they are and deskewed by point time, and the same state after."""
+    from kiss_icp.kiss_icp import KissICP
+
+    from bevbuild.accumulate.odometry import KissOdometry, kiss_icp_config
+
+    monkeypatch.setattr(KissOdometry, "SEARCH_FIRST_MOTION", False)  # (the library has none)
+    acc_make_log(tmp_path / "log", frames=25, step_m=1.5, channels=32, seed=3, raw=raw)
+    reader = LogReader(tmp_path / "log")
+    ours, theirs = KissOdometry(60.0, deskew=raw), KissICP(kiss_icp_config(60.0, deskew=raw))
+    for i in range(len(reader)):
+        frame = reader[i]
+        keep = non_ground(frame.xyz, 1.8)
+        xyz, t = frame.xyz[keep], frame.t[keep]
+        ours.register(xyz, t if raw else None)
+        theirs.register_frame(xyz.astype(np.float64), t.astype(np.float64))
+        assert ours.icp.last_pose.tobytes() == theirs.last_pose.tobytes(), i
+        assert ours.icp.last_delta.tobytes() == theirs.last_delta.tobytes(), i
+    assert ours.icp.adaptive_threshold.get_threshold() == theirs.adaptive_threshold.get_threshold()
+    assert ours.icp.local_map.point_cloud().tobytes() == theirs.local_map.point_cloud().tobytes()
 
 
 def _accumulate_kiss(root, acc_workspace, **accumulate_section):
