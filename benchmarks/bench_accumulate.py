@@ -54,9 +54,8 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
     memory, interleaved sweep by sweep (the bare loop registers sweep i in the stage's
     `on_frame` of sweep i, its time taken out of the stage's), so both see the same load;
     wall and CPU time; also without the stage's first-motion search (once a sequence, for
-    the second sweep, its `import scipy.spatial` included in a fresh process: the ratio of
-    the sweeps after it). The whole `odometry_task` (the label histogram and the dynamic
-    filter's fit too) once, alone."""
+    the second sweep: the ratio of the sweeps after it). The whole `odometry_task` (the label
+    histogram and the dynamic filter's fit too) once, alone."""
     from kiss_icp.kiss_icp import KissICP
 
     import bevbuild.accumulate.initial_motion as initial_motion
@@ -78,16 +77,13 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
     lookup = tax.label_lookup()
     reader = LogReader(path)
     select = registration_mask(tax, lookup)  # a fresh one: it counts sweeps (ground from the 11th)
+    # the points only, as the stage: KISS-ICP does not use their times without deskewing (and
+    # pybind's copy of them cost the bare loop 0.6 ms a sweep of 16,000 points)
     inputs = []
     for i in range(len(reader)):
         f = reader[i]
-        keep = select(f)
-        inputs.append(
-            (
-                np.ascontiguousarray(f.xyz[keep], np.float64),
-                np.ascontiguousarray(f.t[keep], np.float64),
-            )
-        )
+        inputs.append(np.ascontiguousarray(f.xyz[select(f)], np.float64))
+    no_times = np.zeros(0)
     out: dict = {"frames": len(reader), "rounds": []}
     first_motion = initial_motion.first_motion
     search = [0.0]
@@ -106,9 +102,9 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
         pending = iter(inputs)
 
         def register_bare(frame) -> None:
-            xyz, t = next(pending)  # noqa: B023 (this round's)
+            xyz = next(pending)  # noqa: B023 (this round's)
             t0, c0 = time.perf_counter(), time.process_time()
-            icp.register_frame(xyz, t)  # noqa: B023
+            icp.register_frame(xyz, no_times)  # noqa: B023
             bare[0] += time.perf_counter() - t0  # noqa: B023
             bare[1] += time.process_time() - c0  # noqa: B023
 
@@ -158,7 +154,7 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
     return {
         **out,
         "points_per_frame": float(np.mean(reader.n_points)),
-        "registered_per_frame": float(np.mean([len(x) for x, _ in inputs])),
+        "registered_per_frame": float(np.mean([len(x) for x in inputs])),
         "stage_frames_per_s": mean["stage_frames_per_s"],
         "bare_frames_per_s": mean["bare_frames_per_s"],
         "ratio": mean["ratio_wall"],
