@@ -153,7 +153,7 @@ class MapWriter:
             for k, m in enumerate(maps):
                 if not m.any():
                     continue  # an all-fill chunk is not stored (zarr reads it as zeros)
-                blob = codec.encode(np.ascontiguousarray(m, dtype=little).tobytes())
+                blob = codec.encode(np.ascontiguousarray(m, dtype=little))  # (no bytes copy)
                 (self.path / name / f"c.{start + k}.0.0.0").write_bytes(blob)
 
 

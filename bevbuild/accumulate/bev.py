@@ -102,22 +102,22 @@ class FineMap:
         emb: np.ndarray | None = None,
     ) -> FineMap:
         """Aggregate (N, 2) world points with class rows `label` or embeddings `emb`."""
-        scaled = -xy / cell
+        scaled = xy / -cell  # (= -xy / cell, to the bit: one pass fewer)
         ij = np.floor(scaled)
         q = np.clip(np.floor((scaled - ij) * _Q), 0, _Q - 1)  # offsets in [0, 1) cells
         ij = ij.astype(np.int64)
         keys = encode(ij[:, 0], ij[:, 1], label)
-        uniq, inv = np.unique(keys, return_inverse=True)
-        n = len(uniq)
-        out = cls(
-            uniq,
-            np.bincount(inv, minlength=n).astype(np.int64),
-            np.rint(np.bincount(inv, weights=q[:, 0], minlength=n)).astype(np.int64),
-            np.rint(np.bincount(inv, weights=q[:, 1], minlength=n)).astype(np.int64),
-            cell,
+        # offsets as integers summed run by run of the sorted keys: exact (below 2^53, as
+        # float sums of them were); embeddings summed in the points' order within a run
+        order, starts = _runs(keys)
+        sx, sy = np.ascontiguousarray(
+            _run_sums(np.take(q, order, axis=0).astype(np.int64), starts).T
         )
+        out = cls(keys[order[starts]], np.diff(starts, append=len(keys)), sx, sy, cell)
         if emb is not None:
-            out.emb = _segment_sum(inv, emb.astype(np.float32), n)
+            out.emb = np.zeros((len(starts), emb.shape[1]), np.float32)
+            if len(starts):
+                out.emb[:] = np.add.reduceat(emb.astype(np.float32)[order], starts, axis=0)
         return out
 
     def combined(self, add: list[FineMap], remove: list[FineMap]) -> FineMap:
@@ -207,6 +207,57 @@ class FineMap:
     def centroids(self) -> np.ndarray:
         """(n, 2) world x, y of each entry's points' centroid."""
         return np.stack(self.centroid_xy(), axis=1)
+
+
+def _runs(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An order sorting int64 `keys` and the start of each run of equal keys in it.
+
+    Where the keys' cells span few enough bits (a sweep's do), each key is packed with its
+    position into one int64 (x and y relative to their minima, the class, the position) and
+    sorted by value: a sort of plain integers, about half the time of np.unique's argsort, in
+    key order and, among equal keys, position order (as a stable sort). Otherwise a stable
+    argsort of the keys.
+    """
+    n = len(keys)
+    if n == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    iy = (keys >> _LABEL_BITS) & ((1 << _XY_BITS) - 1)
+    y0 = int(iy.min())
+    y_bits = (int(iy.max()) - y0).bit_length()
+    x0 = int(keys.min()) >> (_XY_BITS + _LABEL_BITS)  # (x is the keys' leading field)
+    x_bits = ((int(keys.max()) >> (_XY_BITS + _LABEL_BITS)) - x0).bit_length()
+    at_bits = (n - 1).bit_length()
+    if x_bits + y_bits + _LABEL_BITS + at_bits > 63:
+        order = np.argsort(keys, kind="stable")
+        packed = keys[order]
+    else:
+        packed = keys >> (_XY_BITS + _LABEL_BITS)
+        packed -= x0
+        packed <<= y_bits
+        iy -= y0
+        packed |= iy
+        packed <<= _LABEL_BITS
+        packed |= keys & _LABEL_MASK
+        packed <<= at_bits
+        packed |= np.arange(n)
+        packed.sort()
+        order = packed & ((1 << at_bits) - 1)
+        packed >>= at_bits  # the packed keys: ordered and equal as the keys are
+    first = np.empty(n, bool)
+    first[0] = True
+    np.not_equal(packed[1:], packed[:-1], out=first[1:])
+    return order, np.flatnonzero(first)
+
+
+def _run_sums(values: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Sums of int64 `values` (along axis 0) over the runs beginning at `starts`: as
+    np.add.reduceat, by differences of one cumulative sum (exact in int64)."""
+    if len(values) == 0:
+        return np.zeros(values.shape, np.int64)
+    total = np.cumsum(values, axis=0)
+    out = total[np.append(starts[1:] - 1, len(values) - 1)]
+    out[1:] -= out[:-1].copy()
+    return out
 
 
 def _segment_sum(inv: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:

@@ -156,7 +156,7 @@ def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
     from .reading import SweepReader
 
     t0, cpu0 = time.perf_counter(), time.process_time()
-    reader = SweepReader(job.log)
+    reader = SweepReader(job.log, times=job.deskew)  # (point times: for deskewing only)
     writer = MapWriter(job.store)
     grid = job.grid
     poses = np.asarray(job.poses)

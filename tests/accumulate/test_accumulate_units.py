@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from bevbuild.accumulate import augment as aug
-from bevbuild.accumulate.bev import FineMap, Grid, cell_index_xy, key_labels
+from bevbuild.accumulate.bev import FineMap, Grid, cell_index_xy, key_cells, key_labels
 from bevbuild.accumulate.binning import CountsBinner, bin_sample_plain
 from bevbuild.recipe import AugmentConfig
 
@@ -46,6 +46,61 @@ def test_fine_map_centroids_are_the_points_centroids():
         k = (int(np.floor(-x / 0.5)), int(np.floor(-y / 0.5)), int(labels[i]))
         want = np.mean(key[k], axis=0)
         np.testing.assert_allclose(cx[i], want, atol=1e-6)
+
+
+def _grouped(xy, cell, lab):
+    """Independent of FineMap: {(ix, iy, label): [points, sum of x offsets, of y offsets]},
+    the offsets as the documented integers of 2^-20 cells, grouped in a dict."""
+    out: dict = {}
+    for (x, y), c in zip(xy, lab, strict=True):
+        sx, sy = -x / cell, -y / cell
+        ix, iy = int(np.floor(sx)), int(np.floor(sy))
+        e = out.setdefault((ix, iy, int(c)), [0, 0, 0])
+        e[0] += 1
+        e[1] += min(max(int(np.floor((sx - ix) * 2**20)), 0), 2**20 - 1)
+        e[2] += min(max(int(np.floor((sy - iy) * 2**20)), 0), 2**20 - 1)
+    return out
+
+
+@pytest.mark.parametrize("spread", [30.0, 1e5])  # a packed sort; keys too wide to pack
+def test_fine_map_entries_are_exact_integer_sums_of_their_points(spread):
+    rng = np.random.default_rng(7)
+    xy, lab = _points(rng, 4000, spread=spread)
+    xy[1000:2000] = xy[:1000] + rng.uniform(-0.01, 0.01, (1000, 2))  # shared cells
+    lab[1000:2000] = lab[:1000]
+    cell = 0.078
+    want = _grouped(xy, cell, lab)
+    m = FineMap.from_points(xy, cell, label=lab)
+    ix, iy = key_cells(m.keys)
+    got = {
+        (int(a), int(b), int(c)): [int(n), int(x), int(y)]
+        for a, b, c, n, x, y in zip(ix, iy, key_labels(m.keys), m.count, m.sx, m.sy, strict=True)
+    }
+    assert got == want
+    assert np.all(np.diff(m.keys) > 0)
+    # the window maps: parts added and removed equal the map of the points left
+    parts = [FineMap.from_points(xy[k::4], cell, label=lab[k::4]) for k in range(4)]
+    slid = FineMap.empty(cell).combined(parts[:3], []).combined(parts[3:], parts[:1])
+    rest = np.concatenate([np.arange(len(xy))[k::4] for k in (1, 2, 3)])
+    direct = FineMap.from_points(xy[rest], cell, label=lab[rest])
+    for name in ("keys", "count", "sx", "sy"):
+        np.testing.assert_array_equal(getattr(slid, name), getattr(direct, name))
+
+
+def test_open_vocabulary_fine_map_sums_embeddings_in_point_order():
+    rng = np.random.default_rng(8)
+    xy, _ = _points(rng, 3000, spread=2.0)
+    emb = rng.normal(size=(3000, 8)).astype(np.float16)
+    m = FineMap.from_points(xy, 0.5, emb=emb)
+    ix, iy = key_cells(m.keys)
+    cells = np.floor(-xy / 0.5).astype(np.int64)
+    for i in rng.choice(len(m), 20, replace=False):
+        rows = np.flatnonzero((cells[:, 0] == ix[i]) & (cells[:, 1] == iy[i]))
+        want = np.zeros(8, np.float32)
+        for r in rows:  # float32, one point after the other
+            want += emb[r].astype(np.float32)
+        np.testing.assert_array_equal(m.emb[i], want)
+        assert m.count[i] == len(rows)
 
 
 def test_warp_fixes_the_edges_moves_the_centre_and_is_monotone():
