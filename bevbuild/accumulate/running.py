@@ -66,7 +66,7 @@ def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -
         executor=pool.executor,
         workers=pool.workers,
         ray_address=pool.ray_address,
-        on_progress=lambda key, n: bars.advance(key[0], n),
+        on_progress=(lambda key, n: bars.advance(key[0], n)) if bars.enabled else None,
         single_thread_blas=True,
     )
     frames = {}  # key -> the frames its bar counts (Ray: counted when the job completes)
