@@ -15,7 +15,7 @@ is KISS-ICP's first motion guess, which its own registration of the sweep then r
 where the guess of no motion reaches that pose too (within a tenth of a voxel), KISS-ICP keeps
 its own first guess, so a log it already started right on gives the same poses as before. No
 ground truth, the same result on every run (one thread, a fixed list of guesses), once per
-sequence (0.35 s CPU on a 32 or a 64 x 1024 sweep: its 49 coarse registrations).
+sequence (0.3-0.7 s CPU on 32 and 64 x 1024 sweeps, nearly all its 49 coarse registrations).
 """
 
 from __future__ import annotations
