@@ -156,7 +156,9 @@ def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
     from .reading import SweepReader
 
     t0, cpu0 = time.perf_counter(), time.process_time()
-    reader = SweepReader(job.log, times=job.deskew)  # (point times: for deskewing only)
+    # the point times too, deskewing or not: reading them checks them (a NaN time is the
+    # log's error, as `bevbuild validate` says; phase 1 reads them only to deskew)
+    reader = SweepReader(job.log)
     writer = MapWriter(job.store)
     grid = job.grid
     poses = np.asarray(job.poses)
