@@ -13,8 +13,9 @@ iterating) cancels the units not yet started. `session` keeps one Ray connection
 several `run_units` calls (a stage's phases); `progress_channel` is how units report
 progress to this process.
 
-`run_jobs` is the one task adapter the stages use: `fn(job, report)` over a list of jobs,
-with the job's progress reported to a callback in this process.
+`run_jobs` runs `fn(job, report)` over a list of jobs, with each job's progress reported to
+a callback in this process; `TaskQueue` does the same for jobs added as others complete
+(work that waits for other work), highest priority first.
 """
 
 from __future__ import annotations
