@@ -70,85 +70,24 @@ def run_units(
     ray_address: str | None = None,
     names: Sequence[str] | None = None,
 ) -> Iterator[tuple[int, Any]]:
-    """Yield (index, fn(unit)) for every unit, in completion order. `names` (one per unit)
-    go into the message when a worker dies."""
+    """Yield (index, fn(unit)) for every unit, in completion order (a `TaskQueue` given them
+    all at once, in order). `names` (one per unit) go into the message when a worker dies."""
     check_executor(executor)
     names = list(names) if names is not None else [f"unit {i}" for i in range(len(units))]
-    if in_process(executor, workers, len(units)):
-        yield from _in_process(fn, units)
-    elif executor == "local":
-        yield from _pool(fn, units, workers, names)
-    else:
-        yield from _ray(fn, units, workers, ray_address, names)
-
-
-def _in_process(fn, units) -> Iterator[tuple[int, Any]]:
-    failure = None
+    queue = TaskQueue(
+        executor=executor,
+        workers=1 if in_process(executor, workers, len(units)) else workers,
+        ray_address=ray_address,
+    )
     for i, unit in enumerate(units):
-        try:
-            result = fn(unit)
-        except Exception as exc:  # the others still run; KeyboardInterrupt stops everything
-            failure = failure or exc
-            continue
-        yield i, result
-    if failure is not None:
-        raise failure
+        queue.add(Task(_call, (fn, unit), i, names[i], priority=-i))
+    yield from queue.run()
 
 
-def _pool(fn, units, workers, names) -> Iterator[tuple[int, Any]]:
-    # spawn: the parent may hold threads (progress bars, torch) that fork would copy badly.
-    ctx = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(units)), mp_context=ctx)
-    failure = None
-    try:
-        pending = {pool.submit(fn, unit): i for i, unit in enumerate(units)}
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                i = pending.pop(fut)
-                try:
-                    result = fut.result()
-                except BrokenProcessPool:
-                    raise BevbuildError(
-                        f"a worker process died while running {names[i]} (out of memory?)"
-                    ) from None
-                except Exception as exc:
-                    failure = failure or exc
-                    continue
-                yield i, result
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-    if failure is not None:
-        raise failure
-
-
-def _ray(fn, units, workers, address, names) -> Iterator[tuple[int, Any]]:
-    with _ray_session(workers, address) as ray:
-        task = ray.remote(num_cpus=1)(fn)
-        refs = {task.remote(unit): i for i, unit in enumerate(units)}
-        failure = None
-        try:
-            while refs:
-                done, _ = ray.wait(list(refs), num_returns=1)
-                for ref in done:
-                    i = refs.pop(ref)
-                    try:
-                        result = ray.get(ref)
-                    except ray.exceptions.RayTaskError as exc:  # the unit raised: its error
-                        failure = failure or _cause(exc)
-                        continue
-                    except ray.exceptions.RayError as exc:  # worker or node lost, retries spent
-                        failure = failure or BevbuildError(
-                            f"Ray could not run {names[i]}: {type(exc).__name__}",
-                            address or "ray",
-                        )
-                        continue
-                    yield i, result
-        finally:
-            for ref in refs:  # stopped early: what has not run will not
-                ray.cancel(ref)
-        if failure is not None:
-            raise failure
+def _call(job: tuple[Callable[..., Any], Any], report: Report | None) -> Any:
+    """A plain unit as a queue's job: `fn(unit)` (it reports no progress)."""
+    fn, unit = job
+    return fn(unit)
 
 
 def _cause(exc) -> BaseException:
@@ -302,8 +241,9 @@ def run_jobs(
     on_progress: Callable[[int, int], None] | None = None,
     single_thread_blas: bool = False,
 ) -> Iterator[tuple[int, Any]]:
-    """Yield (index, fn(job, report)) for every job as it completes (`run_units`: in this
-    process, a spawn process pool of `workers`, or a Ray task each).
+    """Yield (index, fn(job, report)) for every job as it completes (a `TaskQueue` given them
+    all at once, in order: in this process, a spawn process pool of `workers`, or a Ray task
+    each).
 
     `fn` is a module-level function (picklable; Ray imports it by module path) and the jobs
     picklable (frozen dataclasses). `report(n)` passes n (frames done, as `fn` and
@@ -314,32 +254,16 @@ def run_jobs(
     local pool's workers use one BLAS thread each (OMP/OPENBLAS/MKL_NUM_THREADS=1 in the
     environment the spawned children start with), as `workers` processes already use the
     cores (Ray sets it for its tasks)."""
-    check_executor(executor)
-    pool = executor == "local" and not in_process(executor, workers, len(jobs))
-    limit = single_thread_blas and pool
-    saved = {k: os.environ.get(k) for k in _THREAD_VARS}
-    if limit:
-        os.environ.update({k: "1" for k in _THREAD_VARS})
-    try:
-        with progress_channel(
-            on_progress, executor=executor, workers=workers, units=len(jobs)
-        ) as channel:
-            units = [_JobUnit(fn, job, i, channel) for i, job in enumerate(jobs)]
-            yield from run_units(
-                _run_job,
-                units,
-                executor=executor,
-                workers=workers,
-                ray_address=ray_address,
-                names=names,
-            )
-    finally:
-        if limit:
-            for k, v in saved.items():
-                if v is None:
-                    os.environ.pop(k, None)
-                else:
-                    os.environ[k] = v
+    queue = TaskQueue(
+        executor=executor,
+        workers=1 if in_process(executor, workers, len(jobs)) else workers,
+        ray_address=ray_address,
+        on_progress=on_progress,
+        single_thread_blas=single_thread_blas,
+    )
+    for i, job in enumerate(jobs):
+        queue.add(Task(fn, job, i, names[i], priority=-i))
+    yield from queue.run()
 
 
 # ---- a queue of jobs that grows as results come in -----------------------------------------

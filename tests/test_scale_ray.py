@@ -115,21 +115,15 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
     ray = pytest.importorskip("ray")
     from bevbuild import executor
 
-    on_ray: list[int] = []  # units that went through the Ray executor, per call
-    queued: list[str] = []  # the kinds of the jobs a TaskQueue ran on Ray
-    real, real_queue = executor.run_units, executor.TaskQueue._ray
-
-    def spy(fn, units, **kwargs):
-        if kwargs.get("executor") == "ray":
-            on_ray.append(len(units))
-        yield from real(fn, units, **kwargs)
+    on_ray: list[list] = []  # the keys of the jobs each queue ran on Ray
+    real_queue = executor.TaskQueue._ray
 
     def queue_spy(self):
+        on_ray.append([])
         for key, result in real_queue(self):
-            queued.append(key[0])
+            on_ray[-1].append(key)
             yield key, result
 
-    monkeypatch.setattr(executor, "run_units", spy)
     monkeypatch.setattr(executor.TaskQueue, "_ray", queue_spy)
     path = write_recipe(tmp_path)
     ws = tmp_path / "ws"
@@ -143,9 +137,10 @@ def test_ray_gives_the_logs_and_datasets_of_a_local_run(reference, tmp_path, cap
     assert "samples in 2 split(s)" in capsys.readouterr().out
     assert_same_datasets(reference, ws)
     assert not (ws / "bev" / ".partial").exists()
-    assert on_ray == [3]  # generate-world: a task per sequence
+    world, stage = on_ray
+    assert len(world) == 3  # generate-world: a task per sequence
     # accumulate: a task per sequence for each phase (these are too short to be cut)
-    assert sorted(queued) == ["accumulate"] * 3 + ["odometry"] * 3
+    assert sorted(key[0] for key in stage) == ["accumulate"] * 3 + ["odometry"] * 3
     # a recipe that asks for Ray is the same recipe to `bevbuild run`
     ray_recipe = parse_recipe(
         {

@@ -10,11 +10,13 @@ for open-vocabulary logs); the training split augmented. Modules:
 - `stage`: `accumulate()`, the stage as a table of contents over the modules below.
 - `inputs`: the splits, the method and the logs of a run, checked before any work.
 - `odometry_phase`: phase 1 in this process: jobs, resume, the odometry.json entries.
-- `sample_phase`: sample windows, split stores and their layout, phase 2's jobs, publishing.
+- `sample_phase`: sample windows, each sequence's staged rows, phase 2's jobs (runs of
+  samples), assembling and publishing the splits.
 - `attributes`: `HASHED_SECTIONS`, `accumulate_hash` and the dataset attributes.
 - `report`: progress bars, the tables, the ground-truth fallback warning.
 - `jobs`: the tasks' jobs (frozen dataclasses) and `METHODS`.
-- `running`: a phase's jobs through `bevbuild.executor.run_jobs`.
+- `running`: both phases' jobs on one `bevbuild.executor.TaskQueue` (accumulation as
+  soon as a sequence's odometry is in).
 - `tasks`: the two per-sequence tasks (odometry, accumulation), streaming over frames.
 - `resume`: `Partial` (`bev/.partial/`, what a cut-off run finished) and `digest`.
 - `sensor_meta`: sensor facts a log may not state (mount height, range, period, deskew).

@@ -75,23 +75,21 @@ def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -
     seconds = {"odometry": 0.0, "accumulate": 0.0}
     t_acc: float | None = None
 
-    def decided() -> phase1.Odometry:
-        """The odometry of the sequences done so far, in the order of `jobs`."""
-        out = phase1.Odometry(results, resumed=resumed)
-        for job in jobs:
-            if job.name in results:
-                entry, used = phase1.odometry_entry(results[job.name], method, cfg)
-                out.entries[job.name] = entry
-                if used is None:
-                    out.excluded.append(job.name)
-                else:
-                    out.poses[job.name] = used
-        return out
+    odometry = phase1.Odometry(results, resumed=resumed)
+
+    def decide(name: str) -> None:
+        """The poses of a sequence whose odometry is in (or that it is left out)."""
+        entry, used = phase1.odometry_entry(results[name], method, cfg)
+        odometry.entries[name] = entry
+        if used is None:
+            odometry.excluded.append(name)
+        else:
+            odometry.poses[name] = used
 
     def ready(name: str) -> None:
         """The sequence's poses are in: its rows of each split, and their parts to the queue."""
         nonlocal t_acc
-        odometry = decided()
+        decide(name)
         w, d = phase2.sample_windows(ws, recipe, tax, [name], odometry)
         if name not in w:  # left out (its odometry was flagged)
             return
@@ -138,5 +136,9 @@ def run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars) -
             rows.done[key[1]] = {k: v for k, v in result.items() if k != "name"}
             partial.add_parts(rows.split, rows.job.name, rows.key, rows.done)
             seconds["accumulate"] = time.perf_counter() - (t_acc or t0)
+    # in the order of the jobs (odometry.json, the tables), not the order they completed in
+    order = [j.name for j in jobs]
+    odometry.entries = {n: odometry.entries[n] for n in order if n in odometry.entries}
+    odometry.excluded = [n for n in order if n in odometry.excluded]
     resumed_rows = sorted({n for (_, n), st in staged.items() if st.resumed})
-    return Run(decided(), staged, dynamic, resumed_rows, seconds)
+    return Run(odometry, staged, dynamic, resumed_rows, seconds)

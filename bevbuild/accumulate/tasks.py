@@ -1,5 +1,5 @@
-"""Accumulate's two per-sequence tasks, streaming over frames, run by
-`bevbuild.executor.run_jobs` (in-process, a spawn process pool, or Ray tasks).
+"""Accumulate's two tasks, streaming over frames, run by `bevbuild.executor.TaskQueue`
+(in-process, a spawn process pool, or Ray tasks; `running.py`).
 
 `odometry_task` (phase 1) reads every sweep once, estimates poses and counts the labels the
 dynamic filter is fit on. `accumulate_task` (phase 2) reads every sweep once more and adds
