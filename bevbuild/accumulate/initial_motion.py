@@ -44,54 +44,10 @@ def guesses(
     return np.stack(out)
 
 
-class NearPoints:
-    """`near(query)`: (M,) bool, whether a point of `points` is closer than `radius` to each
-    query point: scipy's cKDTree's answers (test_initial_motion) without scipy's import (0.3 s
-    a process). The points are kept in cubes of twice the radius, so the ball around a query
-    point lies within the 2 x 2 x 2 cubes nearest to it; the cubes are numbered densely (the
-    map: 2 max_range / voxel = 200 across, one int32 each)."""
-
-    def __init__(self, points: np.ndarray, radius: float):
-        self.radius = float(radius)
-        cube = np.floor(points / (2 * self.radius)).astype(np.int64)
-        self.lo = cube.min(axis=0) - 2  # two empty cubes on each side
-        self.shape = cube.max(axis=0) - self.lo + 3
-        self.strides = np.array([self.shape[1] * self.shape[2], self.shape[2], 1])
-        key = (cube - self.lo) @ self.strides
-        order = np.argsort(key, kind="stable")
-        self.points = points[order]
-        keys, self.starts, self.counts = np.unique(
-            key[order], return_index=True, return_counts=True
-        )
-        self.slot = np.full(int(np.prod(self.shape)), -1, np.int32)  # of a cube in `keys`
-        self.slot[keys] = np.arange(len(keys))
-
-    def near(self, query: np.ndarray) -> np.ndarray:
-        scaled = query / (2 * self.radius)
-        cube = np.floor(scaled)
-        # towards the nearer neighbouring cube along each axis
-        step = np.where(scaled - cube < 0.5, -self.strides, self.strides)
-        cube = cube.astype(np.int64) - self.lo
-        # (a query point in the outer empty cube or beyond is a cube or more from every point)
-        inside = np.flatnonzero(np.all((cube >= 1) & (cube < self.shape - 1), axis=1))
-        key, step = (cube[inside] @ self.strides)[:, None], step[inside]
-        for axis in range(3):  # the 2, 4, then 8 cubes nearest
-            key = np.concatenate([key, key + step[:, axis, None]], axis=1)
-        slot = self.slot[key.ravel()]
-        found = slot >= 0
-        owner, slot = np.repeat(inside, 8)[found], slot[found]
-        counts = self.counts[slot]
-        pair_owner = np.repeat(owner, counts)  # each query point with each point of its cubes
-        offset = np.arange(len(pair_owner)) - np.repeat(np.cumsum(counts) - counts, counts)
-        diff = query[pair_owner] - self.points[np.repeat(self.starts[slot], counts) + offset]
-        out = np.zeros(len(query), bool)
-        out[pair_owner[np.einsum("ij,ij->i", diff, diff) < self.radius**2]] = True
-        return out
-
-
-def fitness(source: np.ndarray, pose: np.ndarray, near: NearPoints) -> float:
-    """The share of `source` (sensor frame) near the map (`near`) at `pose`."""
-    return float(np.mean(near.near(source @ pose[:3, :3].T + pose[:3, 3])))
+def fitness(source: np.ndarray, pose: np.ndarray, tree, threshold: float) -> float:
+    """The share of `source` (sensor frame) within `threshold` of the map (`tree`) at `pose`."""
+    dist, _ = tree.query(source @ pose[:3, :3].T + pose[:3, 3], distance_upper_bound=threshold)
+    return float(np.mean(dist < threshold))
 
 
 def first_motion(icp, points, timestamps: list) -> np.ndarray:
@@ -99,19 +55,20 @@ def first_motion(icp, points, timestamps: list) -> np.ndarray:
     sweep of `points` (KISS-ICP's point vector of the points to register), that fits its map
     best, from each of `guesses()`: to set as `icp.last_delta` before registering the sweep."""
     from kiss_icp.pybind.kiss_icp_pybind import _Registration, _voxel_down_sample
+    from scipy.spatial import cKDTree  # (imported by the stage anyway: sklearn, deskewing)
 
     voxel = icp.config.mapping.voxel_size
     coarse = _Registration(ITERATIONS, icp.config.registration.convergence_criterion, 1)
     frame = icp.preprocessor._preprocessor._preprocess(points, timestamps, np.eye(4))
     source = _voxel_down_sample(_voxel_down_sample(frame, voxel * 0.5), voxel * 1.5)
-    near = NearPoints(icp.local_map.point_cloud(), 0.5 * voxel)
+    tree = cKDTree(icp.local_map.point_cloud())
     poses, fits = [], []
     for guess in guesses():
         pose = coarse._align_points_to_map(
             source, icp.local_map._internal_map, icp.last_pose @ guess, 3 * voxel, voxel
         )
         poses.append(pose)
-        fits.append(fitness(np.asarray(source), pose, near))
+        fits.append(fitness(np.asarray(source), pose, tree, 0.5 * voxel))
     best = poses[int(np.argmax(fits))]  # a tie keeps the nearer guess
     if np.linalg.norm(best[:3, 3] - poses[0][:3, 3]) < SAME_M * voxel:
         return np.eye(4)  # where no motion leads there too, KISS-ICP starts as it always did

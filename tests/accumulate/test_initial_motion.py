@@ -22,33 +22,6 @@ def test_guesses_are_none_then_horizontal_steps_nearest_first():
     assert np.all(guesses[:, 2, 3] == 0)  # horizontal
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_near_points_answers_as_a_kd_tree(seed):
-    """`NearPoints` (the search's fitness test) against scipy's cKDTree: the same answer for
-    every query point, points in the map's cubes, beside them, on their faces and far off."""
-    from scipy.spatial import cKDTree
-
-    rng = np.random.default_rng(seed)
-    radius = 0.4
-    cloud = rng.uniform(-20, 20, (3000, 3))
-    cloud[:500] = np.round(cloud[:500] / 0.8) * 0.8  # on the cubes' corners
-    cloud[500:1000, 2] = rng.normal(-1.8, 0.01, 500)  # a dense, flat ground
-    outward = 0.99 * radius * np.eye(3)
-    queries = np.concatenate(
-        [
-            cloud[rng.integers(0, len(cloud), 2000)] + rng.normal(0, 0.3, (2000, 3)),
-            cloud[:200] + radius * np.array([1.0, 0.0, 0.0]),  # on the ball's surface
-            cloud[cloud.argmin(axis=0)] - outward,  # just beyond the extremes
-            cloud[cloud.argmax(axis=0)] + outward,
-            rng.uniform(-40, 40, (2000, 3)),  # mostly outside the map's cubes
-        ]
-    )
-    dist, _ = cKDTree(cloud).query(queries, distance_upper_bound=radius)
-    near = initial_motion.NearPoints(cloud, radius).near(queries)
-    assert 0 < near.sum() < len(queries)
-    np.testing.assert_array_equal(near, dist < radius)
-
-
 @pytest.fixture(scope="module")
 def fast_highway(tmp_path_factory):
     """40 sweeps of the procedural highway, seed 2 (32 x 512): the ego drives 2.5 m a sweep
