@@ -50,25 +50,29 @@ def fitness(source: np.ndarray, pose: np.ndarray, tree, threshold: float) -> flo
     return float(np.mean(dist < threshold))
 
 
-def first_motion(icp, points, timestamps: list) -> np.ndarray:
+def first_motion(icp, points: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
     """The motion from the sweep `icp` (a `kiss_icp.kiss_icp.KissICP`) has registered to the
-    sweep of `points` (KISS-ICP's point vector of the points to register), that fits its map
-    best, from each of `guesses()`: to set as `icp.last_delta` before registering the sweep."""
-    from kiss_icp.pybind.kiss_icp_pybind import _Registration, _voxel_down_sample
-    from scipy.spatial import cKDTree  # (imported by the stage anyway: sklearn, deskewing)
+    sweep of `points` (float64, the points to register) that fits its map best, from each of
+    `guesses()`: to set as `icp.last_delta` before `icp.register_frame(points, timestamps)`."""
+    from kiss_icp.registration import Registration
+    from scipy.spatial import cKDTree
 
+    coarse = Registration(ITERATIONS, icp.config.registration.convergence_criterion, 1)
+    frame = icp.preprocessor.preprocess(points, timestamps, np.eye(4))
+    source, _ = icp.voxelize(frame)  # the points KISS-ICP registers
     voxel = icp.config.mapping.voxel_size
-    coarse = _Registration(ITERATIONS, icp.config.registration.convergence_criterion, 1)
-    frame = icp.preprocessor._preprocessor._preprocess(points, timestamps, np.eye(4))
-    source = _voxel_down_sample(_voxel_down_sample(frame, voxel * 0.5), voxel * 1.5)
     tree = cKDTree(icp.local_map.point_cloud())
     poses, fits = [], []
     for guess in guesses():
-        pose = coarse._align_points_to_map(
-            source, icp.local_map._internal_map, icp.last_pose @ guess, 3 * voxel, voxel
+        pose = coarse.align_points_to_map(
+            points=source,
+            voxel_map=icp.local_map,
+            initial_guess=icp.last_pose @ guess,
+            max_correspondance_distance=3 * voxel,
+            kernel=voxel,
         )
         poses.append(pose)
-        fits.append(fitness(np.asarray(source), pose, tree, 0.5 * voxel))
+        fits.append(fitness(source, pose, tree, 0.5 * voxel))
     best = poses[int(np.argmax(fits))]  # a tie keeps the nearer guess
     if np.linalg.norm(best[:3, 3] - poses[0][:3, 3]) < SAME_M * voxel:
         return np.eye(4)  # where no motion leads there too, KISS-ICP starts as it always did

@@ -68,6 +68,9 @@ def _half(delta: np.ndarray) -> np.ndarray:
     return out
 
 
+_NO_TIMES = np.zeros(0)  # KISS-ICP's timestamps where it does not deskew
+
+
 class KissOdometry:
     """KISS-ICP, one sweep (its non-ground points) at a time.
 
@@ -92,44 +95,23 @@ class KissOdometry:
     def register(self, xyz: np.ndarray, t: np.ndarray | None) -> np.ndarray:
         """The pose of a sweep from its points to register (non-ground) and their times
         (None without `deskew`: KISS-ICP does not use them then)."""
+        points = np.ascontiguousarray(xyz, dtype=np.float64)
         if t is None and self.deskew:
             raise ValueError("deskewing needs the points' times")
-        if len(xyz) < 10:  # nothing to match: constant-velocity prediction
+        times = _NO_TIMES if t is None else np.ascontiguousarray(t, dtype=np.float64)
+        if len(points) < 10:  # nothing to match: constant-velocity prediction
             self.icp.last_pose = self.icp.last_pose @ self.icp.last_delta
         else:
-            self._register_frame(xyz, t)
+            if self.search and not self.icp.local_map.empty():
+                from .initial_motion import first_motion
+
+                self.icp.last_delta = first_motion(self.icp, points, times)
+                self.search = False
+            self.icp.register_frame(points, times)
         pose = self.icp.last_pose.copy()
         if self.deskew:
             pose = pose @ np.linalg.inv(_half(self.icp.last_delta))
         return pose
-
-    def _register_frame(self, xyz: np.ndarray, t: np.ndarray | None) -> None:
-        """`KissICP.register_frame`, its steps on KISS-ICP's own (C++) point vectors: the sweep
-        is converted to one once, where the Python wrapper converts each step's points from
-        numpy again (five times a sweep); the same calls in the same order, so the same poses
-        to the last bit (test_odometry)."""
-        from kiss_icp.pybind.kiss_icp_pybind import _Vector3dVector, _voxel_down_sample
-
-        icp = self.icp
-        points = _Vector3dVector(np.ascontiguousarray(xyz, dtype=np.float64))
-        times = [] if t is None else t.tolist()  # (pybind reads floats faster than numpy's)
-        if self.search and not icp.local_map.empty():
-            from . import initial_motion  # (by module: the bench times its first_motion)
-
-            icp.last_delta = initial_motion.first_motion(icp, points, times)
-            self.search = False
-        frame = icp.preprocessor._preprocessor._preprocess(points, times, icp.last_delta)
-        frame_downsample = _voxel_down_sample(frame, icp.config.mapping.voxel_size * 0.5)
-        source = _voxel_down_sample(frame_downsample, icp.config.mapping.voxel_size * 1.5)
-        sigma = icp.adaptive_threshold.get_threshold()
-        initial_guess = icp.last_pose @ icp.last_delta
-        new_pose = icp.registration._registration._align_points_to_map(
-            source, icp.local_map._internal_map, initial_guess, 3 * sigma, sigma
-        )
-        icp.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
-        icp.local_map._internal_map._update(frame_downsample, new_pose)
-        icp.last_delta = np.linalg.inv(icp.last_pose) @ new_pose
-        icp.last_pose = new_pose
 
 
 class Open3dOdometry:

@@ -257,9 +257,9 @@ def test_kiss_icp_without_point_times_gives_the_same_poses(scene_log):
 
 @pytest.mark.parametrize("raw", [False, True])
 def test_kiss_odometry_registers_as_kiss_icp_register_frame(tmp_path, raw, monkeypatch):
-    """`KissOdometry` runs `KissICP.register_frame`'s steps on KISS-ICP's own point vectors
-    (one conversion a sweep): the same poses to the last bit as the library's own call, on
-    sweeps as they are and deskewed by point time, and the same state after."""
+    """`KissOdometry` (its conversions, the times it passes or leaves out) registers as the
+    library's own call: the same poses to the last bit, on sweeps as they are and deskewed by
+    point time, and the same state after."""
     from kiss_icp.kiss_icp import KissICP
 
     from bevbuild.accumulate.odometry import KissOdometry, kiss_icp_config
