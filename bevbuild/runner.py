@@ -1,7 +1,8 @@
 """`bevbuild run`: every stage in order, skipping those with nothing new to do.
 
 A stage is skipped when its last complete run left a stamp (`WORKSPACE/.stamps/<stage>.json`,
-written only after the stage finished) that still matches: the same hash of the recipe
+written only after the stage finished) that still matches: the same version of the code's
+output (the world's WORLD_VERSION, accumulate's DATASET_VERSION), the same hash of the recipe
 sections the stage reads, the same content hashes of its inputs, and its outputs as it left
 them (bevbuild/content.py: hashes of the bytes, cached by size and mtime so a rerun does not
 read them again; a copy or a `touch` changes nothing). So a rerun after an interruption
@@ -11,14 +12,14 @@ the stages after it rerun only where that changed their inputs' content. An inte
 unchanged.
 
 Accumulate is keyed per split: each dataset records in its attributes (`inputs_key`) the
-hash of what it was built from (the accumulate, seed, taxonomy and embeddings sections, the
-split's name and sequence list, and the content hashes of those sequences' logs), and a run
-rebuilds only the splits whose key differs. Adding an evaluation split therefore builds that
-split's dataset and reruns the benchmark; thresholds and the model, whose inputs did not
-change, are kept. Within a stage that reruns, work is kept per sequence: generate-world keeps
-each complete log of the same spec and sensor, and accumulate the finished sequences of an
-interrupted run (`bev/.partial/`); `--force` reruns every stage, every split, and regenerates
-the logs.
+hash of what it was built from (the stage's DATASET_VERSION, the accumulate, seed, taxonomy
+and embeddings sections, the split's name and sequence list, and the content hashes of those
+sequences' logs), and a run rebuilds only the splits whose key differs. Adding an evaluation
+split therefore builds that split's dataset and reruns the benchmark; thresholds and the
+model, whose inputs did not change, are kept. Within a stage that reruns, work is kept per
+sequence: generate-world keeps each complete log of the same spec and sensor, and accumulate
+the finished sequences of an interrupted run (`bev/.partial/`); `--force` reruns every stage,
+every split, and regenerates the logs.
 """
 
 from __future__ import annotations
@@ -46,12 +47,16 @@ class Stage:
     outputs: Callable  # (ws, recipe) -> list[Path]
     run: Callable  # (ws, recipe, resume: bool, progress: bool, hashes) -> object
     enabled: Callable = lambda ws, recipe: True  # noqa: E731
+    # () -> the version of the code's output (None: not versioned): other code, other bytes,
+    # so a stamp of another version is not current
+    version: Callable = lambda: None  # noqa: E731
 
     def state(self, ws, recipe, hashes: ContentHashes) -> dict:
         def fps(paths):
             return {_rel(ws, p): hashes.of(p) for p in paths}
 
         return {
+            "version": self.version(),
             "sections": recipe.section_hash(*self.sections),
             "inputs": fps(self.inputs(ws, recipe)),
             "outputs": fps(self.outputs(ws, recipe)),
@@ -75,10 +80,20 @@ def _world(ws, recipe, resume, progress, hashes):
     return generate_world(ws, recipe, force=not resume, progress=progress)
 
 
+def _version(module: str, name: str) -> int:
+    """A stage's output version (`WORLD_VERSION`, `DATASET_VERSION`), imported when needed."""
+    import importlib
+
+    return getattr(importlib.import_module(f"bevbuild.{module}"), name)
+
+
 def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
     """The hash of everything the dataset of `split` is built from (see the module doc)."""
+    from .accumulate.attributes import DATASET_VERSION
+
     names = recipe.splits[split]
     blob = {
+        "dataset_version": DATASET_VERSION,  # other code, other bytes: rebuilt
         "sections": recipe.section_hash("accumulate", *SHARED),
         "max_per_class": recipe.thresholds.max_per_class,  # the dynamic filter's fit
         "split": split,
@@ -192,6 +207,7 @@ STAGES: list[Stage] = [
         _world_outputs,
         _world,
         _world_enabled,
+        lambda: _version("world.sequence", "WORLD_VERSION"),
     ),
     Stage(
         "accumulate",
@@ -200,6 +216,7 @@ STAGES: list[Stage] = [
         _split_logs,
         lambda ws, r: [*(ws.dataset(s) for s in r.splits), ws.odometry],
         _accumulate,
+        version=lambda: _version("accumulate.attributes", "DATASET_VERSION"),
     ),
     Stage(
         "thresholds",
@@ -261,7 +278,7 @@ def is_current(stage: Stage, ws, recipe, hashes: ContentHashes | None = None) ->
     state = stage.state(ws, recipe, hashes or content_hashes(ws))
     if any(fp == "missing" for fp in state["outputs"].values()):
         return False
-    return all(stamp.get(k) == state[k] for k in ("sections", "inputs", "outputs"))
+    return all(stamp.get(k) == state[k] for k in ("version", "sections", "inputs", "outputs"))
 
 
 def _write_stamp(path: Path, data: dict) -> None:

@@ -185,8 +185,12 @@ def test_run_command_prints_the_benchmark_table(bench_trained, tmp_path, capsys)
     assert "urban: IoU (%) best of n" in out and "mIoU" in out
 
 
-def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(tmp_path, capsys):
+def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(
+    tmp_path, capsys, monkeypatch
+):
     import tomli_w
+
+    from bevbuild.accumulate import attributes
 
     recipe = tmp_path / "tiny.toml"
     recipe.write_text(tomli_w.dumps(TINY_WORLD))
@@ -224,3 +228,13 @@ def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(t
     assert main([*args, "--until", "world", "--force"]) == 0
     forced = stamps()
     assert forced["t-a"] != after["t-a"] and forced["t-e"] != after["t-e"]
+    # Code whose datasets differ (a new DATASET_VERSION) rebuilds every split, not keeps it.
+    assert main([*args, "--until", "accumulate"]) == 0  # (t-e's log changed)
+    assert main([*args, "--until", "accumulate"]) == 0
+    assert "stages run: none" in capsys.readouterr().out
+    monkeypatch.setattr(attributes, "DATASET_VERSION", attributes.DATASET_VERSION + 1)
+    assert main([*args, "--until", "accumulate"]) == 0
+    out = capsys.readouterr().out
+    assert "stages run: accumulate" in out and "splits built: train, urban" in out
+    meta = json.loads((tmp_path / "ws" / "bev" / "urban.zarr" / "zarr.json").read_text())
+    assert meta["attributes"]["dataset_version"] == attributes.DATASET_VERSION

@@ -11,6 +11,12 @@ from .odometry_phase import odometry_fallback
 if TYPE_CHECKING:
     from ..recipe import Recipe
 
+# Bump when the same recipe and logs would give other bytes (as the world's WORLD_VERSION): it is
+# in each dataset's attributes, in the key `bevbuild run` compares (runner.split_key) and in the
+# keys of an interrupted run's work (resume.log_identity), so an upgrade rebuilds, not keeps.
+# 2: KISS-ICP's map at 10 points a voxel (other poses).
+DATASET_VERSION = 2
+
 # the recipe sections a dataset depends on
 HASHED_SECTIONS = ("seed", "taxonomy", "embeddings", "splits", "world", "import", "accumulate")
 
@@ -36,6 +42,7 @@ def dataset_attrs(recipe, tax, cfg, split, seqs, method, entries, dynamic, mode)
         "recipe": recipe.dump(),
         "recipe_hash": accumulate_hash(recipe),
         "version": __version__,
+        "dataset_version": DATASET_VERSION,
         "excluded": [s for s in seqs if entries.get(s, {}).get("used") == "excluded"],
         "odometry_fallback": odometry_fallback({s: entries[s] for s in seqs if s in entries}),
         # without the timing (odometry.json keeps it): a seed gives byte-identical datasets

@@ -54,9 +54,11 @@ def log_identity(job: Job) -> dict:
     its log (sizes and mtimes of its files) and of the software."""
     from .. import __version__
     from ..content import fingerprint
+    from .attributes import DATASET_VERSION
 
     kept = {f.name: getattr(job, f.name) for f in fields(job) if f.name not in ("store", "threads")}
-    return {"job": kept, "log": fingerprint(Path(job.log)), "version": __version__}
+    log = fingerprint(Path(job.log))
+    return {"job": kept, "log": log, "version": __version__, "dataset_version": DATASET_VERSION}
 
 
 class Partial:
