@@ -54,9 +54,9 @@ def kiss_icp_config(max_range: float, threads: int = 1, deskew: bool = False):
     config.data.deskew = bool(deskew)
     config.mapping.voxel_size = float(max_range) / 100.0
     # half KISS-ICP's default map density (20 points a voxel): its nearest-neighbour search, 61 %
-    # of phase 1, scans half the points, 7-19 % less CPU a sweep, and the relative translation
-    # error was lower on all 30 logs measured (the 5 paper logs, the 8 quickstart sequences, 12
-    # scenario logs, 16-beam and raw sweeps; docs/world.md, "Odometry on the world")
+    # of phase 1, scans half the points (8-18 % less CPU a sweep of 32 and 64 beams), and the
+    # relative translation error was lower on all 30 logs measured (the 5 paper logs, the 8
+    # quickstart sequences, 12 scenario logs, 16-beam and raw sweeps; docs/world.md)
     config.mapping.max_points_per_voxel = 10
     config.registration.max_num_threads = int(threads)
     return config
