@@ -56,6 +56,42 @@ def points_schema(embedding_dim: int | None = None) -> pa.Schema:
     return pa.schema(fields)
 
 
+def points_table(
+    schema: pa.Schema,
+    embedding_dim: int | None,
+    frame: int,
+    xyz: np.ndarray,
+    t: np.ndarray,
+    instance: np.ndarray,
+    label: np.ndarray | None = None,
+    embedding: np.ndarray | None = None,
+) -> pa.Table:
+    """One frame's points as a table of `schema` (`points_schema(embedding_dim)`): what
+    `LogWriter.write_frame` writes."""
+    xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
+    n = len(xyz)
+    cols: dict[str, pa.Array] = {
+        "frame": pa.array(np.full(n, frame, dtype=np.int32)),
+        "x": pa.array(xyz[:, 0]),
+        "y": pa.array(xyz[:, 1]),
+        "z": pa.array(xyz[:, 2]),
+        "t": pa.array(np.asarray(t, dtype=np.float32).reshape(n)),
+    }
+    if embedding_dim is None:
+        if label is None:
+            raise ValueError("a closed-set log needs labels")
+        cols["label"] = pa.array(np.asarray(label, dtype=np.uint16).reshape(n))
+    else:
+        if embedding is None:
+            raise ValueError("an open-vocabulary log needs embeddings")
+        emb = np.asarray(embedding, dtype=np.float16).reshape(n, embedding_dim)
+        cols["embedding"] = pa.FixedSizeListArray.from_arrays(
+            pa.array(emb.reshape(-1)), embedding_dim
+        )
+    cols["instance"] = pa.array(np.asarray(instance, dtype=np.uint32).reshape(n))
+    return pa.table(cols, schema=schema)
+
+
 @dataclass
 class Frame:
     """One sweep. `xyz` is in the sensor frame; `pose` maps sensor to world (None if unknown)."""
@@ -142,31 +178,30 @@ class LogWriter:
         label: np.ndarray | None = None,
         embedding: np.ndarray | None = None,
     ) -> None:
+        self._check_order(frame)
+        table = points_table(
+            self._schema, self.embedding_dim, frame, xyz, t, instance, label, embedding
+        )
+        self._write(frame, timestamp, pose, table)
+
+    def write_points(
+        self, frame: int, timestamp: float, pose: np.ndarray | None, points: pa.RecordBatch
+    ) -> None:
+        """A frame whose points are already a table of this log's points schema (as
+        `points_table` makes them: what `write_frame` would write, byte for byte)."""
+        self._check_order(frame)
+        if not points.schema.equals(self._schema):
+            raise ValueError(f"points of frame {frame} are not in the log's points schema")
+        self._write(frame, timestamp, pose, pa.Table.from_batches([points]))
+
+    def _check_order(self, frame: int) -> None:
         if self._frames["frame"] and frame <= self._frames["frame"][-1]:
             raise ValueError(f"frames must increase: {frame} after {self._frames['frame'][-1]}")
-        xyz = np.asarray(xyz, dtype=np.float32).reshape(-1, 3)
-        n = len(xyz)
-        cols: dict[str, pa.Array] = {
-            "frame": pa.array(np.full(n, frame, dtype=np.int32)),
-            "x": pa.array(xyz[:, 0]),
-            "y": pa.array(xyz[:, 1]),
-            "z": pa.array(xyz[:, 2]),
-            "t": pa.array(np.asarray(t, dtype=np.float32).reshape(n)),
-        }
-        if self.embedding_dim is None:
-            if label is None:
-                raise ValueError("a closed-set log needs labels")
-            cols["label"] = pa.array(np.asarray(label, dtype=np.uint16).reshape(n))
-        else:
-            if embedding is None:
-                raise ValueError("an open-vocabulary log needs embeddings")
-            emb = np.asarray(embedding, dtype=np.float16).reshape(n, self.embedding_dim)
-            cols["embedding"] = pa.FixedSizeListArray.from_arrays(
-                pa.array(emb.reshape(-1)), self.embedding_dim
-            )
-        cols["instance"] = pa.array(np.asarray(instance, dtype=np.uint32).reshape(n))
+
+    def _write(self, frame: int, timestamp: float, pose: np.ndarray | None, table) -> None:
+        n = table.num_rows
         if n:
-            self._points.write_table(pa.table(cols, schema=self._schema), row_group_size=n)
+            self._points.write_table(table, row_group_size=n)
         self._frames["frame"].append(int(frame))
         self._frames["timestamp"].append(float(timestamp))
         self._frames["pose"].append(
