@@ -92,8 +92,8 @@ def ground_subsample(xyz: np.ndarray, voxel: float = GROUND_VOXEL_M) -> np.ndarr
     """Indices (ascending) of the first point in each `voxel`-metre cube: deterministic."""
     if not len(xyz):
         return np.zeros(0, np.int64)
-    cube = np.floor(xyz / voxel)
-    axes = [np.ascontiguousarray(cube[:, k]) for k in range(3)]
+    # each axis's cube coordinate, contiguous, straight from its column (no (N, 3) temporaries)
+    axes = [np.floor(xyz[:, k] / voxel) for k in range(3)]
     lo = [float(a.min()) for a in axes]
     span = [int(a.max() - low) + 1 for a, low in zip(axes, lo, strict=True)]
     cubes = span[0] * span[1] * span[2]
@@ -109,7 +109,7 @@ def ground_subsample(xyz: np.ndarray, voxel: float = GROUND_VOXEL_M) -> np.ndarr
         first = first[first < len(xyz)]
         first.sort()
         return first
-    cell = cube.astype(np.int64) + (1 << 20)  # within +-1000 km: >= 0
+    cell = np.stack(axes, axis=1).astype(np.int64) + (1 << 20)  # within +-1000 km: >= 0
     key = (cell[:, 0] << 42) | (cell[:, 1] << 21) | cell[:, 2]
     return np.sort(np.unique(key, return_index=True)[1])
 
@@ -130,6 +130,24 @@ def plane_rms(xyz: np.ndarray) -> float:
     return float(np.sqrt(max(np.dot(z, z) - a * xz - b * yz, 0.0) / len(z)))
 
 
+PLANE_SUBSET_STRIDE = 16  # plane_rms_above: every 16th point first
+
+
+def plane_rms_above(xyz: np.ndarray, threshold: float) -> bool:
+    """plane_rms(xyz) > threshold, the same answer, mostly from every PLANE_SUBSET_STRIDE-th
+    point: the least-squares plane of a subset leaves it no more residual than any plane does,
+    the full set's one included, so the full set's residual sum of squares is at least the
+    subset's. Where the subset's alone is 4x the threshold's (an RMS over all the points
+    of twice the threshold; far beyond any rounding of either), the full set is above it too;
+    else (an exact plane, a close call, a handful of points) plane_rms decides."""
+    sub = xyz[::PLANE_SUBSET_STRIDE]
+    if len(sub) >= 4 and len(sub) < len(xyz):
+        rss = plane_rms(sub) ** 2 * len(sub)
+        if rss > 4.0 * threshold**2 * len(xyz):
+            return True
+    return plane_rms(xyz) > threshold
+
+
 def registration_mask(tax, lookup: np.ndarray | None):
     """The points to register, sweep by sweep (call it once per sweep, in order): those not
     of a class that is a member of `ground` or `drivable` (by label, or for an
@@ -143,19 +161,24 @@ def registration_mask(tax, lookup: np.ndarray | None):
     table = tax.embedding_table.astype(np.float32)
     if lookup is not None:  # by label id: registered unless of a ground class (or no class)
         registered = (lookup < 0) | ~ground[np.maximum(lookup, 0)]
+        # ... and for every uint16 id (ids past the lookup read its last entry, as `rows_of`):
+        # one gather a sweep, not a clip and a gather
+        by_id = registered[np.minimum(np.arange(1 << 16), len(registered) - 1)]
     sweeps = 0
 
     def select(frame) -> np.ndarray:
         nonlocal sweeps
-        if lookup is not None:
-            keep = rows_of(registered, frame.label)
-        else:
+        if lookup is None:
             keep = ~ground[(frame.embedding.astype(np.float32) @ table.T).argmax(axis=1)]
+        elif frame.label.dtype == np.uint16:
+            keep = by_id.take(frame.label)
+        else:
+            keep = rows_of(registered, frame.label)
         sweeps += 1
         if sweeps > GROUND_AFTER_SWEEPS:
             ground_points = np.flatnonzero(~keep)
             xyz = frame.xyz.take(ground_points, axis=0)  # (a third of the time of xyz[...])
-            if plane_rms(xyz) > GROUND_MIN_RMS_M:
+            if plane_rms_above(xyz, GROUND_MIN_RMS_M):
                 keep[ground_points[ground_subsample(xyz)]] = True
         return keep
 
