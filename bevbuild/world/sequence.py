@@ -35,7 +35,6 @@ if TYPE_CHECKING:
 
 WORLD_VERSION = 4  # bump when the same spec would give other bytes
 FIGURE_NAME = "topdown.png"
-N_LABELS = 256  # label counts are kept for ids 0..255 (and at least the taxonomy's)
 
 
 def generator_config(spec: SequenceSpec, sensor: SensorConfig) -> dict:
@@ -152,7 +151,7 @@ def generate_sequence(
     from ..taxonomy import Taxonomy
     from .background_writer import BackgroundWriter
     from .figure import write_topdown
-    from .staging import StagedPart
+    from .staging import N_LABELS, StagedPart
 
     started = time.perf_counter()
     path = Path(path)

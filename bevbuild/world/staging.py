@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+N_LABELS = 256  # label counts are kept for ids 0..255 (and at least the taxonomy's)
+
 POINTS = "points.arrow"
 FRAMES = "frames.npz"
 POLL_S = 0.05
@@ -35,7 +37,6 @@ class PartWriter:
         from ..atomic import _tmp_sibling
         from ..logs import points_schema
         from ..taxonomy import Taxonomy
-        from .sequence import N_LABELS
 
         self.path, self.first, self.stop, self.rate_hz = Path(path), first, stop, rate_hz
         self.path.parent.mkdir(parents=True, exist_ok=True)
