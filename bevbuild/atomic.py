@@ -84,3 +84,23 @@ def clean_stale(parent: str | Path) -> None:
     if parent.is_dir():
         for p in parent.glob(".*.tmp-*"):
             remove(p)
+
+
+class Publishing:
+    """A writer into a temporary path that `close()` publishes and `abort()` discards: as a
+    context manager, published when the block ends normally, discarded on an exception."""
+
+    def close(self) -> Any:
+        raise NotImplementedError
+
+    def abort(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import __version__, log_checks
-from .atomic import _tmp_sibling, remove
+from .atomic import Publishing, _tmp_sibling, remove
 from .errors import BevbuildError
 from .log_sources import SOURCES
 
@@ -109,7 +109,7 @@ class Frame:
         return len(self.xyz)
 
 
-class LogWriter:
+class LogWriter(Publishing):
     """Write a sequence frame by frame into a temporary folder; rename it into place on close.
 
     Use as a context manager: an exception inside the block removes the partial folder.
@@ -232,15 +232,6 @@ class LogWriter:
             self._points.close()
             remove(self._tmp)
             self._closed = True
-
-    def __enter__(self) -> LogWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 def _read_meta(path: Path) -> dict:

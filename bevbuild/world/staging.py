@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from ..atomic import Publishing
+
 N_LABELS = 256  # label counts are kept for ids 0..255 (and at least the taxonomy's)
 
 POINTS = "points.arrow"
@@ -29,7 +31,7 @@ def failed_marker(path: str | Path) -> Path:
     return path.with_name(f"{path.name}.failed")
 
 
-class PartWriter:
+class PartWriter(Publishing):
     """Frames [first, stop) of a sequence, in order, into the staging folder `path`; use as a
     context manager (an exception inside the block removes the partial folder)."""
 
@@ -98,15 +100,6 @@ class PartWriter:
             self._sink.close()
         finally:
             remove(self._tmp)
-
-    def __enter__(self) -> PartWriter:
-        return self
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
 
 
 class StagedPart:
