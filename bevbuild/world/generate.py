@@ -160,7 +160,8 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
     wait = executor == "local"
     plans = parts_plan.plan_parts([specs[i].frames for i in todo], workers, wait)
     n_jobs = sum(1 + len(p.cuts) for p in plans)
-    if in_process(executor, workers, n_jobs):
+    serial = in_process(executor, workers, n_jobs)  # the sequences in the order given
+    if serial:
         plans = [parts_plan.Plan(p.frames) for p in plans]  # nothing runs beside a job
         n_jobs = len(plans)
     # a sequence casts one sweep ahead in a second process only where cores are left over
@@ -170,11 +171,10 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
     ahead = executor == "local" and spare_cores() >= 2 * concurrent
     queue = TaskQueue(
         executor=executor,
-        workers=1 if in_process(executor, workers, n_jobs) else workers,
+        workers=1 if serial else workers,
         ray_address=run["ray_address"],
         on_progress=(lambda key, done: report(key, done)) if progress else None,
     )
-    serial = in_process(executor, workers, n_jobs)  # the sequences in the order given
     heads: dict[int, Task] = {}  # sequence k -> its writing job, queued once its parts are
     parts_left: dict[int, int] = {}
     seconds: dict[int, float] = {}
