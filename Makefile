@@ -1,4 +1,5 @@
 # The two set-up commands. Both create .venv if needed, install, and are idempotent.
+# They install the exact versions of constraints.txt (pyproject.toml declares the ranges).
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -6,10 +7,10 @@ STAMP := $(VENV)/.installed
 
 .PHONY: demo test lint install clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e '.[test,ray,profile]'
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[test,ray,profile]'
 	touch $(STAMP)
 
 install: $(STAMP)
