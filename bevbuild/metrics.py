@@ -19,6 +19,8 @@ keeps only per-sample counts.
 
 from __future__ import annotations
 
+import itertools
+import math
 from collections.abc import Sequence
 
 import torch
@@ -177,3 +179,264 @@ class MeanCosine:
 
     def compute(self) -> float:
         return float(self.total / self.count) if self.count > 0 else float("nan")
+
+
+# ---- protocol 3: the set of draws -------------------------------------------------------------
+#
+# d(A, B) = 1 − |A ∩ B| / |A ∪ B| of two membership maps inside a mask, 0 when both are empty.
+# Per sample and query: error = mean_k d(Ŝ_k, Y), diversity = mean_{k<l} d(Ŝ_k, Ŝ_l) (every
+# pair), GED = 2·error − diversity; the split's value is the mean over samples, then over the
+# queries present on the mask. Calibration pools cells: p = the fraction of draws that are
+# members, Brier = mean (p − y)², ECE over 10 equal-width bins binned as torchmetrics'
+# BinaryCalibrationError (bucketize right, so p = 1 has a bin of its own; norm l1).
+
+SET_MASKS = ("all", "unobs", "observed")
+CALIBRATION_BINS = 10
+RANGE_EDGES_M = (16.0, 32.0)  # bands 0–16 m, 16–32 m, beyond
+
+
+def set_distance(inter: torch.Tensor, union: torch.Tensor) -> torch.Tensor:
+    """d = 1 − inter / union elementwise (float64), 0 where the union is empty."""
+    inter, union = inter.double(), union.double()
+    return torch.where(union > 0, 1.0 - inter / union.clamp(min=1), 0.0)
+
+
+def pair_counts(pred: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Intersections (Q, N, N) and member counts (Q, N) of every pair of N draws inside the
+    mask: pred (N, Q, H, W) bool, mask (H, W) bool. One matrix product per query (0/1 floats,
+    exact below 2^24 cells)."""
+    n, q = pred.shape[:2]
+    a = (pred & mask).reshape(n, q, -1).transpose(0, 1).float()  # (Q, N, cells)
+    inter = torch.bmm(a, a.transpose(1, 2)).round().long()
+    return inter, a.sum(dim=-1).round().long()
+
+
+def pair_diversity(inter: torch.Tensor, sizes: torch.Tensor) -> torch.Tensor:
+    """(Q,) mean over the pairs k < l of d(Ŝ_k, Ŝ_l) from `pair_counts`; 0 with one draw."""
+    q, n = sizes.shape
+    if n < 2:
+        return torch.zeros(q, dtype=torch.float64)
+    first, second = torch.triu_indices(n, n, offset=1)
+    union = sizes[:, first] + sizes[:, second] - inter[:, first, second]
+    return set_distance(inter[:, first, second], union).mean(dim=-1)
+
+
+def calibration_counts(
+    p: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, bins: int = CALIBRATION_BINS
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Σ (p − y)² (Q,) and per bin [cells, Σ p, Σ y] (Q, 3, bins + 1) over the mask's cells:
+    p (Q, H, W) float in [0, 1], target (Q, H, W) bool, mask (H, W) bool."""
+    q = p.shape[0]
+    pm = p[:, mask].double()  # (Q, cells)
+    ym = target[:, mask].double()
+    brier = ((pm - ym) ** 2).sum(dim=-1)
+    edges = torch.linspace(0, 1, bins + 1, dtype=torch.float64, device=pm.device)
+    index = (torch.bucketize(pm, edges, right=True) - 1).clamp(0, bins)
+    flat = (index + torch.arange(q, device=pm.device)[:, None] * (bins + 1)).reshape(-1)
+    size = q * (bins + 1)
+    out = torch.stack(
+        [
+            torch.bincount(flat, minlength=size).double(),
+            torch.bincount(flat, weights=pm.reshape(-1), minlength=size),
+            torch.bincount(flat, weights=ym.reshape(-1), minlength=size),
+        ]
+    )  # (3, Q * (bins + 1))
+    return brier.cpu(), out.reshape(3, q, bins + 1).transpose(0, 1).cpu()
+
+
+def expected_calibration_error(bins: torch.Tensor) -> torch.Tensor:
+    """ECE (l1) per row of (…, 3, B) [cells, Σ p, Σ y]: Σ_b |Σ y_b − Σ p_b| / cells; NaN
+    without cells."""
+    cells = bins[..., 0, :].sum(dim=-1)
+    gap = (bins[..., 2, :] - bins[..., 1, :]).abs().sum(dim=-1)
+    return torch.where(cells > 0, gap / cells.clamp(min=1), torch.nan)
+
+
+def range_bands(grid: int, resolution_m: float, edges=RANGE_EDGES_M) -> torch.Tensor:
+    """(len(edges) + 1, H, W) bool: the cells whose centre lies in each band of distance from
+    the sensor (at the grid's centre corner, where the four middle cells meet)."""
+    c = (torch.arange(grid, dtype=torch.float64) + 0.5 - grid / 2) * resolution_m
+    r = torch.hypot(c[:, None], c[None, :])
+    bounds = [0.0, *edges, math.inf]
+    return torch.stack([(r >= lo) & (r < hi) for lo, hi in itertools.pairwise(bounds)])
+
+
+def _pooled_per_draw(inter, union, present):
+    """(Q, N) pooled IoU of each draw alone over the samples; NaN for absent queries."""
+    i, u = inter.sum(dim=0).double().t(), union.sum(dim=0).double().t()
+    iou = torch.where(u > 0, i / u.clamp(min=1), torch.nan)
+    return torch.where(present[:, None], iou, torch.nan)
+
+
+def spread_skill(diversity: float, error: float) -> float:
+    """diversity ÷ error; 0 for a set with no error (its draws are all the truth)."""
+    return diversity / error if error > 0 else 0.0 * diversity
+
+
+def _mean_present(values: torch.Tensor, present: torch.Tensor) -> float:
+    return float(values[present].mean()) if bool(present.any()) else math.nan
+
+
+class SampleSet:
+    """Protocol-3 accumulators of one method on one split: per sample the pair diversity of
+    its draws on each of SET_MASKS, the calibration sums and the IoU counts per range band.
+    The per-draw IoU counts against the truth are the method's `BestOfNIoU` (error, expected
+    single draw and the selected draws come from it in `compute`)."""
+
+    def __init__(self, num_queries: int, bands: torch.Tensor):
+        self.num_queries = num_queries
+        self.bands = bands.bool()  # (R, H, W)
+        self._diversity: dict[str, list[torch.Tensor]] = {m: [] for m in SET_MASKS}
+        q = num_queries
+        self._brier = {m: torch.zeros(q, dtype=torch.float64) for m in MASKS}
+        self._cells = {m: 0 for m in MASKS}
+        self._bins = {
+            m: torch.zeros(q, 3, CALIBRATION_BINS + 1, dtype=torch.float64) for m in MASKS
+        }
+        self._range: dict[str, list[tuple]] = {m: [] for m in MASKS}
+
+    def update(self, pred: torch.Tensor, target: torch.Tensor, masks: dict) -> None:
+        """One sample: pred (N, Q, H, W) bool draws, target (Q, H, W) bool, masks {"all",
+        "unobs": (H, W) bool}."""
+        unobs, observed = masks["unobs"], masks["all"] & ~masks["unobs"]
+        iu, su = pair_counts(pred, unobs)
+        io, so = pair_counts(pred, observed)  # All = Unobs. + observed: two products, not three
+        for m, (inter, sizes) in {"all": (iu + io, su + so), "unobs": (iu, su),
+                                  "observed": (io, so)}.items():  # fmt: skip
+            self._diversity[m].append(pair_diversity(inter, sizes).cpu())
+        p = pred.float().mean(dim=0)
+        bands = self.bands.to(pred.device)
+        for m in MASKS:
+            brier, bins = calibration_counts(p, target, masks[m])
+            self._brier[m] += brier
+            self._bins[m] += bins
+            self._cells[m] += int(masks[m].sum())
+            within = masks[m][None] & bands  # (R, H, W)
+            t = (target[None] & within[:, None]).flatten(-2)  # (R, Q, cells)
+            pr = pred[None] & within[:, None, None]  # (R, N, Q, H, W)
+            inter = (pr.flatten(-2) & t[:, None]).sum(dim=-1)  # (R, N, Q)
+            union = (pr.flatten(-2) | t[:, None]).sum(dim=-1)
+            self._range[m].append((inter.cpu(), union.cpu(), t.sum(dim=-1).cpu()))
+
+    def compute(self, iou: BestOfNIoU, queries: Sequence[str]) -> dict:
+        """results.json's `sample_set` and `by_range` of the method (fractions; IoUs in
+        percent), given its protocol-2 counts."""
+        out: dict = {}
+        truth_of = {}
+        for m in MASKS:
+            inter, union, truth = iou.counts(m)
+            truth_of[m] = truth
+            out[m] = self._mask_summary(m, inter, union, present_queries(truth), queries)
+        observed_truth = truth_of["all"] - truth_of["unobs"]
+        present = present_queries(observed_truth)
+        div = self._stacked("observed")
+        out["observed"] = {
+            "diversity": _number(_mean_present(div, present)),
+            "per_query": {
+                q: {"diversity": _number(float(div[k]) if present[k] else math.nan)}
+                for k, q in enumerate(queries)
+            },
+        }
+        return {"sample_set": out, "by_range": self._by_range(iou, queries)}
+
+    def _stacked(self, mask: str) -> torch.Tensor:
+        rows = self._diversity[mask]
+        if not rows:
+            return torch.full((self.num_queries,), torch.nan, dtype=torch.float64)
+        return torch.stack(rows).mean(dim=0)
+
+    def _mask_summary(self, m, inter, union, present, queries) -> dict:
+        q = self.num_queries
+        if len(inter) == 0:
+            nan = torch.full((q,), torch.nan, dtype=torch.float64)
+            per_draw = torch.full((q, 1), torch.nan, dtype=torch.float64)
+            error = nan
+        else:
+            per_draw = _pooled_per_draw(inter, union, present)  # (Q, N)
+            error = set_distance(inter, union).mean(dim=1).mean(dim=0)  # (Q,)
+        diversity = self._stacked(m)
+        cells = self._cells[m]
+        brier = self._brier[m] / cells if cells else torch.full((q,), torch.nan)
+        ece = expected_calibration_error(self._bins[m])
+        miou_k = torch.nanmean(per_draw, dim=0) if bool(present.any()) else per_draw[0]
+
+        def entry(err, div, bri, ec, exp_mean, exp_std):
+            return {
+                "expected_miou": _percent(exp_mean),
+                "expected_miou_std": _percent(exp_std),
+                "diversity": _number(div),
+                "error": _number(err),
+                "ged": _number(2 * err - div),
+                "spread_skill": _number(spread_skill(div, err)),
+                "brier": _number(bri),
+                "ece": _number(ec),
+            }
+
+        summary = entry(
+            _mean_present(error, present),
+            _mean_present(diversity, present),
+            _mean_present(brier, present),
+            _mean_present(ece, present),
+            float(miou_k.mean()),
+            float(miou_k.std(correction=0)) if len(miou_k) else math.nan,
+        )
+        summary["per_query"] = {}
+        for k, name in enumerate(queries):
+            if not present[k]:
+                summary["per_query"][name] = entry(*[math.nan] * 6)
+                continue
+            row = per_draw[k]
+            summary["per_query"][name] = entry(
+                float(error[k]), float(diversity[k]), float(brier[k]), float(ece[k]),
+                float(row.mean()), float(row.std(correction=0)),
+            )  # fmt: skip
+        bins = self._bins[m][present].sum(dim=0) if bool(present.any()) else self._bins[m][0] * 0
+        count = bins[0]
+        summary["reliability"] = {
+            "cells": [int(c) for c in count.tolist()],
+            "confidence": [_number(v) for v in (bins[1] / count.clamp(min=1)).tolist()],
+            "frequency": [_number(v) for v in (bins[2] / count.clamp(min=1)).tolist()],
+        }
+        return summary
+
+    def _by_range(self, iou: BestOfNIoU, queries: Sequence[str]) -> dict:
+        selected = iou.selected()  # (S, len(n_values)): n = 1 first, n = N last
+        edges = [0.0, *RANGE_EDGES_M]
+        bands = [[lo, hi] for lo, hi in zip(edges, [*edges[1:], None], strict=True)]
+        out: dict = {"bands_m": bands, "n": [iou.n_values[0], iou.n_values[-1]]}
+        for m in MASKS:
+            rows = self._range[m]
+            per_band = []
+            for r in range(len(self.bands)):
+                if not rows:
+                    per_band.append(
+                        {"miou": [None, None], "iou": {q: [None, None] for q in queries}}
+                    )
+                    continue
+                inter = torch.stack([row[0][r] for row in rows])  # (S, N, Q)
+                union = torch.stack([row[1][r] for row in rows])
+                truth = torch.stack([row[2][r] for row in rows])  # (S, Q)
+                present = present_queries(truth)
+                cols = []
+                for j in (0, -1):
+                    pooled = pooled_iou(inter, union, selected[:, j])
+                    cols.append(torch.where(present, pooled, torch.nan))
+                table = torch.stack(cols, dim=1)  # (Q, 2)
+                per_band.append(
+                    {
+                        "miou": _percent(mean_iou(table)),
+                        "iou": {q: _percent(table[k]) for k, q in enumerate(queries)},
+                    }
+                )
+            out[m] = per_band
+        return out
+
+
+def _percent(v):
+    if isinstance(v, torch.Tensor):
+        return [_percent(float(x)) for x in v.tolist()]
+    return None if v is None or math.isnan(v) else round(100.0 * v, 4)
+
+
+def _number(v) -> float | None:
+    return None if v is None or math.isnan(v) else round(float(v), 6)

@@ -45,7 +45,9 @@ def evaluate_split(
     indices = scored_indices(split, reader, recipe)
     method = scored_method(scored, split, reader, samples, indices)
     methods = [method] + [
-        predictor_method(b, P.baseline(b)) for b in P.BASELINES if b != scored.name
+        predictor_method(b, P.baseline(b, seed, reader.embedding_table))
+        for b in P.BASELINES
+        if b != scored.name
     ]
     if reader.odometry_fallback:
         warn_fallback(split, reader.odometry_fallback)

@@ -17,8 +17,8 @@ and, optionally (checked, not required):
 - `identity() -> dict`: what to record in results.json to tell this predictor's versions apart;
 - `unconditional(n, temperature) -> (n, D, H, W)`: maps for the report's Figure 6.
 
-`--predictor SPEC` (or `[benchmark] predictor`) names one: `present` or `nearest` (the
-baselines), an entry point of the group `bevbuild.predictors`, or `module:attr`. `attr` is a
+`--predictor SPEC` (or `[benchmark] predictor`) names one: `present`, `nearest` or `jitter`
+(the baselines), an entry point of the group `bevbuild.predictors`, or `module:attr`. `attr` is a
 predictor or a zero-argument callable (a class, a factory) returning one.
 """
 
@@ -32,12 +32,17 @@ from pathlib import Path
 from ..errors import BevbuildError
 
 ENTRY_POINT_GROUP = "bevbuild.predictors"
-BASELINES = ("present", "nearest")
+BASELINES = ("present", "nearest", "jitter")
 
 
-def baseline(name: str):
+def baseline(name: str, seed: int = 0, embedding_table=None):
+    """A baseline predictor by name; `jitter` is seeded and, given a counts dataset's (C, D)
+    embedding table, scored in the table's span (`Jitter.sample_head`)."""
     from .. import baselines
 
+    if name == "jitter":
+        basis = None if embedding_table is None else baselines.embedding_basis(embedding_table)
+        return baselines.Jitter(seed, basis)
     return {"present": baselines.Present, "nearest": baselines.Nearest}[name]()
 
 

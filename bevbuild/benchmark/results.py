@@ -3,7 +3,7 @@ the model, thresholds and datasets), and per split each method's summary."""
 
 from __future__ import annotations
 
-PROTOCOL = "bevbuild-benchmark/2"
+PROTOCOL = "bevbuild-benchmark/3"
 
 
 def new_results(recipe, samples: int, scored, inputs) -> dict:

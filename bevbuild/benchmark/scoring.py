@@ -1,4 +1,4 @@
-"""Scoring the draws of methods on one evaluation split, protocol `bevbuild-benchmark/2`
+"""Scoring the draws of methods on one evaluation split, protocol `bevbuild-benchmark/3`
 (docs/metrics.md; the math is `bevbuild.metrics`).
 
 Per sample: x, x* at the dataset's resolution; the masks All (observed in x*) and Unobs.
@@ -23,10 +23,12 @@ from ..metrics import (
     MASKS,
     BestOfNIoU,
     MeanCosine,
+    SampleSet,
     best_of_n_values,
     intersection_union,
     mean_iou,
     present_queries,
+    range_bands,
     truth_counts,
 )
 
@@ -61,16 +63,23 @@ class HeadDraws:
         h = self.features[0, :count].float()
         return head_maps(h, self.weight.float(), self.bias.float())[None]
 
-    def scores(self, q_emb: torch.Tensor, sums: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def scores(
+        self, q_emb: torch.Tensor, sums: torch.Tensor, cache: dict | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """(1, n, Q, H, W) cosines to the queries and (1, n, M) Σ_cells x̂·sums[m] for
-        sums (M, D, H, W)."""
+        sums (M, D, H, W). `cache` keeps Wᵀ sums across the chunks of one sample's draws."""
         from ..model.head import head_dots, head_inverse_norm
 
         h = self.features[0].float()  # (n, K, H, W)
         w, b = self.weight.float(), self.bias.float()
         inv = head_inverse_norm(h, w, b)  # (n, H, W)
         sims = head_dots(h, w, b, q_emb) * inv[:, None]
-        pulled = torch.nn.functional.conv2d(sums, w.t()[:, :, None, None])  # Wᵀ sums: (M, K, H, W)
+        key = (self.weight.data_ptr(), tuple(self.weight.shape), sums.data_ptr())
+        pulled = None if cache is None else cache.get(key)
+        if pulled is None:  # Wᵀ sums: (M, K, H, W)
+            pulled = torch.nn.functional.conv2d(sums, w.t()[:, :, None, None])
+            if cache is not None:
+                cache[key] = pulled
         num = torch.einsum("nkhw,mkhw->nmhw", h, pulled) + torch.einsum("d,mdhw->mhw", b, sums)
         return sims[None], (num * inv[:, None]).sum(dim=(-2, -1))[None]
 
@@ -85,9 +94,9 @@ def plain_scores(draws: torch.Tensor, q_emb: torch.Tensor, sums: torch.Tensor):
     return sims[None], dots[None]
 
 
-def _scores(draws, q_emb, sums):
+def _scores(draws, q_emb, sums, cache=None):
     if isinstance(draws, HeadDraws):
-        return draws.scores(q_emb, sums)
+        return draws.scores(q_emb, sums, cache)
     return plain_scores(draws, q_emb, sums)
 
 
@@ -126,9 +135,15 @@ def predictor_method(name: str, predictor) -> Method:
     head = getattr(predictor, "sample_head", None)
 
     def draw(_index, x, _start, k):
-        if callable(head):
-            return HeadDraws(*head(x, k))
-        return predictor.sample(x, k)
+        try:
+            return HeadDraws(*head(x, k)) if callable(head) else predictor.sample(x, k)
+        except BevbuildError:
+            raise
+        except Exception as exc:  # a third party's model: any failure is theirs, said in a line
+            call = "sample_head" if callable(head) else "sample"
+            raise BevbuildError(
+                f"predictor {name!r}: {call}(x, {k}) failed ({type(exc).__name__}: {exc})"
+            ) from None
 
     return Method(name, draw, downsample_of(predictor), is_deterministic(predictor))
 
@@ -145,28 +160,39 @@ def _check_draws(name: str, draws, want: tuple[int, ...]) -> None:
             f"predictor {name!r} returned draws of shape {tuple(got)}, expected {want}"
             " (B, n, D, H, W) for its input (B, D, H, W)"
         )
-    if isinstance(draws, torch.Tensor) and not draws.is_floating_point():
-        raise BevbuildError(f"predictor {name!r} returned {draws.dtype} draws, not floats")
+    values = draws.features if isinstance(draws, HeadDraws) else draws
+    if not values.is_floating_point():
+        raise BevbuildError(f"predictor {name!r} returned {values.dtype} draws, not floats")
+    if not bool(torch.isfinite(values).all()):
+        bad = int((~torch.isfinite(values)).sum())
+        raise BevbuildError(
+            f"predictor {name!r} returned draws with {bad} non-finite values (NaN or ±inf);"
+            " nothing was scored"
+        )
 
 
 @dataclass
 class _MethodScore:
     n_values: list[int]
     queries: list[str]
+    bands: torch.Tensor  # (R, H, W) range bands (metrics.range_bands)
     iou: BestOfNIoU = field(init=False)
     cosine: dict[str, MeanCosine] = field(init=False)
+    sample_set: SampleSet = field(init=False)
 
     def __post_init__(self):
         self.iou = BestOfNIoU(self.n_values, len(self.queries))
         self.cosine = {m: MeanCosine() for m in MASKS}
+        self.sample_set = SampleSet(len(self.queries), self.bands)
 
-    def update(self, inters: dict, unions: dict, dots: list, truth: SampleTruth) -> None:
+    def update(self, counts: DrawCounts, truth: SampleTruth) -> None:
         """One sample's counts from `draw_counts`."""
         for j, m in enumerate(MASKS):
-            self.iou.update_counts(
-                m, torch.cat(inters[m], dim=1), torch.cat(unions[m], dim=1), truth.truth[m]
-            )
-            self.cosine[m].update(torch.cat(dots, dim=1)[..., j], truth.cells[m])
+            inter, union = torch.cat(counts.inters[m], dim=1), torch.cat(counts.unions[m], dim=1)
+            self.iou.update_counts(m, inter, union, truth.truth[m])
+            self.cosine[m].update(torch.cat(counts.dots, dim=1)[..., j], truth.cells[m])
+        pred = torch.cat(counts.members, dim=1)[0]  # (N, Q, H, W)
+        self.sample_set.update(pred, truth.target[0], {m: truth.masks[m][0] for m in MASKS})
 
     def summary(self) -> dict:
         table = self.iou.compute()
@@ -180,6 +206,7 @@ class _MethodScore:
                 out["scored"][q][m] = [0 if absent else samples] * len(self.n_values)
             out["miou"][m] = percent(mean_iou(table[m]))
             out["cosine"][m] = number(self.cosine[m].compute())
+        out.update(self.sample_set.compute(self.iou, self.queries))
         return out
 
 
@@ -215,35 +242,47 @@ def sample_truth(x, xs, q_emb, tau, factors) -> SampleTruth:
     return SampleTruth(masks, target, truth, cells, sums)
 
 
+@dataclass
+class DrawCounts:
+    """A method's draws of one sample, reduced chunk by chunk: {mask: [(1, k, Q)]}
+    intersections and unions, [(1, k, M)] cosine sums and [(1, k, Q, H, W)] membership maps
+    at the dataset's resolution (what protocol 3 needs of the set of draws)."""
+
+    inters: dict = field(default_factory=lambda: {m: [] for m in MASKS})
+    unions: dict = field(default_factory=lambda: {m: [] for m in MASKS})
+    dots: list = field(default_factory=list)
+    members: list = field(default_factory=list)
+
+
 def draw_counts(
     method: Method, index: int, xin, total: int, truth: SampleTruth, q_emb, tau, example=None
-) -> tuple[dict, dict, list]:
+) -> DrawCounts:
     """`total` draws of `method` from x (pooled by its downsample), in chunks that fit
-    MAP_BUDGET_BYTES, reduced to ({mask: [(1, k, Q)]} intersections, unions, [(1, k, M)]
-    cosine sums); the first draw goes into `example` (when given)."""
+    MAP_BUDGET_BYTES, reduced to `DrawCounts`; the first draw goes into `example` (when
+    given)."""
     f = method.downsample
     per_map = max(1, int(xin[0].numel()) * 4)
     chunk = max(1, min(total, MAP_BUDGET_BYTES // per_map))
-    inters = {m: [] for m in MASKS}
-    unions = {m: [] for m in MASKS}
-    dots = []
+    counts = DrawCounts()
+    cache: dict = {}
     drawn = 0
     while drawn < total:
         k = min(chunk, total - drawn)
         draws = method.draw(index, xin, drawn, k)
         _check_draws(method.name, draws, (1, k, *xin.shape[1:]))
-        sim, dot = _scores(draws, q_emb, truth.sums[f])  # (1, k, Q, h, w), (1, k, 2)
+        sim, dot = _scores(draws, q_emb, truth.sums[f], cache)  # (1, k, Q, h, w), (1, k, 2)
         pred = upsample(sim > tau[None, None, :, None, None], f)
         for m in MASKS:
             inter, union = intersection_union(pred, truth.target, truth.masks[m])
-            inters[m].append(inter)
-            unions[m].append(union)
-        dots.append(dot)
+            counts.inters[m].append(inter)
+            counts.unions[m].append(union)
+        counts.dots.append(dot)
+        counts.members.append(pred)
         if example is not None and drawn == 0:
             example[method.name] = first_map(draws, f)
         drawn += k
-        del draws, sim, pred
-    return inters, unions, dots
+        del draws, sim
+    return counts
 
 
 def score_split(
@@ -266,7 +305,8 @@ def score_split(
     n_values = best_of_n_values(samples)
     tau = queries.tau.to(device)
     q_emb = queries.embeddings.to(device)
-    scores = {m.name: _MethodScore(n_values, queries.names) for m in methods}
+    bands = range_bands(split.grid_size, float(split.attrs.get("resolution_m", 1.0)))
+    scores = {m.name: _MethodScore(n_values, queries.names, bands) for m in methods}
     factors = sorted({m.downsample for m in methods})
     examples: list[dict] = []
     task = progress_bar.add_task(description, total=len(indices)) if progress_bar else None
@@ -276,9 +316,11 @@ def score_split(
         example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
         for method in methods:
             total = 1 if method.deterministic else samples
-            xin = pooled[method.downsample]
+            # Each method reads its own copy: a predictor that writes into x in place must
+            # not change what the next method (or a figure) is given.
+            xin = pooled[method.downsample].clone()
             counts = draw_counts(method, i, xin, total, truth, q_emb, tau, example)
-            scores[method.name].update(*counts, truth)
+            scores[method.name].update(counts, truth)
         if example is not None:
             examples.append(example)
         if progress_bar is not None:

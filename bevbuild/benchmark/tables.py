@@ -33,24 +33,100 @@ def table_rows(split_result: dict, queries: list[str], n_values: list[int], mode
     return rows
 
 
+def _set(method: dict, mask: str) -> dict:
+    """A method's protocol-3 figures on a mask ({} in results.json of protocol 2)."""
+    return (method.get("sample_set") or {}).get(mask) or {}
+
+
 def summary_rows(results: dict) -> list[tuple]:
     """Per split and mask: mIoU of the model at n = 1, each baseline, the model at n = N and
-    the gain: deterministic baselines are one draw, so n = 1 is the fair comparison."""
+    the gain (deterministic baselines are one draw, so n = 1 is the fair comparison), then
+    the model's expected single draw, GED and Brier score (protocol 3)."""
     model = results["model"]
     rows = []
     for split, res in results["splits"].items():
         methods = res["methods"]
         for mask, label in (("all", "All"), ("unobs", "Unobs.")):
             m = methods[model]["miou"][mask]
-            base = [methods[b]["miou"][mask][0] for b in _baselines(results)]
+            base = [methods[b]["miou"][mask][0] for b in _baselines(results) if b in methods]
             gain = None if m[0] is None or m[-1] is None else m[-1] - m[0]
-            rows.append((split, label, m[0], *base, m[-1], gain))
+            s = _set(methods[model], mask)
+            extra = (s.get("expected_miou"), s.get("ged"), s.get("brier"))
+            rows.append((split, label, m[0], *base, m[-1], gain, *extra))
     return rows
 
 
 def _summary_head(results: dict) -> list[str]:
     n = results["samples"]
-    return ["split", "mask", "model n = 1", *_baselines(results), f"model n = {n}", "gain"]
+    some = next(iter(results["splits"].values()), {"methods": {}})["methods"]
+    bases = [b for b in _baselines(results) if b in some or not some]
+    return ["split", "mask", "model n = 1", *bases, f"model n = {n}", "gain",
+            "model E[draw]", "GED", "Brier"]  # fmt: skip
+
+
+def _summary_cells(vals: tuple) -> list[str]:
+    """The summary row's cells after split and mask: mIoUs, the signed gain, E[draw] and
+    the two fractions GED and Brier (three decimals)."""
+    *mious, gain, expected, ged, brier = vals
+    return [
+        *map(_fmt, mious),
+        "—" if gain is None else f"{gain:+.2f}",
+        _fmt(expected),
+        _fmt3(ged),
+        _fmt3(brier),
+    ]
+
+
+SET_COLUMNS = ["n = 1", "best of N", "E[draw] ± sd", "diversity", "error", "GED",
+               "spread/skill", "Brier", "ECE"]  # fmt: skip
+
+
+def sample_set_rows(split_result: dict, model: str) -> list[tuple[str, str, list[str]]]:
+    """Protocol 3 of one split: (method, mask, SET_COLUMNS cells) for the model and each
+    baseline on All and Unobs., and each method's diversity on the cells observed in x."""
+    rows = []
+    methods = split_result["methods"]
+    names = [model, *[b for b in BASELINES if b != model and b in methods]]
+    for name in names:
+        method = methods[name]
+        for mask, label in (("all", "All"), ("unobs", "Unobs.")):
+            s = _set(method, mask)
+            miou = method["miou"][mask]
+            exp, sd = s.get("expected_miou"), s.get("expected_miou_std")
+            cells = [
+                _fmt(miou[0]),
+                _fmt(miou[-1]),
+                "—" if exp is None else f"{exp:.2f} ± {sd or 0:.2f}",
+                *(_fmt3(s.get(k)) for k in ("diversity", "error", "ged", "spread_skill")),
+                _fmt3(s.get("brier")),
+                _fmt3(s.get("ece")),
+            ]
+            rows.append((name, label, cells))
+        observed = _set(method, "observed").get("diversity")
+        rows.append((name, "observed in x", ["", "", "", _fmt3(observed), *[""] * 5]))
+    return rows
+
+
+def range_rows(split_result: dict, model: str) -> tuple[list[str], list[tuple]]:
+    """mIoU by distance from the sensor: a head of band columns (n = 1 and best of N each)
+    and (method, mask, cells) rows."""
+    methods = split_result["methods"]
+    names = [model, *[b for b in BASELINES if b != model and b in methods]]
+    some = methods[model].get("by_range")
+    if not some:
+        return [], []
+    n_last = some["n"][-1]
+    head = []
+    for lo, hi in some["bands_m"]:
+        band = f"{lo:g}–{hi:g} m" if hi is not None else f"> {lo:g} m"
+        head += [f"{band} n = 1", f"{band} n = {n_last}"]
+    rows = []
+    for name in names:
+        by = methods[name].get("by_range") or {}
+        for mask, label in (("all", "All"), ("unobs", "Unobs.")):
+            cells = [_fmt(v) for band in by.get(mask, []) for v in band["miou"]]
+            rows.append((name, label, cells))
+    return head, rows
 
 
 def _absent_note(res: dict) -> str:
@@ -85,9 +161,14 @@ def markdown_table(results: dict) -> str:
     lines.append("| " + " | ".join(head) + " |")
     lines.append("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
     for split, label, *vals in summary_rows(results):
-        gain = vals[-1]
-        cells = [*map(_fmt, vals[:-1]), "—" if gain is None else f"{gain:+.2f}"]
-        lines.append("| " + " | ".join([split, label, *cells]) + " |")
+        lines.append("| " + " | ".join([split, label, *_summary_cells(vals)]) + " |")
+    lines += [
+        "",
+        "E[draw]: the expected single draw (the mean of the pooled mIoU of each draw alone);",
+        "GED and Brier: lower is better. A model is generative when E[draw] is at least",
+        "`nearest`'s, sampling gains, spread/skill is near 1 and its GED and Brier beat",
+        "`nearest`'s and `jitter`'s; best-of-N alone proves nothing (docs/metrics.md).",
+    ]
     for split, res in results["splits"].items():
         methods = res["methods"]
         lines += ["", f"## {split} ({_count(res)})", ""]
@@ -114,6 +195,21 @@ def markdown_table(results: dict) -> str:
             )
             + "."
         )
+        lines += ["", f"### {split}: the set of draws (protocol 3)", ""]
+        head = ["method", "mask", *SET_COLUMNS]
+        lines.append("| " + " | ".join(head) + " |")
+        lines.append("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
+        for name, mask, cells in sample_set_rows(res, model):
+            lines.append("| " + " | ".join([name, mask, *cells]) + " |")
+        band_head, band_rows = range_rows(res, model)
+        if band_head:
+            lines += ["", f"### {split}: mIoU by distance from the sensor", ""]
+            head = ["method", "mask", *band_head]
+            lines.append("| " + " | ".join(head) + " |")
+            lines.append("|" + "|".join(["---"] * 2 + ["---:"] * (len(head) - 2)) + "|")
+            for name, mask, cells in band_rows:
+                lines.append("| " + " | ".join([name, mask, *cells]) + " |")
+        lines.append("")
         lat = methods.get(model, {}).get("latency")
         if lat is not None:
             lines.append(
@@ -147,10 +243,7 @@ def rich_tables(results: dict) -> list:
     for k, name in enumerate(_summary_head(results)):
         summary.add_column(name, justify="left" if k < 2 else "right")
     for split, label, *vals in summary_rows(results):
-        gain = vals[-1]
-        summary.add_row(
-            split, label, *map(_fmt, vals[:-1]), "—" if gain is None else f"{gain:+.2f}"
-        )
+        summary.add_row(split, label, *_summary_cells(vals))
     out.append(summary)
     for split, res in results["splits"].items():
         t = Table(title=f"{split}: IoU (%) best of n, {model!r} ({_count(res)})")

@@ -20,7 +20,7 @@ from fixtures.bench import (
 from torchmetrics.classification import BinaryJaccardIndex
 
 from bevbuild import benchmark as bm
-from bevbuild.baselines import nearest
+from bevbuild.baselines import Jitter, nearest
 from bevbuild.benchmark.split import evenly_spaced
 from bevbuild.cli import main
 from bevbuild.content import ContentHashes
@@ -189,10 +189,17 @@ def test_baselines_score_as_an_independent_protocol_2_computation(scored_ws, tmp
     results = bm.benchmark(ws, bench_recipe(benchmark={"samples": 4, "figures": 0}),
                            predictor="nearest", progress=False)  # fmt: skip
     methods = results["splits"]["urban"]["methods"]
-    assert set(methods) == {"nearest", "present"}
+    assert set(methods) == {"nearest", "present", "jitter"}
     _assert_equal(methods["present"], _protocol2(ws, "urban", lambda s, x: x[None]))
     ref = _protocol2(ws, "urban", lambda s, x: nearest(x)[None])
     _assert_equal(methods["nearest"], ref)
+    # jitter, scored in the embedding table's span, against its own maps drawn in the same
+    # order from the same seed (the recipe's), computed independently.
+    control = Jitter(seed=0)
+    ref = _protocol2(
+        ws, "urban", lambda s, x: control.sample(torch.from_numpy(x).float()[None], 4)[0].numpy()
+    )
+    _assert_equal(methods["jitter"], ref)
     for q in QUERIES:  # one draw: the same value for every n
         assert len(set(methods["nearest"]["iou"][q]["all"])) == 1
     assert all(methods["present"]["iou"][q]["unobs"][0] in (0.0, None) for q in QUERIES)
@@ -379,7 +386,7 @@ def test_validate_names_what_is_wrong_with_a_predictions_store(scored_ws, tmp_pa
         root.attrs["format"] = "bevbuild-pred/1"
         g = root.create_group("urban")
         g.attrs["dataset_fingerprint"] = fp
-        g.create_array("draws", shape=shape, dtype="float16")
+        g.create_array("draws", data=np.ones(shape, np.float16))  # every chunk written
         g.create_array("sample_id", data=np.asarray(list(ids), np.int64))
         return str(tmp_path / name)
 
