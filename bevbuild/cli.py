@@ -12,6 +12,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from pydantic import ValidationError
+from typer.core import TyperGroup
 
 from . import __version__
 from .errors import BevbuildError
@@ -38,8 +40,35 @@ score a reference predictive world model on them.
   bevbuild taxonomy query "zebra crossing"
 """
 
+
+def _untyped_flags(params) -> None:
+    """A flag takes no value, so its help shows no type (typer would print `<bool>`)."""
+    for param in params:
+        if getattr(param, "is_flag", False) and param.metavar is None:
+            param.metavar = ""
+
+
+class BevbuildGroup(TyperGroup):
+    """The app's command group: flags shown without a type, for its commands and theirs."""
+
+    def get_params(self, ctx):
+        params = super().get_params(ctx)
+        _untyped_flags(params)
+        return params
+
+    def get_command(self, ctx, cmd_name):
+        command = super().get_command(ctx, cmd_name)
+        pending = [command] if command is not None else []
+        while pending:
+            cmd = pending.pop()
+            _untyped_flags([*cmd.params, cmd.get_help_option(ctx)])
+            pending += list(getattr(cmd, "commands", {}).values())
+        return command
+
+
 app = typer.Typer(
     name="bevbuild",
+    cls=BevbuildGroup,
     help=HELP,
     rich_markup_mode="rich",
     no_args_is_help=True,
@@ -84,6 +113,12 @@ def _register_commands() -> None:
         modules.append(importlib.import_module(f"{commands.__name__}.{info.name}"))
     for module in sorted(modules, key=lambda m: (getattr(m, "ORDER", 100), m.__name__)):
         module.register(app)
+    # -w/-p after any command's name, as before it (docs/architecture.md, Conventions)
+    infos = [*app.registered_commands]
+    for group in app.registered_groups:
+        infos += group.typer_instance.registered_commands
+    for info in infos:
+        info.callback = commands.with_workspace_options(info.callback)
 
 
 _register_commands()
@@ -106,6 +141,9 @@ def main(argv: list[str] | None = None) -> int:
     except BevbuildError as exc:
         print(f"error: {one_line(str(exc))}", file=sys.stderr)
         return 2
+    except ValidationError as exc:  # a value checked by a schema outside a recipe file
+        print(f"error: {validation_line(exc)}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(INTERRUPTED_MESSAGE, file=sys.stderr)
         return INTERRUPTED
@@ -114,6 +152,17 @@ def main(argv: list[str] | None = None) -> int:
 
 INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C
 INTERRUPTED_MESSAGE = "interrupted; rerun to resume"
+
+
+def validation_line(exc: ValidationError) -> str:
+    """A pydantic error as one line of ours: the key and the reason, no pydantic prefixes."""
+    from .recipe import pydantic_message
+
+    errors = exc.errors()
+    first = errors[0]
+    key = ".".join(str(p) for p in first["loc"])
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return (f"{key}: " if key else "") + pydantic_message(first["msg"]) + more
 
 
 def one_line(message: str) -> str:

@@ -332,16 +332,63 @@ def available() -> list[str]:
     return sorted(p.stem for p in pipelines_dir().glob("*.toml"))
 
 
+def nearest(word: str, choices) -> str | None:
+    """The choice a mistyped `word` most likely meant (difflib's ratio ≥ 0.6), else None."""
+    import difflib
+
+    near = difflib.get_close_matches(word, list(choices), n=1, cutoff=0.6)
+    return near[0] if near else None
+
+
+def did_you_mean(word: str, choices) -> str:
+    """` (did you mean 'X'?)` with the choice nearest to a mistyped `word`, else ``."""
+    near = nearest(word, choices)
+    return f" (did you mean {near!r}?)" if near else ""
+
+
+def _model_of(annotation) -> type[BaseModel] | None:
+    """The pydantic model inside a field's annotation (`list[SequenceSpec]`: SequenceSpec)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in get_args(annotation):
+        if (model := _model_of(arg)) is not None:
+            return model
+    return None
+
+
+def _keys_at(loc: tuple) -> list[str]:
+    """The keys the recipe allows beside the last element of `loc` (a key path)."""
+    model: type[BaseModel] | None = Recipe
+    for part in loc[:-1]:
+        if isinstance(part, int):  # an item of a list, [[world.sequences]]
+            continue
+        fields = {f.alias or name: f for name, f in model.model_fields.items()}
+        model = _model_of(fields[part].annotation) if part in fields else None
+        if model is None:
+            return []
+    return [f.alias or name for name, f in model.model_fields.items()]
+
+
+# What pydantic puts before the message of an error a validator raised.
+PYDANTIC_PREFIXES = ("Value error, ", "Assertion failed, ")
+
+
+def pydantic_message(msg: str) -> str:
+    """A pydantic error message as a clause of ours: no `Value error, `, lower-case first."""
+    for prefix in PYDANTIC_PREFIXES:
+        msg = msg.removeprefix(prefix)
+    return msg[:1].lower() + msg[1:]
+
+
 def _describe(err: dict) -> str:
     key = ".".join(str(p) for p in err["loc"]) or "<top>"
     if err["type"] == "extra_forbidden":
-        return f"unknown key '{key}'"
+        return f"unknown key '{key}'" + did_you_mean(str(err["loc"][-1]), _keys_at(err["loc"]))
     if err["type"] == "missing":
         return f"key '{key}' is required"
     got = err.get("input")
     got_s = f" (got {got!r})" if not isinstance(got, dict | list) else ""
-    msg = err["msg"].removeprefix("Value error, ")
-    return f"key '{key}': {msg[:1].lower()}{msg[1:]}{got_s}"
+    return f"key '{key}': {pydantic_message(err['msg'])}{got_s}"
 
 
 def parse_recipe(data: dict, source: str) -> Recipe:
@@ -362,8 +409,10 @@ def load_recipe(name_or_path: str | Path | None = None) -> Recipe:
     if not path.is_file():
         shipped = pipelines_dir() / f"{name_or_path}.toml"
         if not shipped.is_file():
+            near = nearest(path.name, available())
+            hint = f"did you mean {near!r}? " if near else ""
             raise BevbuildError(
-                f"no such recipe file or shipped recipe (shipped: {', '.join(available())})",
+                f"no such recipe file or shipped recipe ({hint}shipped: {', '.join(available())})",
                 name_or_path,
             )
         path = shipped

@@ -334,11 +334,25 @@ def run(
     return results
 
 
+def stage_name(name: str) -> str:
+    """The stage `name` means: a stage's name (`world`) or its command's (`generate-world`);
+    anything else is an error that names the nearest."""
+    from .recipe import did_you_mean
+
+    by_command = {s.command: s.name for s in STAGES}
+    if name in STAGE_NAMES or name in by_command:
+        return by_command.get(name, name)
+    commands = ", ".join(by_command)
+    raise BevbuildError(
+        f"no stage {name!r}{did_you_mean(name, [*by_command, *STAGE_NAMES])} (stages: {commands})"
+    )
+
+
 def _selected(start: str | None, until: str | None, only: list[str] | None) -> list[Stage]:
-    """The stages from `start` to `until`, or `only` those named; an unknown name is an error."""
-    for name in [*(only or []), *(s for s in (start, until) if s)]:
-        if name not in STAGE_NAMES:
-            raise BevbuildError(f"no stage {name!r} (stages: {', '.join(STAGE_NAMES)})")
+    """The stages from `start` to `until`, or `only` those named (stage or command names); an
+    unknown name is an error."""
+    only = [stage_name(n) for n in only] if only else None
+    start, until = (stage_name(n) if n else None for n in (start, until))
     stages = STAGES[
         STAGE_NAMES.index(start) if start else 0 : STAGE_NAMES.index(until) + 1 if until else None
     ]

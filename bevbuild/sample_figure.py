@@ -38,6 +38,31 @@ def query_threshold(ws, query: str, model: str) -> tuple[float | None, str]:
     return None, f"no τ for {query!r} in {ws.thresholds}"
 
 
+def dataset_taxonomy(store):
+    """The taxonomy a dataset was built with (None when it is not installed here)."""
+    from .errors import BevbuildError
+    from .taxonomy import Taxonomy
+
+    try:
+        return Taxonomy.load(store.attrs["taxonomy"])
+    except (BevbuildError, KeyError):
+        return None
+
+
+def query_taxonomy(store):
+    """The taxonomy that embeds a query as the dataset's cells were embedded; else an error."""
+    from .errors import BevbuildError
+
+    tax, attrs = dataset_taxonomy(store), store.attrs
+    if tax is None or tax.embedding_model != attrs.get("embedding_model"):
+        raise BevbuildError(
+            f"cannot embed a query with {attrs.get('embedding_model')!r}: taxonomy "
+            f"{attrs.get('taxonomy')!r} with those embeddings is not installed",
+            store.path,
+        )
+    return tax
+
+
 def render(store, index: int, out: Path, query: str | None, ws) -> Path:
     """Write the figure of sample `index` of `store` to `out`."""
     from .atomic import atomic_file

@@ -91,9 +91,14 @@ def export_inputs(
         raise BevbuildError("exists and is not a zarr store; not replaced, give another path", out)
     names = evaluation_splits(recipe)
     if split not in names:
+        train = split == "train" and split in recipe.splits  # scored only when asked for
         raise BevbuildError(
             f"split {split!r} is not an evaluation split of the recipe ({', '.join(names)});"
-            " benchmark scores only those"
+            + (
+                " set `[benchmark] train_samples` in the recipe to score training samples"
+                if train
+                else " benchmark scores only those"
+            )
         )
     path = ws.dataset(split)
     if not path.exists():

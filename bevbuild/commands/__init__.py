@@ -7,7 +7,7 @@ command function.
 the options several commands share.
 """
 
-from ._context import Globals, console, resolve
+from ._context import Globals, console, free_text_note, resolve
 from ._options import (
     ExecutorOpt,
     PipelineOpt,
@@ -16,6 +16,7 @@ from ._options import (
     WorkersOpt,
     WorkspaceOpt,
     executor_choice,
+    with_workspace_options,
 )
 
 __all__ = [
@@ -28,5 +29,7 @@ __all__ = [
     "WorkspaceOpt",
     "console",
     "executor_choice",
+    "free_text_note",
     "resolve",
+    "with_workspace_options",
 ]

@@ -38,3 +38,30 @@ def console():
     from ..progress import console as results_console
 
     return results_console()
+
+
+def nearest_term(tax, text: str) -> str | None:
+    """The taxonomy term a mistyped `text` most likely meant (case and spacing ignored)."""
+    from ..recipe import nearest
+    from ..taxonomy import normalise_term
+
+    terms = {normalise_term(t): t for t in tax.terms()}
+    return terms.get(nearest(normalise_term(text), terms) or "")
+
+
+def free_text_note(tax, text: str, free_text: bool, option: str = "--query") -> str | None:
+    """How `text` is queried: None for a taxonomy term; for other text a note saying it is
+    free text. A near miss of a term (`roadd`) is refused with the term unless `free_text`
+    (--text) asks for the text as it is, so a typo does not become a free-text query."""
+    from ..errors import BevbuildError
+
+    if tax.is_term(text):
+        return None
+    near = nearest_term(tax, text)
+    if near is not None and not free_text:
+        raise BevbuildError(
+            f"{text!r} is not a term of taxonomy {tax.name!r} (did you mean {near!r}?); "
+            "--text queries it as free text",
+            option,
+        )
+    return f"{text!r} is free text, not a taxonomy term: embedded with {tax.embedding_model}"

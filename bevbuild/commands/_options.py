@@ -40,3 +40,44 @@ RayAddressOpt = Annotated[
 def executor_choice(executor: str | None, ray_address: str | None) -> str | None:
     """The executor the options ask for: --ray-address without --executor means ray."""
     return "ray" if ray_address is not None and executor is None else executor
+
+
+def with_workspace_options(callback):
+    """`callback` with --workspace/-w and --pipeline/-p of its own where it has none, so
+    every command takes them after its name too (`bevbuild validate PATH -w WS`): given
+    there, they replace the global ones for this invocation (what `resolve` reads)."""
+    import functools
+    import inspect
+
+    signature = inspect.signature(callback, eval_str=True)
+    if "workspace" in signature.parameters:
+        return callback
+    takes_ctx = next(
+        (p.name for p in signature.parameters.values() if p.annotation is typer.Context), None
+    )
+
+    @functools.wraps(callback)
+    def wrapper(*args, **kwargs):
+        ctx = kwargs[takes_ctx] if takes_ctx else kwargs.pop("_ctx")
+        workspace, pipeline = kwargs.pop("workspace"), kwargs.pop("pipeline")
+        from ._context import Globals
+
+        g = ctx.find_object(Globals)
+        if g is not None:
+            g.workspace = workspace or g.workspace
+            g.pipeline = pipeline or g.pipeline
+        return callback(*args, **kwargs)
+
+    extra = [
+        inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=kind)
+        for name, kind in (("workspace", WorkspaceOpt), ("pipeline", PipelineOpt))
+    ]
+    if not takes_ctx:
+        extra.append(
+            inspect.Parameter("_ctx", inspect.Parameter.KEYWORD_ONLY, annotation=typer.Context)
+        )
+    params = [*signature.parameters.values()]
+    # keyword-only parameters after the others, as a signature requires
+    wrapper.__signature__ = signature.replace(parameters=[*params, *extra])
+    wrapper.__annotations__ = {p.name: p.annotation for p in [*params, *extra]}
+    return wrapper

@@ -42,6 +42,25 @@ def threshold_table(result: dict):
     return table
 
 
+def _check_terms(queries: list[str], recipe) -> None:
+    """Each query must be a taxonomy term (membership labels exist only for terms); a near
+    miss names the term meant."""
+    from ..errors import BevbuildError
+    from ..taxonomy import Taxonomy
+    from ._context import nearest_term
+
+    tax = Taxonomy.load(recipe.taxonomy, recipe.embeddings)
+    for q in queries:
+        if not tax.is_term(q):
+            near = nearest_term(tax, q)
+            raise BevbuildError(
+                f"query {q!r} is not a term of taxonomy {tax.name!r}"
+                + (f" (did you mean {near!r}?)" if near else "")
+                + "; thresholds are fit on the cells of its member classes",
+                "--queries",
+            )
+
+
 def register(app: typer.Typer) -> None:
     @app.command("fit-thresholds", rich_help_panel="Stages")
     def fit_thresholds_cmd(
@@ -78,10 +97,11 @@ def register(app: typer.Typer) -> None:
         from ..thresholds import fit_thresholds
 
         ws, recipe = resolve(ctx, workspace, pipeline)
-        hold(ctx, ws, ws.root, ws.figures)  # before the fit, not after it (bevbuild/lock.py)
         names = None
         if queries is not None:
             names = [q.strip() for q in queries.split(",") if q.strip()]
+            _check_terms(names, recipe)
+        hold(ctx, ws, ws.root, ws.figures)  # before the fit, not after it (bevbuild/lock.py)
         result = fit_thresholds(ws, recipe, split=split, queries=names, progress=not quiet)
         console().print(threshold_table(result))
         typer.echo(f"wrote {ws.thresholds} and {ws.figures / 'thresholds'}/")

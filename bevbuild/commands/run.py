@@ -22,14 +22,16 @@ def register(app: typer.Typer) -> None:
             str | None,
             typer.Option(
                 "--from",
-                help="Start at this stage; the earlier ones' outputs must be in the workspace.",
+                help="Start at this stage (a command's name, as --until); the earlier ones'"
+                " outputs must be in the workspace.",
             ),
         ] = None,
         until: Annotated[
             str | None,
             typer.Option(
                 "--until",
-                help="Stop after this stage (world, accumulate, thresholds, train, benchmark).",
+                help="Stop after this stage: generate-world, accumulate, fit-thresholds, train or"
+                " benchmark.",
             ),
         ] = None,
         workspace: WorkspaceOpt = None,
@@ -48,16 +50,19 @@ def register(app: typer.Typer) -> None:
 
           bevbuild run
           bevbuild --workspace /data/ws --pipeline paper run
-          bevbuild run --until thresholds
+          bevbuild run --until fit-thresholds
           bevbuild run --from train
           bevbuild run --force
         """
         import json
 
         from ..lock import hold
-        from ..runner import output_folders, report_folder, run
+        from ..runner import output_folders, report_folder, run, stage_name
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        for name in (start, until):  # a mistyped stage is refused before the lock is taken
+            if name is not None:
+                stage_name(name)
         hold(ctx, ws, *output_folders(ws, recipe))  # one writer; writable (bevbuild/lock.py)
         out = console()
         out.print(f"pipeline {recipe.name!r} ({recipe.source}) in {ws.root}")
@@ -66,7 +71,7 @@ def register(app: typer.Typer) -> None:
         ran = [r.stage for r in results if r.status == "ran"]
         out.print(f"stages run: {', '.join(ran) or 'none'} ({total:.0f} s)")
         report = report_folder(ws, recipe) / "results.json"  # the predictor it scored
-        if report.is_file() and (until is None or until == "benchmark"):
+        if report.is_file() and (until is None or stage_name(until) == "benchmark"):
             from ..benchmark import rich_tables
 
             for table in rich_tables(json.loads(report.read_text())):

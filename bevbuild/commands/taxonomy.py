@@ -7,7 +7,7 @@ from typing import Annotated
 
 import typer
 
-from . import PipelineOpt, WorkspaceOpt, console, resolve
+from . import PipelineOpt, WorkspaceOpt, console, free_text_note, resolve
 
 ORDER = 70
 
@@ -93,18 +93,23 @@ def query(
     ctx: typer.Context,
     text: Annotated[str, typer.Argument(help="A taxonomy term or any free text.")],
     name: Annotated[str | None, typer.Option("--taxonomy", help="Default: the recipe's.")] = None,
+    free_text: Annotated[
+        bool, typer.Option("--text", help="TEXT is free text even where it is near a term.")
+    ] = False,
     workspace: WorkspaceOpt = None,
     pipeline: PipelineOpt = None,
 ) -> None:
     """Cosine similarity of TEXT to every class embedding h*, best first.
 
-    Free text is embedded with the taxonomy's embedding model (loaded from disk). Where
+    Free text is embedded with the taxonomy's embedding model (loaded from disk); text
+    near a taxonomy term (`roadd`) is refused with the term unless [bold]--text[/bold]. Where
     WORKSPACE/thresholds.json has a threshold for TEXT, classes above it are marked members.
 
     [bold]Examples[/bold]
 
       bevbuild taxonomy query road
       bevbuild taxonomy query "zebra crossing"
+      bevbuild taxonomy query --text "roads"
     """
 
     import numpy as np
@@ -114,6 +119,9 @@ def query(
 
     ws, recipe = resolve(ctx, workspace, pipeline)
     tax = Taxonomy.load(name or recipe.taxonomy, None if name else recipe.embeddings)
+    note = free_text_note(tax, text, free_text, "TEXT")
+    if note is not None:
+        typer.echo(f"note: {note}", err=True)
     q = tax.query_embedding(text)
     sims = tax.embedding_table @ q
     tau = None
