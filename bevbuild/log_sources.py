@@ -13,6 +13,7 @@ from __future__ import annotations
 IMPORTERS = {
     "semantickitti": "bevbuild.importers.semantickitti:SemanticKittiSequence",
     "carla": "bevbuild.importers.carla:CarlaSequence",
+    "nuscenes": "bevbuild.importers.nuscenes:NuScenesScene",
 }
 FORMATS = tuple(IMPORTERS)  # what `import-logs --format` accepts
 SOURCES = ("procedural", *FORMATS)  # what a log's `source` may be (generate-world: procedural)

@@ -1,5 +1,5 @@
 """The frames of a source, streamed into a log writer one at a time (labels through the
-taxonomy), with a progress bar."""
+taxonomy), advancing a progress bar."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..progress import bar as progress_bar
 from .labels import map_labels
 
 
@@ -20,27 +19,26 @@ class Written:
     positions: list[np.ndarray] = field(default_factory=list)  # of the frames with a pose
 
 
-def write_frames(writer, source, taxonomy, policy: str, name: str, progress: bool) -> Written:
-    """Write every frame of `source` through `writer`; unknown labels per `policy`."""
+def write_frames(writer, source, taxonomy, policy: str, bar, task) -> Written:
+    """Write every frame of `source` through `writer`, advancing `task` of `bar` by one a
+    frame; unknown labels per `policy`."""
     unlabeled = taxonomy.by_name("unlabeled").id
     written = Written()
-    with progress_bar(progress) as bar:
-        task = bar.add_task(f"import {name}", total=len(source))
-        for i in range(len(source)):
-            frame = source[i]
-            label, unknown = map_labels(frame.label, taxonomy, policy, unlabeled, frame.label_file)
-            writer.write_frame(
-                frame.frame,
-                frame.timestamp,
-                frame.pose,
-                frame.xyz,
-                frame.t,
-                frame.instance,
-                label=label,
-            )
-            written.points += len(frame.xyz)
-            written.unknown += unknown
-            if frame.pose is not None:
-                written.positions.append(frame.pose[:3, 3].copy())
-            bar.advance(task)
+    for i in range(len(source)):
+        frame = source[i]
+        label, unknown = map_labels(frame.label, taxonomy, policy, unlabeled, frame.label_file)
+        writer.write_frame(
+            frame.frame,
+            frame.timestamp,
+            frame.pose,
+            frame.xyz,
+            frame.t,
+            frame.instance,
+            label=label,
+        )
+        written.points += len(frame.xyz)
+        written.unknown += unknown
+        if frame.pose is not None:
+            written.positions.append(frame.pose[:3, 3].copy())
+        bar.advance(task)
     return written

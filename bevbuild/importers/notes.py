@@ -12,8 +12,9 @@ class ImportLogsWarning(UserWarning):
 
 
 def warn(note: str) -> None:
-    """Issue `note`, attributed to the caller of `import_logs` (warn <- import_logs <- caller)."""
-    warnings.warn(note, ImportLogsWarning, stacklevel=3)
+    """Issue `note`, attributed to the caller of `import_logs` or `import_tree`
+    (warn <- _import_one <- import_logs <- caller)."""
+    warnings.warn(note, ImportLogsWarning, stacklevel=4)
 
 
 def taxonomy_notes(recipe, source, taxonomy) -> list[str]:

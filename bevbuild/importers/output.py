@@ -3,13 +3,16 @@
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .. import __version__
 from ..errors import BevbuildError
+from ..hashing import short_hash
 from ..recipe import SEQUENCE_NAME
 
 
@@ -31,6 +34,28 @@ def provenance(src, fmt: str, policy: str, source) -> dict:
         "unknown_labels": policy,
         **source.describe(),
     }
+
+
+def input_fingerprint(fmt: str, recipe, source) -> str:
+    """The short hash of what an import's log depends on: format, label policy, software and
+    every input file's path, size and modification time (no file is read)."""
+    files = []
+    for path in source.input_files():
+        stat = path.stat()
+        files.append([str(path.resolve()), stat.st_size, stat.st_mtime_ns])
+    policy = recipe.import_.unknown_labels
+    return short_hash(json.dumps([fmt, policy, __version__, source.name, files]))
+
+
+def already_imported(log: Path, fmt: str, recipe, source) -> bool:
+    """Whether `log` is a complete import of `source` with the same fingerprint (a log is
+    renamed into place only when complete, so its meta.json marks a finished import)."""
+    try:
+        meta = json.loads((log / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    stored = (meta.get("import") or {}).get("fingerprint") if isinstance(meta, dict) else None
+    return stored == input_fingerprint(fmt, recipe, source)
 
 
 def summary(name, fmt, src, out, source, written, notes: list[str], started: float) -> dict:

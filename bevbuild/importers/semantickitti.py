@@ -88,6 +88,32 @@ class SemanticKittiSequence(SequenceFolder):
     labels_folder = "labels"
     shipped_recipe = "semantickitti"
 
+    @classmethod
+    def tree(cls, src: Path, names: list[str] | None):
+        """One sequence folder (`…/sequences/08`), or a tree: the SemanticKITTI root, its
+        `dataset/` or its `sequences/` folder; every `NN/` there with a `velodyne/` folder."""
+        if (src / "velodyne").is_dir():
+            return super().tree(src, names)
+        for base in (src / "sequences", src / "dataset" / "sequences", src):
+            folders = sorted(d for d in base.glob("*") if (d / "velodyne").is_dir())
+            if folders:
+                break
+        else:
+            raise BevbuildError(
+                "no velodyne/ folder: not a SemanticKITTI sequence folder (sequences/NN) nor a "
+                "tree of them (sequences/NN/velodyne)",
+                src / "velodyne",
+            )
+        by_name = {d.name: d for d in folders}
+        if names is not None:
+            unknown = [n for n in names if n not in by_name]
+            if unknown:
+                raise BevbuildError(
+                    f"no sequence {unknown[0]!r} here (found {', '.join(by_name)})", base
+                )
+            by_name = {n: by_name[n] for n in sorted(set(names))}
+        return [(name, lambda d=d: cls(d)) for name, d in by_name.items()]
+
     def __init__(self, src: str | Path):
         super().__init__(src)
         self.sensor = dict(KITTI_SENSOR)
@@ -166,6 +192,10 @@ class SemanticKittiSequence(SequenceFolder):
 
     def describe(self) -> dict:
         return {"labelled": self.labelled, "Tr": self.tr[:3].reshape(-1).tolist()}
+
+    def input_files(self) -> list[Path]:
+        texts = [self.src / name for name in ("calib.txt", "poses.txt", "times.txt")]
+        return texts + self.scans + (self.label_files or [])
 
     def __getitem__(self, i: int) -> SourceFrame:
         scan = self.scans[i]

@@ -9,8 +9,10 @@ the length of the sequence.
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,6 +36,19 @@ class SequenceFolder:
         self.src = Path(src)
         self.name = self.src.resolve().name
         self.warnings: list[str] = []
+
+    @classmethod
+    def tree(cls, src: Path, names: list[str] | None) -> list[tuple[str, Callable[[], Any]]]:
+        """(name, opener) of each sequence under `src` (those in `names`, when given), in
+        order; an opener constructs the reader. By default `src` is one sequence's folder."""
+        name = src.resolve().name
+        if names is not None and names != [name]:
+            raise BevbuildError(f"{cls.format} reads one sequence's folder here: {name!r}", src)
+        return [(name, lambda: cls(src))]
+
+    def input_files(self) -> list[Path]:
+        """Every file the import reads (their sizes and times tell a rerun what changed)."""
+        return sorted(p for p in self.src.rglob("*") if p.is_file())
 
 
 @dataclass

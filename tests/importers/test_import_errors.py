@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
-from fixtures.importing import import_write_ply, make_carla_recording, make_kitti_layout
+from fixtures.importing import (
+    import_write_ply,
+    make_carla_recording,
+    make_kitti_layout,
+    make_nuscenes_layout,
+)
 
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
@@ -204,8 +210,8 @@ def test_carla_unknown_tag(tmp_path, capsys):
 
 def test_unknown_format(tmp_path):
     root = _kitti(tmp_path)
-    with pytest.raises(BevbuildError, match="unknown format 'nuscenes'"):
-        import_logs(Workspace(tmp_path / "ws"), load_recipe(), root, "nuscenes", progress=False)
+    with pytest.raises(BevbuildError, match="unknown format 'waymo'"):
+        import_logs(Workspace(tmp_path / "ws"), load_recipe(), root, "waymo", progress=False)
 
 
 def test_cli_imports_with_progress_summary_and_warnings(tmp_path, capsys):
@@ -254,7 +260,93 @@ def test_one_registry_of_formats_names_the_readers_the_log_sources_and_the_cli_c
     from bevbuild.commands.import_logs import LogFormat
     from bevbuild.importers import FORMATS, reader_class
 
-    assert FORMATS == ("semantickitti", "carla")
+    assert FORMATS == ("semantickitti", "carla", "nuscenes")
     assert all(reader_class(fmt).format == fmt for fmt in FORMATS)
     assert logs.SOURCES == ("procedural", *FORMATS)
     assert tuple(f.value for f in LogFormat) == FORMATS
+
+
+def _nuscenes(tmp_path):
+    return make_nuscenes_layout(tmp_path / "src" / "nuscenes", scenes=2, frames=3, points=200)
+
+
+def _rewrite_table(layout, name, edit):
+    path = layout["root"] / "v1.0-mini" / f"{name}.json"
+    rows = json.loads(path.read_text())
+    edit(rows)
+    path.write_text(json.dumps(rows))
+    return path
+
+
+def test_nuscenes_lidarseg_row_of_a_sample_data_token_that_is_missing(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    path = _rewrite_table(
+        layout, "lidarseg", lambda rows: rows[3].update(sample_data_token="f" * 32)
+    )
+    _assert_one_line_error(
+        capsys, tmp_path / "ws", layout["root"], "nuscenes", path, "row 3: sample_data_token 'fff"
+    )
+
+
+def test_nuscenes_missing_ego_pose_token(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    key = next(r for r in layout["tables"]["sample_data"] if r["is_key_frame"])
+    path = _rewrite_table(
+        layout,
+        "ego_pose",
+        lambda rows: rows.remove(next(r for r in rows if r["token"] == key["ego_pose_token"])),
+    )
+    _assert_one_line_error(
+        capsys, tmp_path / "ws", layout["root"], "nuscenes", path, "is not in ego_pose.json"
+    )
+
+
+def test_nuscenes_scan_size_not_a_multiple_of_20(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    scan = layout["files"]["scene-0001"][2]["points"]  # the log was being written
+    with open(scan, "ab") as f:
+        f.write(b"\0" * 8)
+    _assert_one_line_error(
+        capsys, tmp_path / "ws", layout["root"], "nuscenes", scan, "multiple of 20"
+    )
+
+
+def test_nuscenes_label_file_of_the_wrong_length(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    labels = layout["files"]["scene-0001"][1]["labels"]
+    labels.write_bytes(labels.read_bytes()[:-5])
+    _assert_one_line_error(
+        capsys, tmp_path / "ws", layout["root"], "nuscenes", labels, "labels (uint8) for the"
+    )
+
+
+def test_nuscenes_truncated_table(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    path = layout["root"] / "v1.0-mini" / "sample_data.json"
+    path.write_text(path.read_text()[:-200])
+    _assert_one_line_error(capsys, tmp_path / "ws", layout["root"], "nuscenes", path, "row ")
+
+
+def test_nuscenes_category_table_without_lidarseg_indices(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    path = _rewrite_table(layout, "category", lambda rows: [r.pop("index") for r in rows])
+    _assert_one_line_error(
+        capsys, tmp_path / "ws", layout["root"], "nuscenes", path, "no lidarseg 'index'"
+    )
+
+
+def test_nuscenes_rotation_that_is_not_a_unit_quaternion(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    path = _rewrite_table(
+        layout, "calibrated_sensor", lambda rows: rows[0].update(rotation=[1.0, 0.5, 0.0, 0.0])
+    )
+    _assert_one_line_error(
+        capsys, tmp_path / "ws", layout["root"], "nuscenes", path, "not a unit quaternion"
+    )
+
+
+def test_nuscenes_unknown_scene(tmp_path, capsys):
+    layout = _nuscenes(tmp_path)
+    rc, _, err = _run(capsys, tmp_path / "ws", layout["root"], "nuscenes", "--scenes", "scene-9")
+    assert rc == 2 and len(err.strip().splitlines()) == 1
+    assert "no scene 'scene-9'" in err
