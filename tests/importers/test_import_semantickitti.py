@@ -202,3 +202,80 @@ def test_semantickitti_recipe_parses():
     assert extent == pytest.approx(80.0)
     assert "08" in [s for names in recipe.splits.values() for s in names]
     assert recipe.eval_splits()
+
+
+def _kitti_tree(root, names=("00", "01", "02")):
+    return {
+        n: make_kitti_layout(root / "dataset" / "sequences" / n, frames=2, seed=int(n))
+        for n in names
+    }
+
+
+def test_a_whole_tree_imports_every_sequence_or_those_named(tmp_path):
+    from bevbuild.importers import import_tree
+
+    tree = _kitti_tree(tmp_path / "kitti")
+    ws = Workspace(tmp_path / "ws")
+    result = import_tree(ws, _recipe(), tmp_path / "kitti", "semantickitti", progress=False)
+    assert [s["sequence"] for s in result["sequences"]] == ["00", "01", "02"]
+    for name, seq in tree.items():
+        assert validate_log(ws.log(name)) == []
+        np.testing.assert_array_equal(LogReader(ws.log(name))[1].xyz, seq["xyz"][1])
+
+    ws2 = Workspace(tmp_path / "ws2")
+    src = tmp_path / "kitti" / "dataset" / "sequences"  # the sequences/ folder itself
+    import_tree(ws2, _recipe(), src, "semantickitti", ["02", "00"], progress=False)
+    assert ws2.sequences() == ["00", "02"]
+    with pytest.raises(BevbuildError, match="no sequence '05' here"):
+        import_tree(ws2, _recipe(), src, "semantickitti", ["05"], progress=False)
+
+
+def test_an_interrupted_tree_import_resumes_with_the_sequences_it_lacks(tmp_path):
+    from bevbuild.importers import import_tree
+
+    tree = _kitti_tree(tmp_path / "kitti")
+    scan = tree["01"]["root"] / "velodyne" / "000001.bin"
+    good = scan.read_bytes()
+    scan.write_bytes(good[:-4])  # 01 fails half-way: 00 is done, 01 and 02 are not
+    ws = Workspace(tmp_path / "ws")
+    with pytest.raises(BevbuildError, match="multiple of 16"):
+        import_tree(ws, _recipe(), tmp_path / "kitti", "semantickitti", progress=False)
+    assert ws.sequences() == ["00"]
+    first = (ws.log("00") / "points.parquet").stat().st_mtime_ns
+
+    scan.write_bytes(good)
+    result = import_tree(ws, _recipe(), tmp_path / "kitti", "semantickitti", progress=False)
+    assert result["kept"] == ["00"]
+    assert [s["sequence"] for s in result["sequences"]] == ["01", "02"]
+    assert (ws.log("00") / "points.parquet").stat().st_mtime_ns == first
+    assert ws.sequences() == ["00", "01", "02"]
+
+    # A changed input file, another label policy or --force imports again.
+    np.savetxt(tree["02"]["root"] / "times.txt", tree["02"]["times"] + 1.0, "%.6e")
+    result = import_tree(ws, _recipe(), tmp_path / "kitti", "semantickitti", progress=False)
+    assert result["kept"] == ["00", "01"] and result["sequences"][0]["sequence"] == "02"
+    assert LogReader(ws.log("02")).timestamps[0] == pytest.approx(tree["02"]["times"][0] + 1)
+    relaxed = _recipe(unknown_labels="unlabeled")
+    result = import_tree(ws, relaxed, tmp_path / "kitti", "semantickitti", progress=False)
+    assert result["kept"] == []
+    result = import_tree(
+        ws, relaxed, tmp_path / "kitti", "semantickitti", force=True, progress=False
+    )
+    assert len(result["sequences"]) == 3
+
+
+def test_cli_imports_a_tree_under_one_progress_bar(tmp_path, capsys):
+    from bevbuild.cli import main
+
+    _kitti_tree(tmp_path / "kitti", ("03", "04"))
+    ws = tmp_path / "ws"
+    args = ["-w", str(ws), "-p", "semantickitti", "import-logs", str(tmp_path / "kitti")]
+    rc = main([*args, "-f", "semantickitti", "--sequences", "03,04"])
+    out, err = capsys.readouterr()
+    assert rc == 0, err
+    assert "imported 03 (semantickitti)" in out and "imported 2 sequences, 4 frames" in out
+    rc = main([*args, "-f", "semantickitti"])
+    out, err = capsys.readouterr()
+    assert rc == 0 and "kept (already imported from the same files; --force redoes): 03, 04" in out
+    rc = main([*args, "-f", "semantickitti", "-s", "one"])
+    assert rc == 2 and "--sequence names one sequence, but 2" in capsys.readouterr().err
