@@ -74,6 +74,7 @@ def write_curves(path: Path, split: str, res: dict, results: dict) -> None:
                 (results["model"], "tab:blue"),
                 ("present", "tab:gray"),
                 ("nearest", "tab:orange"),
+                ("jitter", "tab:green"),
             ):
                 if m not in methods:
                     continue
@@ -162,6 +163,54 @@ def write_unconditional(path: Path, maps: torch.Tensor, basis: PcaBasis) -> None
     for ax, m in zip(axes.flat, maps, strict=False):
         ax.imshow(basis.rgb(m), interpolation="nearest")
     fig.suptitle("unconditional samples from the prior (temperature 0.8)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+METHOD_COLORS = {"present": "tab:gray", "nearest": "tab:orange", "jitter": "tab:green"}
+
+
+def write_reliability(path: Path, split: str, res: dict, results: dict) -> None:
+    """Reliability diagrams (protocol 3): per mask, the observed frequency of membership
+    against p, the fraction of a method's draws that are members, in 10 equal-width bins of
+    p (p = 1 its own point), pooled over the present queries; the diagonal is a calibrated
+    sampler, a marker's area the bin's share of cells. A deterministic method has p in {0, 1}
+    only."""
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 4.2), dpi=100)
+    model = results["model"]
+    methods = res["methods"]
+    for ax, (mask, label) in zip(axes, (("all", "All"), ("unobs", "Unobs.")), strict=True):
+        ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls=":", label="calibrated")
+        for name, method in methods.items():
+            rel = ((method.get("sample_set") or {}).get(mask) or {}).get("reliability")
+            if not rel:
+                continue
+            cells = np.asarray(rel["cells"], float)
+            if cells.sum() == 0:
+                continue
+            keep = cells > 0
+            conf = np.asarray([np.nan if v is None else v for v in rel["confidence"]])[keep]
+            freq = np.asarray([np.nan if v is None else v for v in rel["frequency"]])[keep]
+            size = 8 + 400 * cells[keep] / cells.sum()
+            color = "tab:blue" if name == model else METHOD_COLORS.get(name, "tab:purple")
+            ece = method["sample_set"][mask].get("ece")
+            tag = f"{name} (ECE {ece:.3f})" if ece is not None else name
+            ax.plot(conf, freq, color=color, lw=1.2, alpha=0.8, label=tag)
+            ax.scatter(conf, freq, s=size, color=color, alpha=0.5, edgecolor="none")
+        ax.set_xlim(-0.02, 1.02)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_aspect("equal")
+        ax.set_xlabel("p: fraction of draws that are members")
+        ax.set_ylabel("observed frequency of membership")
+        ax.set_title(f"{label} cells", fontsize=10)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left")
+    fig.suptitle(
+        f"{split}: calibration of the draws (pooled over queries; marker area = share of cells)",
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

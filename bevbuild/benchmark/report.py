@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from ..pca_colours import pca_basis
-from .figures import write_curves, write_qualitative, write_unconditional
+from .figures import write_curves, write_qualitative, write_reliability, write_unconditional
 from .tables import markdown_table
 
 
@@ -22,6 +22,7 @@ def write_report(directory, recipe, results, inputs, figures, table, uncondition
         basis = pca_basis(table, figures)
         for split, res in results["splits"].items():
             write_curves(tmp / f"curves-{split}.png", split, res, results)
+            write_reliability(tmp / f"reliability-{split}.png", split, res, results)
             if figures.get(split):
                 write_qualitative(
                     tmp / f"samples-{split}.png", split, figures[split], basis, inputs, results
