@@ -1,4 +1,4 @@
-"""`bevbuild benchmark`: protocol `bevbuild-benchmark/2` (docs/metrics.md) for any predictor.
+"""`bevbuild benchmark`: protocol `bevbuild-benchmark/3` (docs/metrics.md) for any predictor.
 
 - `predictors`: the predictor protocol and how a spec names one (module:attr, entry points).
 - `inputs`: the thresholds, query embeddings and evaluation datasets, checked.
