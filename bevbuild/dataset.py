@@ -192,7 +192,15 @@ def _one_line(exc: BaseException) -> str:
 
 
 def _read(path: Path, name: str, array, index=Ellipsis) -> np.ndarray:
-    """array[index] as numpy; a chunk that does not decode is one line naming store and array."""
+    """array[index] (a sample, or all of it) as numpy, its chunk files checked first (regular
+    files no larger than a chunk: `store_reads`); a chunk that does not decode is one line
+    naming store and array."""
+    from .store_reads import check_chunk_files, whole
+
+    block = whole(array)
+    if index is not Ellipsis:
+        block = ((index, index + 1), *block[1:])
+    check_chunk_files(array, path / name, block, name, "", path, required=False)
     try:
         return np.asarray(array[index])
     except Exception as exc:  # zarr and its codecs raise many types for a damaged chunk
@@ -259,6 +267,30 @@ def _layout_problems(
     return problems
 
 
+def _chunk_problems(arrays: dict[str, Any], mode: str) -> list[str]:
+    """A map not stored one sample per chunk (what every reader decodes a sample by)."""
+    return [
+        f"array {name!r} chunks are {arrays[name].chunks}, expected one sample per chunk"
+        for name in map_names(mode)
+        if tuple(arrays[name].chunks) != (1, *arrays[name].shape[1:])
+    ]
+
+
+def _budget_problems(arrays: dict[str, Any], path: Path) -> list[str]:
+    """What reading a sample of a map, or a per-sample array or the table whole, decodes,
+    from the metadata alone (`store_reads.check_read`)."""
+    from .store_reads import check_read
+
+    problems = []
+    for name, arr in arrays.items():
+        block = (1, *arr.shape[1:]) if arr.ndim == 4 else tuple(arr.shape)
+        try:
+            check_read(arr, name, block, "", path)
+        except BevbuildError as exc:
+            problems.append(exc.message)
+    return problems
+
+
 class BevStore:
     """Read access to a `bevbuild-bev/1` dataset; `open_dataset(path)` makes one.
 
@@ -287,10 +319,14 @@ class BevStore:
         self._arrays = arrays
         self._names = map_names(self.mode)
         self._maps = [arrays[name] for name in self._names]
+        problems = _budget_problems(arrays, self.path)
+        if problems:
+            raise BevbuildError(problems[0], self.path)
         table = _read(self.path, "embedding_table", arrays["embedding_table"])
         if table.ndim != 2:
             raise BevbuildError(f"array 'embedding_table' is {table.shape}, not (C, D)", self.path)
         problems = _layout_problems(arrays, self.mode, grid, table.shape)
+        problems = problems or _chunk_problems(arrays, self.mode)
         if problems:
             raise BevbuildError(problems[0], self.path)
         self.embedding_table: np.ndarray = table
@@ -435,6 +471,10 @@ def validate_dataset(path: str | Path, max_problems: int = 50, progress: bool = 
     if problems:
         return problems
 
+    for what in _budget_problems(arrays, path):
+        bad(what)
+    if problems:
+        return problems
     table = read("embedding_table", arrays["embedding_table"])
     if table is None:
         return problems
@@ -455,10 +495,11 @@ def validate_dataset(path: str | Path, max_problems: int = 50, progress: bool = 
     if layout:
         return problems
     p_name, f_name = map_names(mode)
-    for name in (p_name, f_name):
-        arr = arrays[name]
-        if tuple(arr.chunks) != (1, *arr.shape[1:]):
-            bad(f"array {name!r} chunks are {arr.chunks}, expected one sample per chunk")
+    chunking = _chunk_problems(arrays, mode)
+    for what in chunking:
+        bad(what)
+    if chunking:
+        return problems  # (a sample is read by its chunk)
     n = int(arrays[p_name].shape[0])
 
     per: dict[str, np.ndarray] = {}

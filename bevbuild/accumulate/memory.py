@@ -8,9 +8,8 @@ fit is refused with one line naming the key, before any work or any `bev/.partia
 
 from __future__ import annotations
 
-import os
-
 from ..errors import BevbuildError
+from ..memory import available_bytes
 
 
 def task_bytes(grid: int, depth: int, copies: int, mode: str) -> int:
@@ -19,21 +18,6 @@ def task_bytes(grid: int, depth: int, copies: int, mode: str) -> int:
     maps = 2 * copies * cells * 2  # presents + futures, 2-byte values
     work = 3 * cells * 4 if mode == "counts" else 4 * cells * 8
     return maps + work
-
-
-def available_bytes() -> int | None:
-    """Memory this machine can still give (MemAvailable), else its physical memory."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (OSError, ValueError, AttributeError):
-        return None
 
 
 def check_fits(

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 
 from ..errors import BevbuildError
+from ..store_reads import check_chunk_files, check_read, one_line, open_array, whole
 from .split import SplitReader, evaluation_splits, scored_indices
 
 INPUTS_FORMAT = "bevbuild-inputs/1"
@@ -142,7 +143,13 @@ def export_inputs(
 
 
 class StoredPredictions:
-    """A `bevbuild-pred/1` store, checked against the workspace's datasets."""
+    """A `bevbuild-pred/1` store, checked against the workspace's datasets.
+
+    Anyone writes these, so every read is bounded (`bevbuild.store_reads`): the metadata of
+    `draws` and `sample_id` is checked against the dataset and the read budget before a chunk
+    is decoded, each chunk file before it is read, and every chunk must be there; draws that
+    are not finite are an error, never scored.
+    """
 
     def __init__(self, path: str | Path):
         import zarr
@@ -153,12 +160,15 @@ class StoredPredictions:
         try:
             self.root = zarr.open_group(str(self.path), mode="r")
         except Exception as exc:  # zarr raises several types for a broken store
-            raise BevbuildError(f"cannot open zarr group: {exc}", self.path) from None
+            raise BevbuildError(f"cannot open zarr group: {one_line(exc)}", self.path) from None
         self.attrs = dict(self.root.attrs)
         self.name = str(self.attrs.get("name") or self.path.stem)
 
     def splits(self) -> list[str]:
-        return sorted(name for name, _ in self.root.groups())
+        try:
+            return sorted(name for name, _ in self.root.groups())
+        except Exception as exc:  # a member whose zarr.json zarr cannot read
+            raise BevbuildError(f"unreadable split group ({one_line(exc)})", self.path) from None
 
     def scored_splits(self, splits: dict) -> dict:
         """The evaluation splits of `splits` (name -> dataset) this store holds draws for: it
@@ -176,21 +186,36 @@ class StoredPredictions:
             raise BevbuildError("no split group", self.path)
         return {s: path for s, path in splits.items() if s in held}
 
-    def problems(self, split: str, reader: SplitReader, indices: list[int]) -> list[str]:
-        """Every problem of one split's predictions against its dataset, one line each."""
+    def _arrays(self, split: str):
+        """(draws, sample_id) of a split, their metadata read (one line when it cannot be)."""
+        where = f"split {split!r}"
+        try:
+            group = self.root[split]
+        except Exception as exc:  # zarr raises many types for a damaged group
+            raise BevbuildError(f"{where}: unreadable group ({one_line(exc)})", self.path) from None
+        return tuple(
+            open_array(group, name, self.path / split / name, where, self.path)
+            for name in ("draws", "sample_id")
+        )
+
+    def problems(
+        self, split: str, reader: SplitReader, indices: list[int], every_draw: bool = False
+    ) -> list[str]:
+        """Every problem of one split's predictions against its dataset, one line each
+        (`every_draw`: also read every draw, as `validate` does, for damaged, missing or
+        non-finite chunks)."""
         where = f"{self.path}: split {split!r}"
         if split not in self.splits():
             return [f"{where}: no group for this split"]
-        g = self.root[split]
+        try:
+            draws, ids = self._arrays(split)
+        except BevbuildError as exc:
+            return [str(exc)]
         out = []
-        for name in ("draws", "sample_id"):
-            if name not in g:
-                out.append(f"{where}: no array {name!r}")
-        if out:
-            return out
-        draws, ids = g["draws"], g["sample_id"]
+        if getattr(draws.dtype, "kind", "") != "f":
+            out.append(f"{where}: draws are {draws.dtype}, expected float16")
         if len(draws.shape) != 5:
-            return [f"{where}: draws has shape {draws.shape}, expected (S, N, H, W, D)"]
+            return [*out, f"{where}: draws has shape {draws.shape}, expected (S, N, H, W, D)"]
         s, n, h, w, d = draws.shape
         if d != reader.dim:
             out.append(f"{where}: draws have D = {d}, the dataset's embeddings {reader.dim}")
@@ -201,43 +226,90 @@ class StoredPredictions:
             )
         if n < 1:
             out.append(f"{where}: draws hold no draw (N = 0)")
-        if not np.issubdtype(np.dtype(str(draws.dtype)), np.floating):
-            out.append(f"{where}: draws are {draws.dtype}, expected float16")
+        if s > len(reader):
+            out.append(f"{where}: draws hold {s} samples, more than the dataset's {len(reader)}")
         if len(ids.shape) != 1 or ids.shape[0] != s:
             out.append(f"{where}: sample_id has shape {ids.shape}, expected ({s},)")
-        elif not np.issubdtype(np.dtype(str(ids.dtype)), np.integer):
+        elif getattr(ids.dtype, "kind", "") not in "iu":
             out.append(f"{where}: sample_id is {ids.dtype}, expected int64")
-        else:
-            got = np.asarray(ids[...]).tolist()
-            if len(set(got)) != len(got):
-                out.append(f"{where}: sample_id has duplicates")
-            elif set(got) != set(indices):
-                missing = sorted(set(indices) - set(got))[:5]
-                extra = sorted(set(got) - set(indices))[:5]
-                out.append(
-                    f"{where}: sample ids are not the benchmark's {len(indices)} samples"
-                    f" (missing {missing}, unexpected {extra}); write the ids"
-                    " `bevbuild export-inputs` gives"
-                )
-        fp = g.attrs.get("dataset_fingerprint")
+        if out:
+            return out
+        try:  # what a read decodes, from the metadata alone
+            check_read(draws, "draws", (1, n, h, w, d), f"split {split!r}", self.path)
+            check_read(ids, "sample_id", (s,), f"split {split!r}", self.path)
+            got = self._sample_ids(split, ids).tolist()
+        except BevbuildError as exc:
+            return [str(exc)]
+        if len(set(got)) != len(got):
+            out.append(f"{where}: sample_id has duplicates")
+        elif set(got) != set(indices):
+            missing = sorted(set(indices) - set(got))[:5]
+            extra = sorted(set(got) - set(indices))[:5]
+            out.append(
+                f"{where}: sample ids are not the benchmark's {len(indices)} samples"
+                f" (missing {missing}, unexpected {extra}); write the ids"
+                " `bevbuild export-inputs` gives"
+            )
+        fp = self.root[split].attrs.get("dataset_fingerprint")
         if fp != reader.content_hash:
             out.append(
                 f"{where}: dataset_fingerprint {fp!r} is not the dataset's"
                 f" {reader.content_hash!r} (predictions for another build of the split)"
             )
+        if every_draw and not out:
+            for row, index in enumerate(got):
+                try:
+                    self._read_draws(split, draws, row, index, 0, n)
+                except BevbuildError as exc:
+                    out.append(str(exc))
+                    if len(out) >= 20:
+                        break
         return out
 
-    def draws_count(self, split: str) -> int:
-        return int(self.root[split]["draws"].shape[1])
+    def _sample_ids(self, split: str, ids) -> np.ndarray:
+        where = f"split {split!r}"
+        # (not required: zarr skips a chunk of fill values, ids 0 of a one-sample chunk)
+        check_chunk_files(ids, self.path / split / "sample_id", whole(ids), "sample_id", where,
+                          self.path, required=False)  # fmt: skip
+        try:
+            return np.asarray(ids[...])
+        except Exception as exc:  # zarr and its codecs raise many types for a damaged chunk
+            raise BevbuildError(
+                f"{where}: array 'sample_id': unreadable chunk ({one_line(exc)})", self.path
+            ) from None
+
+    def _read_draws(self, split: str, draws, row: int, index: int, start: int, k: int):
+        """Draws start..start+k of the store's row `row` (dataset sample `index`) as float32
+        (k, H, W, D): every chunk there, decodable and finite, else one line."""
+        where = f"split {split!r}"
+        _, _, h, w, d = draws.shape
+        block = ((row, row + 1), (start, start + k), (0, h), (0, w), (0, d))
+        check_chunk_files(draws, self.path / split / "draws", block, "draws", where, self.path,
+                          required=True)  # fmt: skip
+        try:
+            values = np.asarray(draws[row, start : start + k], np.float32)
+        except Exception as exc:  # zarr and its codecs raise many types for a damaged chunk
+            raise BevbuildError(
+                f"{where}: array 'draws' sample {index}: unreadable chunk ({one_line(exc)})",
+                self.path,
+            ) from None
+        bad = values.size - int(np.count_nonzero(np.isfinite(values)))
+        if bad:
+            raise BevbuildError(
+                f"{where}: sample {index}: {bad} draw values are not finite (NaN or inf);"
+                " a draw is unit vectors, zero where unobserved",
+                self.path,
+            )
+        return values
 
     def method(self, split: str, samples: int, grid_size: int):
         """The split's draws as a `scoring.Method` of the store's name; draws coarser than
-        the dataset's `grid_size` are scored as a predictor's with that `downsample`."""
+        the dataset's `grid_size` are scored as a predictor's with that `downsample`. Call
+        after `problems` found none: it checks what is read here."""
         from .scoring import Method
 
-        g = self.root[split]
-        draws = g["draws"]
-        row = {int(i): r for r, i in enumerate(np.asarray(g["sample_id"][...]).tolist())}
+        draws, ids = self._arrays(split)
+        row = {int(i): r for r, i in enumerate(self._sample_ids(split, ids).tolist())}
         n = int(draws.shape[1])
         if n != 1 and n < samples:
             raise BevbuildError(
@@ -247,7 +319,7 @@ class StoredPredictions:
             )
 
         def draw(index, _x, start, k):
-            block = np.asarray(draws[row[index], start : start + k], np.float32)  # (k,H,W,D)
+            block = self._read_draws(split, draws, row[index], index, start, k)  # (k,H,W,D)
             return torch.from_numpy(block).permute(0, 3, 1, 2)[None]
 
         f = grid_size // int(draws.shape[2])
@@ -255,16 +327,18 @@ class StoredPredictions:
 
 
 def validate_predictions(path: Path, ws, recipe) -> list[str]:
-    """Problems of a predictions store against the workspace's datasets (`bevbuild validate`)."""
+    """Problems of a predictions store against the workspace's datasets (`bevbuild
+    validate`), every draw read."""
     try:
         store = StoredPredictions(path)
+        splits = store.splits()
     except BevbuildError as exc:
         return [str(exc)]
-    if not store.splits():
+    if not splits:
         return [f"{path}: no split group"]
     out = []
     names = evaluation_splits(recipe)
-    for split in store.splits():
+    for split in splits:
         if split not in names:
             out.append(f"{path}: split {split!r}: not an evaluation split ({', '.join(names)})")
             continue
@@ -273,5 +347,5 @@ def validate_predictions(path: Path, ws, recipe) -> list[str]:
             out.append(f"{path}: split {split!r}: no dataset {dataset} in the workspace")
             continue
         reader = SplitReader(dataset)
-        out += store.problems(split, reader, scored_indices(split, reader, recipe))
+        out += store.problems(split, reader, scored_indices(split, reader, recipe), True)
     return out
