@@ -1,9 +1,10 @@
 """Progress bars for long work and the console results are printed to (rich): the one
 facade every stage uses.
 
-`bar(enabled)` is a rich `Progress` when enabled and otherwise a quiet stand-in with the
-same methods (`add_task`, `advance`, `update`, `start`, `stop`, a context manager), so
-callers never branch on whether progress is shown.
+`bar(enabled)` is a rich `Progress` when enabled on a terminal, progress lines
+(`LogLines`) when enabled and the output is a log or a pipe, and otherwise a quiet stand-in,
+all with the same methods (`add_task`, `advance`, `update`, `start`, `stop`, a context
+manager), so callers never branch on whether or how progress is shown.
 """
 
 from __future__ import annotations
@@ -54,9 +55,117 @@ class Quiet:
         pass
 
 
-def bar(enabled: bool = True, transient: bool = False) -> Progress | Quiet:
-    """A progress bar when `enabled`, else one that shows nothing."""
-    return progress(transient=transient) if enabled else Quiet()
+class LogLines:
+    """Progress as lines, for output that is not a terminal (a log, a pipe), where a bar
+    draws nothing until it ends: one line of every unfinished task at least every
+    `interval` seconds while started, and a line when a task completes. The same methods
+    as a rich `Progress`."""
+
+    def __init__(self, interval: float | None = None):
+        import threading
+
+        self.interval = LOG_INTERVAL_S if interval is None else interval
+        self._tasks: dict[int, dict] = {}
+        self._lock = threading.Lock()
+        self._stopped = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._t0 = 0.0
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def add_task(self, description: str, total: float | None = None, completed: float = 0,
+                 **kwargs) -> int:  # fmt: skip
+        with self._lock:
+            task = len(self._tasks)
+            self._tasks[task] = {"description": description, "total": total,
+                                 "completed": completed, "said_done": False}  # fmt: skip
+        return task
+
+    def advance(self, task: int, advance: float = 1) -> None:
+        self.update(task, advance=advance)
+
+    def update(self, task: int, *, total=None, completed=None, advance=None, description=None,
+               **kwargs) -> None:  # fmt: skip
+        with self._lock:
+            t = self._tasks[task]
+            for key, value in (("total", total), ("completed", completed),
+                               ("description", description)):  # fmt: skip
+                if value is not None:
+                    t[key] = value
+            if advance is not None:
+                t["completed"] += advance
+            finished = t["total"] is not None and t["completed"] >= t["total"]
+            say = finished and not t["said_done"]
+            t["said_done"] |= finished
+        if say:
+            self._print([t], "done")
+
+    def start(self) -> None:
+        import threading
+        import time
+
+        if self._thread is not None:
+            return
+        self._t0 = time.monotonic()
+        self._stopped.clear()
+        self._thread = threading.Thread(target=self._beat, daemon=True, name="progress-lines")
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is None:
+            return
+        self._stopped.set()
+        self._thread.join()
+        self._thread = None
+
+    def _beat(self) -> None:
+        while not self._stopped.wait(self.interval):
+            with self._lock:
+                running = [dict(t) for t in self._tasks.values() if not t["said_done"]]
+            if running:
+                self._print(running, "")
+
+    def _print(self, tasks: list[dict], state: str) -> None:
+        import sys
+        import time
+
+        elapsed = time.monotonic() - self._t0
+        parts = []
+        for t in tasks[:MAX_TASKS_A_LINE]:
+            done, total = t["completed"], t["total"]
+            count = f"{done:,.0f}" + (f"/{total:,.0f}" if total else "")
+            pct = f" ({100 * done / total:.0f} %)" if total else ""
+            parts.append(f"{t['description']}: {count}{pct}")
+        if len(tasks) > MAX_TASKS_A_LINE:
+            parts.append(f"{len(tasks) - MAX_TASKS_A_LINE} more running")
+        line = f"[{_clock(elapsed)}] " + "; ".join(parts) + (f" {state}" if state else "")
+        print(line, file=sys.stdout, flush=True)
+
+
+LOG_INTERVAL_S = 30.0  # the longest a long stage stays silent in a log
+MAX_TASKS_A_LINE = 4
+
+
+def _clock(seconds: float) -> str:
+    m, s = divmod(int(seconds), 60)
+    return f"{m // 60}:{m % 60:02d}:{s:02d}"
+
+
+def bar(enabled: bool = True, transient: bool = False) -> Progress | Quiet | LogLines:
+    """A progress bar when `enabled` (lines every LOG_INTERVAL_S when the output is not a
+    terminal), else one that shows nothing."""
+    import sys
+
+    if not enabled:
+        return Quiet()
+    if not sys.stdout.isatty():
+        return LogLines()
+    return progress(transient=transient)
 
 
 LOG_WIDTH = 240  # columns of the console when output is not a terminal (a log, a pipe)

@@ -115,17 +115,18 @@ def recorded_key(path: Path) -> str | None:
 
 def _accumulate(ws, recipe, resume, progress, hashes):
     """Build the splits whose dataset is missing or was built from other inputs; record the
-    key in each one built. Returns the splits built."""
+    key in each one built. Returns accumulate's result (`{"splits": {}}`: none built)."""
     from .accumulate import accumulate
 
     keys = {split: split_key(ws, recipe, split, hashes) for split in recipe.splits}
     stale = [s for s in recipe.splits if not resume or recorded_key(ws.dataset(s)) != keys[s]]
     if not ws.odometry.is_file():
         stale = list(recipe.splits)
-    if stale:
-        accumulate(ws, recipe, splits=stale, progress=progress)
-        record_keys(ws, recipe, stale, hashes)
-    return stale
+    if not stale:
+        return {"splits": {}}
+    result = accumulate(ws, recipe, splits=stale, progress=progress)
+    record_keys(ws, recipe, stale, hashes)
+    return result
 
 
 def record_keys(ws, recipe, splits: list[str], hashes: ContentHashes | None = None) -> None:
@@ -302,6 +303,7 @@ class StageResult:
     seconds: float = 0.0
     resumed: bool = False
     splits: list[str] | None = None  # accumulate: the splits it built
+    output: object = None  # what the stage function returned (its command prints it)
 
 
 def run(
@@ -314,9 +316,11 @@ def run(
     only: list[str] | None = None,
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    done: Callable[[StageResult], None] | None = None,
 ) -> list[StageResult]:
     """Run the stages in order, from `start` to `until` (or `only` those named), skipping
-    current ones unless `force`. Returns what happened to each stage."""
+    current ones unless `force`; `done` is called with each stage that ran, as it finishes
+    (`bevbuild run` prints its summary there). Returns what happened to each stage."""
     log = log or (lambda _msg: None)
     stages = _selected(start, until, only)
     hashes = content_hashes(ws)
@@ -331,6 +335,8 @@ def run(
             results.append(StageResult(stage.name, "skipped"))
         else:
             results.append(_run_stage(stage, ws, recipe, force, progress, hashes, log))
+            if done is not None:
+                done(results[-1])
     return results
 
 
@@ -403,7 +409,7 @@ def _run_stage(stage: Stage, ws, recipe, force, progress, hashes, log) -> StageR
     )
     started.unlink(missing_ok=True)
     hashes.save()
-    splits = made if stage.name == "accumulate" else None
+    splits = list(made["splits"]) if stage.name == "accumulate" else None
     built = f" (splits built: {', '.join(splits) or 'none'})" if splits is not None else ""
     log(f"{stage.name}: done in {seconds:.1f} s{built}")
-    return StageResult(stage.name, "ran", seconds, resumed, splits)
+    return StageResult(stage.name, "ran", seconds, resumed, splits, made)

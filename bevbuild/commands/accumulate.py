@@ -7,7 +7,7 @@ from typing import Annotated
 import typer
 
 from ..recipe_docs import help_for
-from . import PipelineOpt, WorkspaceOpt, resolve
+from . import PipelineOpt, WorkspaceOpt, console, resolve
 from ._options import ExecutorOpt, QuietOpt, RayAddressOpt, WorkersOpt, executor_choice
 
 ORDER = 20
@@ -68,5 +68,10 @@ def register(app: typer.Typer) -> None:
             from ..runner import record_keys
 
             record_keys(ws, recipe, list(result["splits"]))
-        total = sum(s["samples"] for s in result["splits"].values())
-        typer.echo(f"{ws.bev}: {total} samples in {len(result['splits'])} split(s)")
+        summary(ws, recipe, result, console())
+
+
+def summary(ws, recipe, result: dict, out) -> None:
+    """What `accumulate` prints after its tables (`bevbuild run` too): the samples built."""
+    total = sum(s["samples"] for s in result["splits"].values())
+    out.print(f"{ws.bev}: {total} samples in {len(result['splits'])} split(s)", markup=False)

@@ -65,8 +65,7 @@ def register(app: typer.Typer) -> None:
           bevbuild benchmark --predictions preds.zarr --samples 8
           bevbuild -w /data/ws -p paper benchmark --device cuda
         """
-        from ..benchmark import benchmark, rich_tables
-        from ..benchmark.predictors import report_name
+        from ..benchmark import benchmark
         from ..lock import hold
 
         ws, recipe = resolve(ctx, workspace, pipeline)
@@ -81,7 +80,14 @@ def register(app: typer.Typer) -> None:
             device=device,
             progress=not quiet,
         )
-        out = console()
-        for table in rich_tables(results):
-            out.print(table)
-        typer.echo(f"wrote {ws.report(report_name(results['model']))}/")
+        summary(ws, recipe, results, console())
+
+
+def summary(ws, recipe, results: dict, out) -> None:
+    """What `benchmark` prints (`bevbuild run` too): the tables, then where the report is."""
+    from ..benchmark import rich_tables
+    from ..benchmark.predictors import report_name
+
+    for table in rich_tables(results):
+        out.print(table)
+    out.print(f"wrote {ws.report(report_name(results['model']))}/", markup=False)

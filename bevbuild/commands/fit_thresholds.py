@@ -56,7 +56,7 @@ def _check_terms(queries: list[str], recipe) -> None:
             raise BevbuildError(
                 f"query {q!r} is not a term of taxonomy {tax.name!r}"
                 + (f" (did you mean {near!r}?)" if near else "")
-                + "; thresholds are fit on the cells of its member classes",
+                + ", so no cell has a membership label for it (see `bevbuild taxonomy show`)",
                 "--queries",
             )
 
@@ -103,5 +103,27 @@ def register(app: typer.Typer) -> None:
             _check_terms(names, recipe)
         hold(ctx, ws, ws.root, ws.figures)  # before the fit, not after it (bevbuild/lock.py)
         result = fit_thresholds(ws, recipe, split=split, queries=names, progress=not quiet)
-        console().print(threshold_table(result))
-        typer.echo(f"wrote {ws.thresholds} and {ws.figures / 'thresholds'}/")
+        summary(ws, recipe, result, console())
+
+
+def summary(ws, recipe, result: dict, out) -> None:
+    """What `fit-thresholds` prints (`bevbuild run` too): the table with each query left
+    unfit and its reason, and a warning on stderr for each the benchmark scores, which it
+    cannot score without τ."""
+    from rich.markup import escape
+
+    from ..progress import warn
+
+    out.print(threshold_table(result))
+    scored = {normalise(q) for q in recipe.benchmark.queries}
+    for q, why in result.get("skipped", {}).items():
+        if normalise(q) in scored:
+            warn(escape(f"{q!r} not fit ({why}); `benchmark` scores it ([benchmark] queries)"
+                        " and stops without its τ"))  # fmt: skip
+    out.print(f"wrote {ws.thresholds} and {ws.figures / 'thresholds'}/", markup=False)
+
+
+def normalise(term: str) -> str:
+    from ..taxonomy import normalise_term
+
+    return normalise_term(term)

@@ -79,10 +79,11 @@ def register(app: typer.Typer) -> None:
             progress=not quiet,
         )
         if is_main_process():  # under torchrun, rank 0 speaks for all
-            _summary(out_dir)
+            summary(ws, recipe, out_dir, console())
 
 
-def _summary(model_dir) -> None:
+def summary(ws, recipe, model_dir, out) -> None:
+    """What `train` prints when it finished (`bevbuild run` too): the model's table."""
     import json
 
     from rich.table import Table
@@ -105,4 +106,4 @@ def _summary(model_dir) -> None:
     rows.append(("model hash", meta["model_hash"]))
     for row in rows:
         table.add_row(*row)
-    console().print(table)
+    out.print(table)
