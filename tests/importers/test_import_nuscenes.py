@@ -228,3 +228,14 @@ def test_meta_records_where_the_scene_came_from(tmp_path):
     scene_token = layout["tables"]["scene"][0]["token"]
     assert meta["import"]["scene_token"] == scene_token
     assert meta["import"]["format"] == "nuscenes"
+
+
+def test_shipped_embeddings_are_the_packaged_models():
+    from bevbuild.taxonomy import embed_texts, load_sentence_model
+
+    tax = Taxonomy.load("nuscenes")
+    assert tax.embedding_model == "all-MiniLM-L6-v2"
+    terms = tax.terms()
+    fresh = embed_texts(terms, st_model=load_sentence_model("all-MiniLM-L6-v2"))
+    shipped = np.stack([tax.term_embedding(t) for t in terms])
+    np.testing.assert_allclose(fresh, shipped, atol=1e-5)
