@@ -41,8 +41,13 @@ def workspace_model(ws, recipe, model: str | None, device: str) -> Scored:
     return Scored(name, predictor, desc, torch.device(predictor.device))
 
 
-def choose(ws, recipe, *, model=None, predictor=None, predictions=None, device="auto") -> Scored:
-    """The predictor `benchmark` scores: a store, a spec, or the workspace's model."""
+def choose(
+    ws, recipe, *, model=None, predictor=None, predictions=None, device="auto", name=None
+) -> Scored:
+    """The predictor `benchmark` scores: a store, a spec, a predictor object (named `name`,
+    default its class's name), or the workspace's model."""
+    if predictor is not None and not isinstance(predictor, str):
+        return scored_object(predictor, name, model=model, predictions=predictions)
     spec = predictor or recipe.benchmark.predictor
     if predictions is not None:
         if predictor is not None:
@@ -64,6 +69,15 @@ def choose(ws, recipe, *, model=None, predictor=None, predictions=None, device="
         raise BevbuildError(f"give --model or a predictor ({spec!r}), not both")
     obj = P.resolve_predictor(spec)
     return Scored(spec, obj, P.describe(obj, spec), P.device_of(obj))
+
+
+def scored_object(predictor, name=None, *, model=None, predictions=None) -> Scored:
+    """A predictor object (or a class or factory returning one), scored as a spec's would be."""
+    if model is not None or predictions is not None:
+        raise BevbuildError("give a predictor object alone, not with a model or predictions")
+    label = name or getattr(predictor, "__name__", None) or type(predictor).__name__
+    obj = P._instantiate(predictor, label)  # the checks a spec's object gets
+    return Scored(label, obj, P.describe(obj, label), P.device_of(obj))
 
 
 def check_fits(scored: Scored, reader: SplitReader, f: int) -> None:

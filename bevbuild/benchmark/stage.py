@@ -2,7 +2,7 @@
 
 Reads the thresholds (one checked reader), scores one predictor (the workspace's trained
 model, `--predictor SPEC` or a `--predictions` store) beside the baselines on every evaluation
-split under protocol `bevbuild-benchmark/2`, and writes WORKSPACE/reports/<name>/.
+split under protocol `bevbuild-benchmark/3`, and writes WORKSPACE/reports/<name>/.
 """
 
 from __future__ import annotations
@@ -25,13 +25,19 @@ def benchmark(
     *,
     samples: int | None = None,
     model: str | None = None,
-    predictor: str | None = None,
+    predictor: str | object | None = None,
     predictions: str | Path | None = None,
     progress: bool = True,
     device: str = "auto",
+    splits: list[str] | None = None,
+    name: str | None = None,
+    report: bool = True,
 ) -> dict:
-    """Score one predictor and the baselines on every evaluation split (protocol 2); write
-    ws.report(<name>) and return results.json."""
+    """Score one predictor and the baselines on every evaluation split (protocol 2), or on
+    `splits`; write ws.report(<name>) unless `report` is False, and return results.json.
+
+    `predictor` is a spec (`--predictor`) or a predictor object, scored as `name` (default
+    its class's name)."""
     from ..progress import bar as progress_bar
 
     cfg = recipe.benchmark
@@ -40,7 +46,9 @@ def benchmark(
         raise BevbuildError("--samples must be at least 1")
     inputs = read_inputs(ws, recipe, list(cfg.queries))
     scored = choose(ws, recipe, model=model, predictor=predictor, predictions=predictions,
-                    device=device)  # fmt: skip
+                    device=device, name=name)  # fmt: skip
+    if splits is not None:
+        inputs.splits = chosen_splits(inputs.splits, splits)
     if scored.store is not None:  # a store is scored on the evaluation splits it holds
         inputs.splits = scored.store.scored_splits(inputs.splits)
     results = new_results(recipe, samples, scored, inputs)
@@ -53,7 +61,21 @@ def benchmark(
             record_split(results, split, reader, score)
             figures[split] = score.examples
             table = reader.embedding_table
-    unconditional = unconditional_maps(scored, cfg, recipe.seed)
-    report = ws.report(report_name(scored.name))
-    write_report(report, recipe, results, inputs, figures, table, unconditional)
+    if report:
+        unconditional = unconditional_maps(scored, cfg, recipe.seed)
+        folder = ws.report(report_name(scored.name))
+        write_report(folder, recipe, results, inputs, figures, table, unconditional)
     return results
+
+
+def chosen_splits(available: dict[str, Path], names: list[str]) -> dict[str, Path]:
+    """The evaluation splits of `available` named in `names`, in the recipe's order."""
+    if isinstance(names, str):
+        names = [names]
+    unknown = [s for s in names if s not in available]
+    if unknown or not names:
+        raise BevbuildError(
+            f"split {unknown[0] if unknown else ''!r} is not an evaluation split of the recipe"
+            f" ({', '.join(available)})"
+        )
+    return {s: path for s, path in available.items() if s in names}

@@ -1,5 +1,6 @@
-"""The training data: a torch Dataset over a `bevbuild-bev/1` store, the checks that it fits
-a config, the class weights counted on it, and the order it is read in.
+"""The training data: the model's view of the public torch Dataset (`bevbuild.TorchDataset`,
+the maps alone), the checks that it fits a config, the class weights counted on it, and the
+order it is read in.
 
 The store format itself (torch-free) is `bevbuild/dataset.py`.
 """
@@ -12,85 +13,25 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
 
-from ..cell_embedding import counts_to_embedding, gram, l2_normalise, normalised_counts
-from ..dataset import MODES, BevStore, downsample_sum, open_dataset
+from ..dataset import open_dataset
 from ..errors import BevbuildError
 from ..hashing import short_hash
+from ..torch_dataset import TorchDataset
 from .config import ModelConfig
 from .device import one_thread_worker
 
 
-class BevDataset(Dataset):
-    """A torch Dataset over a `bevbuild-bev/1` store: `ds[i] -> (present, future)` float32.
-
-    - mode "dense": (D, H/f, W/f) = normalise(counts @ E) per cell, zero where unobserved.
-    - mode "counts": (C, H/f, W/f) = counts / |counts @ E| per cell (zero where
-      unobserved), so einsum("chw,cd->dhw", x, E) is the dense map exactly.
-    - downsample f: counts (or embeddings, for a dense store) summed over f x f blocks
-      before normalising.
-    The store is opened lazily in each process, so DataLoader workers can fork or spawn.
-    `stored_maps(i)` and `convert(m)` are the two halves of `ds[i]` (reading, and the
-    per-cell conversion of one map).
-    """
+class BevDataset(TorchDataset):
+    """The training data: `ds[i] -> (present, future)` float32 of `bevbuild.TorchDataset`
+    (mode "dense": (D, H/f, W/f) embeddings; "counts": (C, H/f, W/f) counts / |counts @ E|),
+    the maps alone, since the trainer needs nothing else of a record."""
 
     def __init__(self, path: str | Path, downsample: int = 1, mode: str = "dense"):
-        self.path = Path(path)
-        store = open_dataset(self.path)
-        if mode not in MODES:
-            raise BevbuildError(f"mode must be one of {MODES}, got {mode!r}", self.path)
-        if mode == "counts" and store.mode != "counts":
-            raise BevbuildError(
-                "counts mode needs a counts dataset (this one is open-vocabulary)", self.path
-            )
-        grid = store.grid_size
-        if downsample < 1 or grid % downsample:
-            raise BevbuildError(
-                f"downsample {downsample} does not divide the grid size {grid}", self.path
-            )
-        self.mode = mode
-        self.downsample = int(downsample)
-        self.attrs = store.attrs
-        self._table = store.embedding_table.astype(np.float32)
-        self._gram = gram(self._table)
-        self.embedding_table = torch.from_numpy(self._table.copy())
-        self.dim = int(self._table.shape[1])
-        self.num_classes = int(self._table.shape[0])
-        self.grid_size = grid // self.downsample
-        self._len = len(store)
-        self._store: BevStore | None = None
-
-    def __len__(self) -> int:
-        return self._len
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_store"] = None
-        return state
-
-    def stored_maps(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        """(present, future) of sample i as float32 (H/f, W/f, K), summed over f x f blocks."""
-        if self._store is None:
-            self._store = open_dataset(self.path)
-        store = self._store
-        raw = store.raw_maps(i)
-        return tuple(downsample_sum(m.astype(np.float32), self.downsample) for m in raw)
-
-    def convert(self, m: np.ndarray) -> np.ndarray:
-        """One map of `stored_maps` as the model reads it: (K, H/f, W/f) of this mode."""
-        if self.mode == "counts":
-            out = normalised_counts(m, self._gram)  # the D-dim map is never formed
-        elif self.attrs.get("mode") == "counts":
-            out = counts_to_embedding(m, self._table)
-        else:
-            out = l2_normalise(m)
-        return np.ascontiguousarray(out.transpose(2, 0, 1))
+        super().__init__(path, mode=mode, downsample=downsample)
 
     def __getitem__(self, i: int):
-        if not -self._len <= i < self._len:
-            raise IndexError(i)
-        present, future = self.stored_maps(int(i))
+        present, future = self.stored_maps(self.sample_id(i))
         return (
             torch.from_numpy(self.convert(present)),
             torch.from_numpy(self.convert(future)),
