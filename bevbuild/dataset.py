@@ -16,8 +16,11 @@ Attributes: `format`, `mode` ("counts" | "dense"), `grid_size`, `resolution_m`, 
 The cell embedding of a counts store is the paper's normalised mean of its points' h*:
 normalise(counts @ E). docs/formats.md is the full description.
 
-A format, so no torch here: the torch Dataset the model trains on is
-`bevbuild.model.data.BevDataset`.
+Every array carries dimension names and attributes (units, the augmentation's column names:
+`map_meta`, `SAMPLE_ARRAY_META`), so `xarray.open_zarr` reads a store as one Dataset.
+
+A format, so no torch here: the torch Dataset is `bevbuild.torch_dataset.TorchDataset`
+(`bevbuild.TorchDataset`), the public reader `bevbuild.records` (`bevbuild.open_dataset`).
 """
 
 from __future__ import annotations
@@ -40,6 +43,39 @@ SAMPLE_ARRAYS = {
     "augmentation": ("float32", (6,)),
     "copy": ("int16", ()),
 }
+AUGMENTATION_COLUMNS = ["rotation_rad", "tx_m", "ty_m", "zoom", "warp_x", "warp_y"]
+# What each array is, in its own zarr.json: dimension names (one name, one length, across the
+# group, so xarray.open_zarr reads it as one Dataset) and attributes (units, column names).
+SAMPLE_ARRAY_META = {
+    "sequence_index": (("sample",), {"description": "index into the attribute 'sequences'"}),
+    "frame": (("sample",), {"description": "the present frame's id in its sequence's log"}),
+    "pose": (
+        ("sample", "pose_row", "pose_col"),
+        {"description": "present sensor pose, sensor to world, row-major 4x4", "units": "m"},
+    ),
+    "augmentation": (
+        ("sample", "augmentation_param"),
+        {
+            "description": "the transform of an augmented copy; [0, 0, 0, 1, 0, 0] = none",
+            "columns": AUGMENTATION_COLUMNS,
+            "column_units": ["rad", "m", "m", "1", "m", "m"],
+        },
+    ),
+    "copy": (("sample",), {"description": "0: the original sample; 1..K: its augmented copies"}),
+}
+
+
+def map_meta(mode: str, name: str) -> tuple[tuple[str, ...], dict]:
+    """The dimension names and attributes of a map array (`present`, `future` or their dense
+    `_emb` twins) of a store of `mode`."""
+    what = "x (past to present)" if name.startswith("present") else "x* (past to future)"
+    if mode == "counts":
+        attrs = {"description": f"{what}: points per cell and class", "units": "points"}
+        return ("sample", "row", "col", "class"), attrs
+    attrs = {"description": f"{what}: unit cell embeddings, zero where unobserved", "units": "1"}
+    return ("sample", "row", "col", "dim"), attrs
+
+
 REQUIRED_ATTRS = {
     "format": str,
     "mode": str,
@@ -96,11 +132,25 @@ def create_store(
             compressors=ZstdCodec(level=3),
             fill_value=0,
             chunk_key_encoding={"name": "default", "separator": "."},  # one file per sample
-            dimension_names=("sample", "row", "col", "class" if mode == "counts" else "dim"),
+            dimension_names=map_meta(mode, name)[0],
+            attributes=map_meta(mode, name)[1],
         )
-    group.create_array("embedding_table", data=np.asarray(embedding_table, np.float32))
+    group.create_array(
+        "embedding_table",
+        data=np.asarray(embedding_table, np.float32),
+        dimension_names=("class", "dim"),
+        attributes={"description": "the class embeddings h*, rows in class_names order"},
+    )
     for name, (dt, shape) in SAMPLE_ARRAYS.items():
-        group.create_array(name, shape=(n, *shape), dtype=dt, chunks=(max(n, 1), *shape))
+        dims, meta = SAMPLE_ARRAY_META[name]
+        group.create_array(
+            name,
+            shape=(n, *shape),
+            dtype=dt,
+            chunks=(max(n, 1), *shape),
+            dimension_names=dims,
+            attributes=meta,
+        )
     group.attrs.update({"format": FORMAT, "mode": mode, "grid_size": grid, **attrs})
     return group
 

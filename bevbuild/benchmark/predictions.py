@@ -126,11 +126,20 @@ def export_inputs(
             }
         )
         present = root.create_array(
-            "present", shape=(len(ids), g_, g_, d), chunks=(1, g_, g_, d), dtype="float16"
+            "present",
+            shape=(len(ids), g_, g_, d),
+            chunks=(1, g_, g_, d),
+            dtype="float16",
+            dimension_names=("sample", "row", "col", "dim"),
+            attributes={"description": "x: unit cell embeddings, zero where unobserved"},
         )
-        root.create_array("sample_id", shape=(len(ids),), dtype="int64")[...] = np.asarray(
-            ids, np.int64
-        )
+        root.create_array(
+            "sample_id",
+            shape=(len(ids),),
+            dtype="int64",
+            dimension_names=("sample",),
+            attributes={"description": "the sample's index in the split's dataset"},
+        )[...] = np.asarray(ids, np.int64)
         from ..progress import bar as progress_bar
 
         with progress_bar(progress, transient=True) as bar:
