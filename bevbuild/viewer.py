@@ -136,24 +136,75 @@ def draw_maps(predictor, present: np.ndarray, n: int) -> np.ndarray:
     return draws.numpy().transpose(0, 2, 3, 1)
 
 
-def record_dataset(rec, store, tax, indices, predictor=None, draws: int = 0) -> int:
-    """Samples `indices` of `store` (a BevStore) into `rec`: x, x* and `draws` draws of
-    `predictor` as class images; returns the samples logged."""
+def record_dataset(
+    rec, store, tax, indices, predictor=None, draws: int = 0, root: str = "bev"
+) -> int:
+    """Samples `indices` of `store` (a BevStore) into `rec` under `root`: x, x* and `draws`
+    draws of `predictor` as class images; returns the samples logged."""
     rr = rerun()
     counts = store.attrs.get("mode", "counts") == "counts"
-    rec.log("bev", legend(tax), static=True)
+    rec.log(root, legend(tax), static=True)
     for i in indices:
         info = store.sample_info(i)
         rec.set_time("sample", sequence=int(i))
         raw_present, raw_future = store.counts(i) if counts else store.embeddings(i)
-        rec.log("bev/x", rr.SegmentationImage(class_image(raw_present, tax, counts)))
-        rec.log("bev/x_star", rr.SegmentationImage(class_image(raw_future, tax, counts)))
-        rec.log("bev/info", rr.TextDocument(f"{info['sequence']} frame {info['frame']}"))
+        rec.log(f"{root}/x", rr.SegmentationImage(class_image(raw_present, tax, counts)))
+        rec.log(f"{root}/x_star", rr.SegmentationImage(class_image(raw_future, tax, counts)))
+        rec.log(f"{root}/info", rr.TextDocument(f"{info['sequence']} frame {info['frame']}"))
         if predictor is not None and draws:
             present, _ = store.embeddings(i)
             for k, draw in enumerate(draw_maps(predictor, present, draws)):
-                rec.log(f"bev/draws/{k}", rr.SegmentationImage(class_image(draw, tax, False)))
+                image = rr.SegmentationImage(class_image(draw, tax, False))
+                rec.log(f"{root}/draws/{k}", image)
     return len(indices)
+
+
+def predictor_of(spec: str, ws):
+    """A benchmark predictor by spec, or a trained model's folder (models/NAME)."""
+    path = Path(spec)
+    if not path.is_dir() and (ws.root / spec).is_dir():
+        path = ws.root / spec
+    if path.is_dir() and ":" not in spec:
+        from .model.predictor import HVAEPredictor, load_predictor
+
+        return HVAEPredictor(load_predictor(path))
+    from .benchmark.predictors import resolve_predictor
+
+    return resolve_predictor(spec)
+
+
+def record_report(rec, report: Path, ws) -> int:
+    """A benchmark report's samples into `rec`: per scored split (`bev/<split>`), the samples
+    it scored, x, x* and as many fresh draws of its predictor as it drew (a report keeps its
+    scores, not its draws: a sampling model draws anew). Returns the samples logged."""
+    import json
+
+    from .benchmark.split import SplitReader, scored_indices
+    from .dataset import open_dataset
+    from .recipe import load_recipe
+    from .sample_figure import dataset_taxonomy
+
+    path = report / "results.json"
+    try:
+        results = json.loads(path.read_text())
+        described, splits, draws = results["predictor"], results["splits"], results["samples"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BevbuildError(f"not a benchmark report's results.json ({exc})", path) from None
+    recipe = load_recipe(report / "recipe.toml")
+    identity = described.get("identity") or {}
+    if identity.get("kind") == "bevbuild-hvae":
+        predictor = predictor_of(str(ws.model(identity["model"])), ws)
+    else:
+        predictor = predictor_of(str(described["name"]), ws)
+    logged = 0
+    for split in splits:
+        store = open_dataset(ws.dataset(split))
+        tax = dataset_taxonomy(store)
+        if tax is None:
+            raise BevbuildError(f"taxonomy {store.attrs.get('taxonomy')!r} is not installed", path)
+        indices = scored_indices(split, SplitReader(ws.dataset(split)), recipe)
+        logged += record_dataset(rec, store, tax, indices, predictor, draws, f"bev/{split}")
+    return logged
 
 
 def estimated_poses(log_path: Path, method: str, tax) -> np.ndarray:

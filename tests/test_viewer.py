@@ -93,3 +93,30 @@ def test_view_of_something_else_is_a_one_line_error(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and err.startswith("error: ")
+
+
+def test_a_report_recording_holds_the_samples_it_scored_with_its_predictors_draws(tmp_path, capsys):
+    from fixtures.bench import bench_make_workspace, bench_recipe
+
+    from bevbuild.benchmark import benchmark
+    from bevbuild.dataset import open_dataset
+    from bevbuild.thresholds import fit_thresholds
+
+    ws = bench_make_workspace(tmp_path / "ws", train=6, evaluation=3, grid=16)
+    recipe = bench_recipe(benchmark={"samples": 2, "figures": 0})
+    fit_thresholds(ws, recipe, progress=False)
+    benchmark(ws, recipe, predictor="jitter", progress=False)
+    out = tmp_path / "report.rrd"
+    rc = main(["view", str(ws.report("jitter")), "--save", str(out)])
+    assert rc == 0, capsys.readouterr().err
+
+    entities = _entities(out)
+    store = open_dataset(ws.dataset("urban"))
+    assert _rows(entities["/bev/urban/x"], "sample") == [0, 1, 2]
+    for k in (0, 1):  # as many draws as the report drew
+        assert _rows(entities[f"/bev/urban/draws/{k}"], "sample") == [0, 1, 2]
+    assert "/bev/urban/draws/2" not in entities
+    counts = store.counts(1)[1]
+    expected = np.where(counts.sum(-1) > 0, counts.argmax(-1), 29).astype(np.uint16)
+    got = np.array(_rows(entities["/bev/urban/x_star"], "SegmentationImage:buffer")[1], np.uint8)
+    np.testing.assert_array_equal(got.view(np.uint16).reshape(16, 16), expected)

@@ -18,7 +18,10 @@ def register(app: typer.Typer) -> None:
         ctx: typer.Context,
         target: Annotated[
             Path,
-            typer.Argument(help="A log (workspace/logs/NAME) or a dataset (workspace/bev/S.zarr)."),
+            typer.Argument(
+                help="A log (workspace/logs/NAME), a dataset (workspace/bev/S.zarr) or a "
+                "report (workspace/reports/NAME)."
+            ),
         ],
         save: Annotated[
             Path | None,
@@ -51,12 +54,13 @@ def register(app: typer.Typer) -> None:
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
-        """Look at a log or a dataset in the rerun viewer (the optional extra `view`).
+        """Look at a log, a dataset or a report in the rerun viewer (the extra `view`).
 
         A log: every sweep's points in the world, coloured by class, over time, with the
         sensor's pose and its trajectory (ground truth, and with [bold]--poses[/bold] the
         accumulate stage's odometry estimate). A dataset: x and x* of each sample as class
         images (and with [bold]--predictor[/bold] its draws), with the taxonomy's legend.
+        A report: the samples it scored, with as many draws of its predictor.
         [bold]--save FILE.rrd[/bold] writes a recording without a display (open it later
         with `rerun FILE.rrd`); otherwise a viewer is spawned. docs/viewing.md.
 
@@ -66,6 +70,7 @@ def register(app: typer.Typer) -> None:
           bevbuild view workspace/logs/town-a --poses kiss-icp --save town-a.rrd
           bevbuild view workspace/bev/urban.zarr --samples 0,10,20 --predictor nearest
           bevbuild view workspace/bev/urban.zarr --predictor workspace/models/hvae -n 8
+          bevbuild view workspace/reports/hvae --save report.rrd
         """
         from .. import viewer
         from ..errors import BevbuildError
@@ -89,6 +94,14 @@ def register(app: typer.Typer) -> None:
             rec = viewer.open_recording(save, log.sequence)
             n = viewer.record_log(rec, log, tax, every=every, estimate=estimate)
             what = f"{n} sweeps of {log.sequence}"
+        elif (target / "results.json").is_file():
+            from ..workspace import Workspace
+
+            if target.resolve().parent.name == "reports":  # the report's own workspace
+                ws = Workspace(target.resolve().parent.parent)
+            rec = viewer.open_recording(save, target.name)
+            n = viewer.record_report(rec, target, ws)
+            what = f"{n} samples of report {target.name}"
         else:
             from ..dataset import open_dataset
             from ..sample_figure import dataset_taxonomy
@@ -100,7 +113,7 @@ def register(app: typer.Typer) -> None:
                     f"taxonomy {store.attrs.get('taxonomy')!r} is not installed", target
                 )
             indices = _indices(samples, len(store), target)
-            model = _predictor(predictor, ws) if predictor else None
+            model = viewer.predictor_of(predictor, ws) if predictor else None
             rec = viewer.open_recording(save, target.stem)
             n = viewer.record_dataset(rec, store, tax, indices, model, draws if model else 0)
             what = f"{n} samples of {target.name}"
@@ -125,17 +138,3 @@ def _indices(text: str | None, size: int, where: Path) -> list[int]:
         if not 0 <= i < size:
             raise BevbuildError(f"sample {i} out of range (the dataset has {size})", where)
     return out
-
-
-def _predictor(spec: str, ws):
-    """A benchmark predictor by spec, or a trained model's folder (models/NAME)."""
-    path = Path(spec)
-    if not path.is_dir() and (ws.root / spec).is_dir():
-        path = ws.root / spec
-    if path.is_dir() and ":" not in spec:
-        from ..model.predictor import HVAEPredictor, load_predictor
-
-        return HVAEPredictor(load_predictor(path))
-    from ..benchmark.predictors import resolve_predictor
-
-    return resolve_predictor(spec)
