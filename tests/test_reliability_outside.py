@@ -276,3 +276,99 @@ def test_a_dataset_chunk_that_is_a_device_is_refused_unread(outside_ws, tmp_path
     assert len(err.strip().splitlines()) == 1
     assert "array 'future': chunk c.1.0.0.0 is not a regular file (a device" in err
     assert "chunk c.1.0.0.0 is not a regular file" in _capped(["validate", str(store)])
+
+
+# ---- predictors from outside: what they do besides sample() --------------------------------
+
+FAULTY_MODULE = """
+import torch
+
+
+class Good:
+    deterministic = True
+
+    def sample(self, x, n):
+        return x[:, None].repeat(1, n, 1, 1, 1)
+
+
+class IdentityRaises(Good):
+    def identity(self):
+        raise RuntimeError("no version file")
+
+
+class IdentityNotJson(Good):
+    def identity(self):
+        return {"weights": torch.ones(2)}
+
+
+class UnconditionalRaises(Good):
+    def unconditional(self, n, temperature):
+        raise ValueError("no prior in this model")
+
+
+class UnconditionalNaN(Good):
+    def unconditional(self, n, temperature):
+        return torch.full((n, 384, 16, 16), float("nan"))
+
+
+class DeviceRaises(Good):
+    @property
+    def device(self):
+        raise OSError("device lost")
+
+
+class NoSuchDevice(Good):
+    device = "nosuchdevice:3"
+
+
+class MissingCuda(Good):
+    device = "cuda:63"
+"""
+
+# predictor -> what the one line says after `predictor 'faulty:<name>': `
+FAULTS = {
+    "IdentityRaises": "identity() failed (RuntimeError: no version file)",
+    "IdentityNotJson": "identity() returned what results.json cannot hold",
+    "UnconditionalRaises": "unconditional(8, 0.8) failed (ValueError: no prior in this model)",
+    "UnconditionalNaN": "unconditional(8, 0.8) returned values that are not finite",
+    "DeviceRaises": "reading .device failed (OSError: device lost)",
+    "NoSuchDevice": "device 'nosuchdevice:3' is not usable here",
+    "MissingCuda": "device 'cuda:63' is not usable here",
+}
+
+
+# evaluation.unconditional_maps is to call predictors.unconditional_of (which checks them)
+_NEEDS_EVALUATION = pytest.mark.xfail(
+    strict=True, reason="benchmark.evaluation.unconditional_maps does not call unconditional_of"
+)
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        pytest.param(n, marks=_NEEDS_EVALUATION) if n.startswith("Unconditional") else n
+        for n in FAULTS
+    ],
+)
+def test_a_predictor_failing_outside_sample_is_one_line_naming_it(
+    outside_ws, tmp_path, monkeypatch, capsys, name
+):
+    """identity(), unconditional() and device raised tracebacks (identity's and
+    unconditional's only after every split was scored); now one line, no report written."""
+    from fixtures.bench import bench_copy_workspace
+
+    src, _ = outside_ws
+    ws = bench_copy_workspace(src, tmp_path / "ws")
+    folder = tmp_path / "thirdparty"
+    folder.mkdir()
+    (folder / "faulty.py").write_text(FAULTY_MODULE)
+    monkeypatch.syspath_prepend(str(folder))
+    bench_recipe(benchmark={"samples": 2, "figures": 1}).write_resolved(tmp_path)
+    args = ["-w", str(ws.root), "-p", str(tmp_path / "recipe.toml"), "benchmark", "-q"]
+    assert main([*args, "--predictor", "faulty:Good"]) == 0
+    capsys.readouterr()
+    line = _one_line(capsys, main([*args, "--predictor", f"faulty:{name}"]))
+    assert line == f"error: predictor 'faulty:{name}': {FAULTS[name]}" or (
+        line.startswith(f"error: predictor 'faulty:{name}': {FAULTS[name]}")
+    ), line
+    assert not (ws.root / "reports" / f"faulty-{name}").exists()

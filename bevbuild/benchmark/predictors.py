@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import json
 import sys
 from pathlib import Path
 
 from ..errors import BevbuildError
+from ..store_reads import one_line
 
 ENTRY_POINT_GROUP = "bevbuild.predictors"
 BASELINES = ("present", "nearest", "jitter")
@@ -60,9 +62,11 @@ def _instantiate(obj, spec: str):
         raise BevbuildError(
             f"predictor {spec!r} has no sample(x, n) method (docs/benchmarking-your-model.md)"
         )
-    downsample = getattr(obj, "downsample", 1)
+    downsample = _attr(obj, "downsample", spec, 1)
     if not isinstance(downsample, int) or isinstance(downsample, bool) or downsample < 1:
         raise BevbuildError(f"predictor {spec!r}: downsample must be a positive int")
+    _attr(obj, "deterministic", spec)
+    device_of(obj, spec)  # (a device property that raises, or no such device: said here)
     return obj
 
 
@@ -103,33 +107,104 @@ def resolve_predictor(spec: str):
     return _instantiate(obj, spec)
 
 
+def _attr(predictor, attr: str, name: str, default=None):
+    """`predictor.attr`; a property that raises is one line naming the predictor."""
+    try:
+        return getattr(predictor, attr, default)
+    except Exception as exc:  # a third party's property: any failure is theirs
+        raise BevbuildError(
+            f"predictor {name!r}: reading .{attr} failed ({one_line(exc)})"
+        ) from None
+
+
+def _call(name: str, what: str, fn, *args):
+    """fn(*args), a third party's method: any failure is one line naming the predictor."""
+    try:
+        return fn(*args)
+    except BevbuildError:
+        raise
+    except Exception as exc:  # a third party's code: any failure is theirs
+        raise BevbuildError(f"predictor {name!r}: {what} failed ({one_line(exc)})") from None
+
+
 def describe(predictor, name: str) -> dict:
-    """What results.json records of a predictor."""
-    identity = getattr(predictor, "identity", None)
+    """What results.json records of a predictor; `identity()` is called here, before any
+    scoring, and must give a dict of JSON values (results.json records it)."""
+    identity = _attr(predictor, "identity", name)
     out = {
         "name": name,
         "class": f"{type(predictor).__module__}.{type(predictor).__qualname__}",
-        "downsample": downsample_of(predictor),
-        "deterministic": is_deterministic(predictor),
+        "downsample": downsample_of(predictor, name),
+        "deterministic": is_deterministic(predictor, name),
     }
     if callable(identity):
-        out["identity"] = identity()
+        value = _call(name, "identity()", identity)
+        try:
+            json.dumps(value, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            raise BevbuildError(
+                f"predictor {name!r}: identity() returned what results.json cannot hold"
+                f" ({one_line(exc)}); return a dict of JSON values"
+            ) from None
+        if not isinstance(value, dict):
+            raise BevbuildError(
+                f"predictor {name!r}: identity() returned {type(value).__name__}, not a dict"
+            )
+        out["identity"] = value
     return out
 
 
-def downsample_of(predictor) -> int:
-    return int(getattr(predictor, "downsample", 1))
+def downsample_of(predictor, name: str | None = None) -> int:
+    return int(_attr(predictor, "downsample", name or type(predictor).__qualname__, 1))
 
 
-def is_deterministic(predictor) -> bool:
-    return bool(getattr(predictor, "deterministic", False))
+def is_deterministic(predictor, name: str | None = None) -> bool:
+    return bool(_attr(predictor, "deterministic", name or type(predictor).__qualname__, False))
 
 
-def device_of(predictor):
+def device_of(predictor, name: str | None = None):
+    """Where the predictor's x is put: its `device` (default the CPU), checked to be one this
+    machine has (a tensor is made there), so a wrong device is one line before any scoring."""
     import torch
 
-    dev = getattr(predictor, "device", None)
-    return torch.device(dev) if dev is not None else torch.device("cpu")
+    name = name or type(predictor).__qualname__
+    dev = _attr(predictor, "device", name)
+    if dev is None:
+        return torch.device("cpu")
+    try:
+        device = torch.device(dev)
+        torch.empty(1, device=device)
+    except Exception as exc:  # torch raises RuntimeError, AssertionError, TypeError, ...
+        raise BevbuildError(
+            f"predictor {name!r}: device {str(dev)!r} is not usable here ({one_line(exc)})"
+        ) from None
+    return device
+
+
+def unconditional_of(predictor, name: str, n: int, temperature: float):
+    """The predictor's optional `unconditional(n, temperature)` maps for the report's Figure
+    6 as (n, D, H, W) float32 on the CPU, checked (a tensor of that shape, finite); None when
+    it has none. A failure is one line naming the predictor, not a traceback after scoring."""
+    import torch
+
+    draw = _attr(predictor, "unconditional", name)
+    if not callable(draw):
+        return None
+    maps = _call(name, f"unconditional({n}, {temperature})", draw, n, temperature)
+    shape = tuple(maps.shape) if isinstance(maps, torch.Tensor) else None
+    if shape is None or len(shape) != 4 or shape[0] != n:
+        got = f"shape {shape}" if shape is not None else type(maps).__name__
+        raise BevbuildError(
+            f"predictor {name!r}: unconditional({n}, {temperature}) returned {got},"
+            f" expected a tensor ({n}, D, H, W)"
+        )
+    maps = maps.detach().float().cpu()
+    if not torch.isfinite(maps).all():
+        raise BevbuildError(
+            f"predictor {name!r}: unconditional({n}, {temperature}) returned values that"
+            " are not finite (NaN or inf)"
+        )
+    return maps
 
 
 def report_name(spec: str) -> str:
