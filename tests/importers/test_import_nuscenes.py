@@ -14,6 +14,7 @@ from fixtures.importing import (
     write_nuscenes_layout,
 )
 
+from bevbuild.cli import main
 from bevbuild.importers import import_logs, import_tree
 from bevbuild.logs import LogReader, LogWriter, validate_log
 from bevbuild.recipe import load_recipe, parse_recipe
@@ -36,6 +37,7 @@ def test_every_scene_becomes_a_log_of_its_labelled_key_frames(tmp_path):
     assert [s["sequence"] for s in result["sequences"]] == ["scene-0001", "scene-0002"]
     for name, scene in layout["scenes"].items():
         assert validate_log(ws.log(name)) == []
+        assert main(["validate", str(ws.log(name))]) == 0
         log = LogReader(ws.log(name))
         assert log.meta["source"] == "nuscenes" and log.meta["taxonomy"] == "nuscenes"
         assert log.meta["import"]["version"] == "v1.0-mini"
