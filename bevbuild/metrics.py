@@ -227,11 +227,12 @@ def calibration_counts(
     """Σ (p − y)² (Q,) and per bin [cells, Σ p, Σ y] (Q, 3, bins + 1) over the mask's cells:
     p (Q, H, W) float in [0, 1], target (Q, H, W) bool, mask (H, W) bool."""
     q = p.shape[0]
+    # Bins are decided in p's own dtype, as torchmetrics does (edges of p's dtype).
+    edges = torch.linspace(0, 1, bins + 1, dtype=p.dtype, device=p.device)
+    index = (torch.bucketize(p[:, mask], edges, right=True) - 1).clamp(0, bins)
     pm = p[:, mask].double()  # (Q, cells)
     ym = target[:, mask].double()
     brier = ((pm - ym) ** 2).sum(dim=-1)
-    edges = torch.linspace(0, 1, bins + 1, dtype=torch.float64, device=pm.device)
-    index = (torch.bucketize(pm, edges, right=True) - 1).clamp(0, bins)
     flat = (index + torch.arange(q, device=pm.device)[:, None] * (bins + 1)).reshape(-1)
     size = q * (bins + 1)
     out = torch.stack(

@@ -198,3 +198,73 @@ def test_best_of_n_values():
     assert best_of_n_values(32) == [1, 2, 4, 8, 16, 32]
     assert best_of_n_values(1) == [1]
     assert best_of_n_values(6) == [1, 2, 4, 6]
+
+
+# ---- protocol 3: the set of draws ---------------------------------------------------------------
+
+
+def _set_distance_reference(a, b, m):
+    union = ((a | b) & m).sum().item()
+    return 0.0 if union == 0 else 1.0 - (a & b & m).sum().item() / union
+
+
+def test_pair_diversity_is_the_mean_over_pairs_of_one_minus_iou():
+    from bevbuild.metrics import pair_counts, pair_diversity
+
+    pred, _, mask = _random_case(11, b=1, n=7, q=3)
+    pred, mask = pred[0], mask[0]
+    pred[:, 2] = False  # a query no draw has: every pair counts 0
+    got = pair_diversity(*pair_counts(pred, mask))
+    for k in range(3):
+        pairs = [(i, j) for i in range(7) for j in range(i + 1, 7)]
+        want = sum(_set_distance_reference(pred[i, k], pred[j, k], mask) for i, j in pairs)
+        assert got[k].item() == pytest.approx(want / len(pairs), abs=1e-12)
+    assert got[2] == 0
+    assert pair_diversity(*pair_counts(pred[:1], mask)).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_calibration_equals_scikit_learn_and_torchmetrics_with_p_on_the_bin_edges():
+    from sklearn.metrics import brier_score_loss
+    from torchmetrics.classification import BinaryCalibrationError
+
+    from bevbuild.metrics import calibration_counts, expected_calibration_error
+
+    g = torch.Generator().manual_seed(5)
+    draws = torch.rand(10, 2, 20, 20, generator=g) < 0.45  # p = k / 10: every edge is hit
+    target = torch.rand(2, 20, 20, generator=g) < 0.5
+    mask = torch.rand(20, 20, generator=g) < 0.8
+    p = draws.float().mean(dim=0)
+    brier, bins = calibration_counts(p, target, mask)
+    ece = expected_calibration_error(bins)
+    cells = int(mask.sum())
+    for k in range(2):
+        pk, yk = p[k][mask], target[k][mask].int()
+        assert brier[k].item() / cells == pytest.approx(brier_score_loss(yk, pk), abs=1e-12)
+        want = BinaryCalibrationError(n_bins=10, norm="l1")(pk, yk).item()
+        assert ece[k].item() == pytest.approx(want, abs=1e-6)
+
+
+def test_sample_set_known_values():
+    """N identical draws: diversity 0 and GED = 2·error; draws equal to the truth: 0
+    everywhere, E[draw] 100 with sd 0."""
+    from bevbuild.metrics import SampleSet, range_bands
+
+    pred, target, mask = _random_case(2, b=3, n=1, q=2, h=8, w=8)
+    unobs = mask & (torch.rand(3, 8, 8, generator=torch.Generator().manual_seed(1)) < 0.5)
+    bands = range_bands(8, 4.0)
+    for draws_of in (lambda s: pred[s, 0].expand(4, -1, -1, -1), lambda s: target[s][None]):
+        iou, sset = BestOfNIoU([1, 2, 4], 2), SampleSet(2, bands)
+        for s in range(3):
+            d = draws_of(s).expand(4, -1, -1, -1)
+            masks = {"all": mask[s], "unobs": unobs[s]}
+            iou.update(d[None], target[s][None], {m: v[None] for m, v in masks.items()})
+            sset.update(d, target[s], masks)
+        out = sset.compute(iou, ["a", "b"])["sample_set"]
+        for m in ("all", "unobs"):
+            assert out[m]["diversity"] == 0 and out[m]["spread_skill"] == 0
+            assert out[m]["ged"] == pytest.approx(2 * out[m]["error"], abs=2e-6)
+            assert out[m]["expected_miou_std"] == 0
+        assert out["observed"]["diversity"] == 0
+    for m in ("all", "unobs"):  # the last case: draws equal to the truth
+        assert out[m]["error"] == 0 and out[m]["brier"] == 0 and out[m]["ece"] == 0
+        assert out[m]["expected_miou"] == 100.0
