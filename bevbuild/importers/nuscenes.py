@@ -208,6 +208,10 @@ class NuScenesRelease:
                 raise BevbuildError(
                     f"row {number}: sample_token {sample!r} is not in sample.json", path
                 )
+            if sample in out:
+                raise BevbuildError(
+                    f"row {number}: sample {sample!r} has a second labelled LIDAR_TOP sweep", path
+                )
             if sample in wanted:
                 out[sample] = KeyFrame(sample, int(timestamp), ego, cs, filename, labels[token][1])
             del labels[token]
