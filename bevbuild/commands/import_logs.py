@@ -107,17 +107,35 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"warning: {w.message}", err=True)
             else:
                 warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
-        for summary in result["sequences"]:
-            _print_summary(summary)
+        if len(result["sequences"]) == 1:
+            _print_summary(result["sequences"][0])
+        elif result["sequences"]:
+            _print_summaries(result["sequences"], fmt.value, result["seconds"])
         if result["kept"]:
             kept = ", ".join(result["kept"])
             typer.echo(f"kept (already imported from the same files; --force redoes): {kept}")
-        if len(result["sequences"]) > 1:
-            frames = sum(s["frames"] for s in result["sequences"])
-            typer.echo(
-                f"imported {len(result['sequences'])} sequences, {frames:,} frames "
-                f"in {result['seconds']:.1f} s"
-            )
+
+
+def _print_summaries(summaries: list[dict], fmt: str, seconds: float) -> None:
+    """One row a sequence (a tree's import), and the totals."""
+    from rich.table import Table
+
+    frames = sum(s["frames"] for s in summaries)
+    table = Table(
+        title=f"imported {len(summaries)} sequences ({fmt}), {frames:,} frames in {seconds:.1f} s"
+    )
+    for col in ("sequence", "frames", "points", "labelled", "duration", "distance"):
+        table.add_column(col, justify="left" if col == "sequence" else "right")
+    for s in summaries:
+        table.add_row(
+            s["sequence"],
+            f"{s['frames']:,}",
+            f"{s['points']:,}",
+            "yes" if s["labelled"] else "no",
+            f"{s['duration_s']:.1f} s",
+            f"{s['distance_m']:.1f} m",
+        )
+    console().print(table)
 
 
 def _print_summary(summary: dict) -> None:

@@ -15,6 +15,7 @@ from fixtures.importing import (
 )
 
 from bevbuild.cli import main
+from bevbuild.dataset import validate_dataset
 from bevbuild.importers import import_logs, import_tree
 from bevbuild.logs import LogReader, LogWriter, validate_log
 from bevbuild.recipe import load_recipe, parse_recipe
@@ -184,6 +185,7 @@ def test_the_direct_log_and_its_nuscenes_layout_accumulate_alike(town_log, tmp_p
         return open_dataset(ws.dataset("val"))
 
     direct, imported = dataset(direct_ws, "carla"), dataset(imported_ws, "nuscenes")
+    assert validate_dataset(imported_ws.dataset("val")) == []
     assert len(direct) >= 5
     frames_of = lambda store: np.asarray(store.group["frame"][...]).tolist()  # noqa: E731
     assert frames_of(imported) == frames_of(direct)

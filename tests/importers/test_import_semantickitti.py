@@ -273,7 +273,8 @@ def test_cli_imports_a_tree_under_one_progress_bar(tmp_path, capsys):
     rc = main([*args, "-f", "semantickitti", "--sequences", "03,04"])
     out, err = capsys.readouterr()
     assert rc == 0, err
-    assert "imported 03 (semantickitti)" in out and "imported 2 sequences, 4 frames" in out
+    assert "imported 2 sequences (semantickitti), 4 frames" in out
+    assert [line.split()[1] for line in out.splitlines() if line.startswith("│ 0")] == ["03", "04"]
     rc = main([*args, "-f", "semantickitti"])
     out, err = capsys.readouterr()
     assert rc == 0 and "kept (already imported from the same files; --force redoes): 03, 04" in out
