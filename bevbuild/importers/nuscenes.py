@@ -268,8 +268,21 @@ class NuScenesScene(SequenceFolder):
 
     @classmethod
     def tree(cls, src: Path, names: list[str] | None):
+        """Every scene with labelled key frames (a scene named in `names` must have some)."""
+        from .notes import warn
+
         release = NuScenesRelease(src, names, taxonomy_categories())
-        return [(name, lambda name=name: cls(release, name)) for name in release.scenes]
+        scenes = list(release.scenes)
+        if names is None:
+            unlabelled = [n for n in scenes if not len(release.scene_frames(n)[0])]
+            if unlabelled:
+                warn(
+                    f"{release.table('lidarseg')}: {len(unlabelled)} scene(s) without lidarseg "
+                    f"labels not imported ({', '.join(unlabelled[:3])}"
+                    + (", ...)" if len(unlabelled) > 3 else ")")
+                )
+            scenes = [n for n in scenes if n not in unlabelled]
+        return [(name, lambda name=name: cls(release, name)) for name in scenes]
 
     def __init__(self, release: NuScenesRelease | str | Path, scene: str | None = None):
         if not isinstance(release, NuScenesRelease):

@@ -16,7 +16,8 @@ from fixtures.importing import (
 
 from bevbuild.cli import main
 from bevbuild.dataset import validate_dataset
-from bevbuild.importers import import_logs, import_tree
+from bevbuild.errors import BevbuildError
+from bevbuild.importers import ImportLogsWarning, import_logs, import_tree
 from bevbuild.logs import LogReader, LogWriter, validate_log
 from bevbuild.recipe import load_recipe, parse_recipe
 from bevbuild.taxonomy import Taxonomy
@@ -103,7 +104,8 @@ def test_unlabelled_key_frames_leave_gaps_and_scenes_can_be_chosen(tmp_path):
         "labelled": [True, False, True, True],
     }
     other = dict(scene, name="scene-0916", labelled=[True] * 4)
-    layout = write_nuscenes_layout(tmp_path / "nuscenes", [scene, other])
+    bare = dict(scene, name="scene-1077", labelled=[False] * 4)  # the test split's
+    layout = write_nuscenes_layout(tmp_path / "nuscenes", [scene, other, bare])
     ws = Workspace(tmp_path / "ws")
     result = import_tree(ws, _recipe(), layout["root"], "nuscenes", ["scene-0103"], progress=False)
     assert [s["sequence"] for s in result["sequences"]] == ["scene-0103"]
@@ -111,6 +113,12 @@ def test_unlabelled_key_frames_leave_gaps_and_scenes_can_be_chosen(tmp_path):
     log = LogReader(ws.log("scene-0103"))
     assert log.frame_ids.tolist() == [0, 2, 3]
     np.testing.assert_array_equal(log[1].label, scene["labels"][2])
+
+    with pytest.warns(ImportLogsWarning, match=r"1 scene\(s\) without lidarseg labels"):
+        result = import_tree(ws, _recipe(), layout["root"], "nuscenes", progress=False)
+    assert ws.sequences() == ["scene-0103", "scene-0916"]
+    with pytest.raises(BevbuildError, match="'scene-1077' has no labelled LIDAR_TOP key frame"):
+        import_tree(ws, _recipe(), layout["root"], "nuscenes", ["scene-1077"], progress=False)
 
 
 def test_memory_does_not_grow_with_the_number_of_scenes(tmp_path):
