@@ -37,10 +37,24 @@ def rerun():
 
 
 def open_recording(save: Path | None, name: str):
-    """A recording stream writing `save` (an .rrd file), or streaming to a spawned viewer."""
+    """A recording stream writing `save` (an .rrd file, its folder made if missing), or
+    streaming to a spawned viewer, which needs a display."""
+    import os
+    import sys
+
     rr = rerun()
+    if save is None and sys.platform.startswith("linux"):
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise BevbuildError(
+                "no display to show a viewer on: write a recording with --save FILE.rrd",
+                "bevbuild view",
+            )
     rec = rr.RecordingStream(APP_ID, recording_id=name)
     if save is not None:
+        from .lock import check_writable
+
+        check_writable(save.parent)
+        save.parent.mkdir(parents=True, exist_ok=True)
         rec.save(str(save))
     else:
         rec.spawn()

@@ -120,3 +120,18 @@ def test_a_report_recording_holds_the_samples_it_scored_with_its_predictors_draw
     expected = np.where(counts.sum(-1) > 0, counts.argmax(-1), 29).astype(np.uint16)
     got = np.array(_rows(entities["/bev/urban/x_star"], "SegmentationImage:buffer")[1], np.uint8)
     np.testing.assert_array_equal(got.view(np.uint16).reshape(16, 16), expected)
+
+
+def test_without_a_display_the_viewer_is_not_spawned_but_a_recording_can_be_saved(
+    tmp_path, capsys, monkeypatch
+):
+    present, future = model_scene_counts(1, 8, seed=2)
+    path = model_write_dataset(tmp_path / "bev" / "val.zarr", present, future, model_table())
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    rc = main(["-w", str(tmp_path), "view", str(path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "--save FILE.rrd" in err
+    out = tmp_path / "new" / "folder" / "val.rrd"
+    assert main(["-w", str(tmp_path), "view", str(path), "--save", str(out)]) == 0
+    assert _rows(_entities(out)["/bev/x"], "sample") == [0]
