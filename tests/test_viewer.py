@@ -135,3 +135,12 @@ def test_without_a_display_the_viewer_is_not_spawned_but_a_recording_can_be_save
     out = tmp_path / "new" / "folder" / "val.rrd"
     assert main(["-w", str(tmp_path), "view", str(path), "--save", str(out)]) == 0
     assert _rows(_entities(out)["/bev/x"], "sample") == [0]
+
+
+def test_without_rerun_sdk_view_says_how_to_install_it(tmp_path, capsys, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "rerun", None)  # `import rerun` raises ImportError
+    rc = main(["-w", str(tmp_path), "view", str(tmp_path), "--save", str(tmp_path / "x.rrd")])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "bevbuild[view]" in err
