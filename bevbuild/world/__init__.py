@@ -4,8 +4,8 @@ world labelled with CARLA's semantic tags, and a ray-cast semantic LiDAR driving
 The stage: `generate` (`generate_world`; one job per sequence, or a long one in parts) over
 `sequences` (which ones), `kept_logs` (logs already complete), `parts` (where long sequences
 are cut), `sequence` (`generate_sequence`, one log; `generate_part`, a part of one),
-`staging` (a part's frames until its log appends them), `background_writer` and `summary`
-(the closing table).
+`staging` (a part's frames until its log appends them), `memory` (the estimate and the
+bounds checked before any work), `background_writer` and `summary` (the closing table).
 Roads: `roads` (`build_layout`) over `layout` (the `RoadLayout`), `lanes` (lane geometry),
 `town_roads`, `highway_roads`, `env_roads` (the generators) and `routes`.
 The static world: `scene` (`build_static_world`) over `builder` (its state), `mesh`,

@@ -117,11 +117,15 @@ def generate_world(
     so a rerun after an interruption generates only what is missing."""
     from ..atomic import clean_stale
     from ..executor import resolve_settings, session
+    from .memory import check_bounds, check_fits
 
     cfg = recipe.world
     specs = resolve_sequences(recipe, sequences)
     workers, executor, ray_address = resolve_settings(cfg, workers, executor, ray_address)
     sensor = cfg.sensor
+    check_bounds(sensor, specs, recipe.source)
+    if executor == "local":  # (Ray's jobs run in its nodes' memory)
+        check_fits(sensor, specs, workers, recipe.source)  # before anything is written
     with session(executor, workers, ray_address):  # Ray reached before anything is written
         check_writable(ws.logs)
         clean_stale(ws.logs)
