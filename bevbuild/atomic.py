@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
+import glob
 import json
 import os
 import shutil
@@ -14,6 +17,32 @@ from typing import Any
 
 def _tmp_sibling(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def _pid_runs(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError, ValueError):
+        return True  # another user's process (or a pid we cannot ask about): left alone
+    return True
+
+
+def sweep_stale(path: Path, keep: Path | None = None) -> None:
+    """Remove the temporary siblings of `path` (`.<name>.tmp-<pid>-*`) that a process no
+    longer running left behind (a SIGKILL, a power cut), except `keep`; those of a running
+    process (another writer of this host) stay."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return
+    for p in path.parent.glob(f".{glob.escape(path.name)}.tmp-*"):
+        pid = p.name[len(path.name) + 6 :].split("-", 1)[0]
+        if keep is not None and p == Path(keep):
+            continue
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_runs(int(pid)):
+            with contextlib.suppress(OSError):
+                remove(p)
 
 
 def remove(path: Path) -> None:
@@ -28,6 +57,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary directory that replaces `path` only if the block completes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    sweep_stale(path)
     tmp = _tmp_sibling(path)
     tmp.mkdir()
     try:
@@ -38,17 +68,50 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     replace_dir(tmp, path)
 
 
+_RENAME_EXCHANGE = 2  # renameat2's flag (linux/fs.h)
+_AT_FDCWD = -100
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap the two existing paths `a` and `b` in one system call (Linux renameat2 with
+    RENAME_EXCHANGE); False where the system or the file system has no such call."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        call = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    call.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    if call(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP, errno.EOPNOTSUPP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
 def replace_dir(src: str | Path, path: str | Path) -> None:
-    """Put the complete directory `src` at `path` (a sibling), replacing what is there: the
-    old one is renamed aside first and removed only once `src` is in place."""
+    """Put the complete directory `src` at `path` (a sibling), replacing what is there, so
+    that `path` is never missing: the two are swapped in one system call where the system
+    can (else the old one is renamed aside first), and the old one is removed once the new
+    one is in place. What a crash leaves aside (a hidden `.tmp-` sibling) is swept by the
+    next replacement of `path` (`sweep_stale`)."""
     src, path = Path(src), Path(path)
-    old = None
-    if path.exists() or path.is_symlink():
-        old = _tmp_sibling(path)
-        path.rename(old)
-    src.rename(path)
-    if old is not None:
-        remove(old)
+    sweep_stale(path, keep=src)
+    if not (path.exists() or path.is_symlink()):
+        src.rename(path)
+        return
+    if src.name.startswith(f".{path.name}.tmp-"):
+        aside = src  # after the swap, src holds the old one under a name sweep_stale knows
+    else:
+        aside = _tmp_sibling(path)
+        src.rename(aside)
+    if _exchange(aside, path):
+        remove(aside)
+        return
+    old = _tmp_sibling(path)
+    path.rename(old)
+    aside.rename(path)
+    remove(old)
 
 
 @contextlib.contextmanager
