@@ -5,6 +5,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from .errors import BevbuildError
+
+# what generate-world writes beside the logs, by name
+RESERVED_LOG_NAMES = {"recipe.toml": "the resolved recipe the stage writes"}
+
 
 @dataclass(frozen=True)
 class Workspace:
@@ -18,6 +23,13 @@ class Workspace:
         return self.root / "logs"
 
     def log(self, sequence: str) -> Path:
+        """logs/<sequence>; a name of what the stages keep beside the logs is refused."""
+        if sequence in RESERVED_LOG_NAMES:
+            raise BevbuildError(
+                f"a sequence may not be named {sequence!r}: logs/{sequence} is"
+                f" {RESERVED_LOG_NAMES[sequence]}; rename the sequence",
+                self.logs,
+            )
         return self.logs / sequence
 
     @property

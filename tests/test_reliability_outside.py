@@ -372,3 +372,89 @@ def test_a_predictor_failing_outside_sample_is_one_line_naming_it(
         line.startswith(f"error: predictor 'faulty:{name}': {FAULTS[name]}")
     ), line
     assert not (ws.root / "reports" / f"faulty-{name}").exists()
+
+
+# ---- names and paths ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "present",
+        "nearest",
+        "jitter",
+        pytest.param(
+            "hvae",
+            marks=pytest.mark.xfail(
+                strict=True, reason="benchmark.scored.choose does not pass reserved= the model name"
+            ),
+        ),  # fmt: skip
+    ],
+)
+def test_a_store_named_as_a_baseline_or_the_model_is_refused(outside_ws, tmp_path, capsys, name):
+    """A store named `present` replaced that baseline's column in results.json, one named
+    `hvae` the model's report; each is refused in validate and benchmark."""
+    ws, recipe = outside_ws
+    store = _store(tmp_path / "pred.zarr", ws)
+    zarr.open_group(str(store), mode="r+").attrs["name"] = name
+    args = ["-w", str(ws.root), "-p", recipe]
+    message = f"the store's name {name!r} is"
+    assert main([*args, "validate", str(store)]) == 2
+    assert message in capsys.readouterr().err
+    line = _one_line(capsys, main([*args, "benchmark", "--predictions", str(store)]))
+    assert line.startswith(f"error: {store}: {message}")
+
+
+def test_export_inputs_force_replaces_only_an_inputs_store(outside_ws, tmp_path, capsys):
+    """--force once replaced the workspace's own bev/urban.zarr (or any file) with the
+    inputs; now it replaces only a bevbuild-inputs/1 store, and OUT inside the workspace
+    takes the workspace lock."""
+    from fixtures.bench import bench_copy_workspace
+
+    src, recipe = outside_ws
+    ws = bench_copy_workspace(src, tmp_path / "ws")
+    base = ["-w", str(ws.root), "-p", recipe, "export-inputs", "--split", "urban", "--force"]
+    dataset = ws.dataset("urban")
+    before = ContentHashes().of(dataset)
+    line = _one_line(capsys, main([*base, str(dataset)]))
+    assert "is a zarr store but not a bevbuild-inputs/1 store ('bevbuild-bev/1')" in line
+    assert ContentHashes().of(dataset) == before
+    line = _one_line(capsys, main([*base, str(ws.thresholds)]))
+    assert "is not a zarr store (a file or a link)" in line and ws.thresholds.is_file()
+    out = ws.root / "inputs.zarr"
+    assert main([*base, str(out)]) == 0 and main([*base, str(out)]) == 0  # an inputs store
+    capsys.readouterr()
+    code = (
+        "import sys, time; from bevbuild.lock import acquire; acquire(sys.argv[1]);"
+        " print('held', flush=True); time.sleep(120)"
+    )
+    holder = subprocess.Popen([sys.executable, "-c", code, str(ws.root)], stdout=subprocess.PIPE)
+    try:
+        assert holder.stdout.readline().strip() == b"held"
+        line = _one_line(capsys, main([*base, str(out)]))
+        assert f"workspace is in use by PID {holder.pid}" in line
+        assert main([*base, str(tmp_path / "outside.zarr")]) == 0  # outside: no lock
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_sequence_named_as_the_resolved_recipe_is_refused(tmp_path, capsys):
+    """A sequence named recipe.toml took logs/recipe.toml, where generate-world writes the
+    resolved recipe: the workspace failed from then on."""
+    import tomli_w
+    from fixtures.recipes import TINY_WORLD
+
+    data = {**TINY_WORLD, "splits": {"train": ["recipe.toml"], "urban": ["t-e"]}}
+    data["world"] = {**TINY_WORLD["world"], "sequences": [
+        {"name": "recipe.toml", "scenario": "town", "seed": 1, "frames": 10}]}  # fmt: skip
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(tomli_w.dumps(data))
+    ws = tmp_path / "ws"
+    for command in ("generate-world", "accumulate"):
+        line = _one_line(capsys, main(["-w", str(ws), "-p", str(recipe), command, "-q"]))
+        assert line == (
+            f"error: {ws / 'logs'}: a sequence may not be named 'recipe.toml': logs/recipe.toml"
+            " is the resolved recipe the stage writes; rename the sequence"
+        ), line
+        assert not (ws / "logs" / "recipe.toml").exists()

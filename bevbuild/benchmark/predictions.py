@@ -88,8 +88,14 @@ def export_inputs(
     out = Path(out)
     if (out.exists() or out.is_symlink()) and not force:
         raise BevbuildError("already exists; give another path, or --force to replace it", out)
-    if force and out.is_dir() and not (out / "zarr.json").is_file():
-        raise BevbuildError("exists and is not a zarr store; not replaced, give another path", out)
+    if force and (out.exists() or out.is_symlink()) and not is_inputs(out):
+        # --force replaces only what export-inputs wrote: never a dataset, a file, a folder
+        what = "not a zarr store"
+        if out.is_dir() and not out.is_symlink() and (out / "zarr.json").is_file():
+            what = f"a zarr store but not a {INPUTS_FORMAT} store ({_attrs_format(out)!r})"
+        elif out.is_symlink() or not out.is_dir():
+            what = "not a zarr store (a file or a link)"
+        raise BevbuildError(f"exists and is {what}; not replaced, give another path", out)
     names = evaluation_splits(recipe)
     if split not in names:
         train = split == "train" and split in recipe.splits  # scored only when asked for
@@ -160,8 +166,12 @@ class StoredPredictions:
     are not finite are an error, never scored.
     """
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, reserved: tuple[str, ...] = ()):
+        """`reserved`: names besides the baselines' a store may not take (the workspace's
+        model: its report would be replaced)."""
         import zarr
+
+        from .predictors import BASELINES
 
         self.path = Path(path)
         if not is_predictions(self.path):
@@ -172,6 +182,13 @@ class StoredPredictions:
             raise BevbuildError(f"cannot open zarr group: {one_line(exc)}", self.path) from None
         self.attrs = dict(self.root.attrs)
         self.name = str(self.attrs.get("name") or self.path.stem)
+        if self.name in BASELINES or self.name in reserved:
+            whose = "a baseline's" if self.name in BASELINES else "the workspace model's"
+            raise BevbuildError(
+                f"the store's name {self.name!r} is {whose} (its column in results.json and its"
+                " report); give the store another `name` attribute",
+                self.path,
+            )
 
     def splits(self) -> list[str]:
         try:
@@ -339,7 +356,7 @@ def validate_predictions(path: Path, ws, recipe) -> list[str]:
     """Problems of a predictions store against the workspace's datasets (`bevbuild
     validate`), every draw read."""
     try:
-        store = StoredPredictions(path)
+        store = StoredPredictions(path, reserved=(recipe.model.name,))
         splits = store.splits()
     except BevbuildError as exc:
         return [str(exc)]

@@ -20,7 +20,10 @@ def register(app: typer.Typer) -> None:
         out: Annotated[Path, typer.Argument(help="The bevbuild-inputs/1 zarr store to write.")],
         split: Annotated[str, typer.Option("--split", help="The evaluation split.")],
         force: Annotated[
-            bool, typer.Option("--force", help="Replace OUT if it exists (else refused).")
+            bool,
+            typer.Option(
+                "--force", help="Replace OUT if it is an inputs store (anything else: refused)."
+            ),
         ] = False,
         quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
@@ -31,15 +34,19 @@ def register(app: typer.Typer) -> None:
 
         Draw from them with any tool, write a bevbuild-pred/1 store and score it with
         `bevbuild benchmark --predictions PRED.zarr`; `bevbuild validate PRED.zarr` checks
-        it first. It only reads the workspace (no lock); OUT is written to a temporary
-        sibling and renamed when complete, and an existing OUT is kept unless --force.
+        it first. It only reads the workspace (no lock, unless OUT is inside it); OUT is
+        written to a temporary sibling and renamed when complete, and an existing OUT is kept
+        unless --force, which replaces only a bevbuild-inputs/1 store.
 
         [bold]Examples[/bold]
 
           bevbuild export-inputs --split urban urban-inputs.zarr
         """
         from ..benchmark.predictions import export_inputs
+        from ..lock import hold
 
         ws, recipe = resolve(ctx, workspace, pipeline)
+        if out.absolute().resolve().is_relative_to(ws.root.absolute().resolve()):
+            hold(ctx, ws)  # OUT inside the workspace: it writes there, so one writer at a time
         path = export_inputs(ws, recipe, split, out, force=force, progress=not quiet)
         typer.echo(f"wrote {path}")
