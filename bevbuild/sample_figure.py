@@ -1,6 +1,11 @@
 """One sample of a dataset drawn as a PNG (`bevbuild show`): x and x* as PCA-RGB images of
 their cell embeddings (`bevbuild.pca_colours`), in class colours, and optionally the cells
-sufficiently similar to a query (τ from the workspace's thresholds.json)."""
+sufficiently similar to a query (τ from the workspace's thresholds.json).
+
+Every panel has metre axes (from the grid centre, heading up) and the sensor where the
+sample's augmentation put it; each column has its key below it: the PCA colour of each
+class's h*, the class colours, the query's colours; unobserved cells are
+`plotting.UNOBSERVED` throughout."""
 
 from __future__ import annotations
 
@@ -8,18 +13,59 @@ from pathlib import Path
 
 import numpy as np
 
+from .plotting import UNOBSERVED
 
-def class_image(counts_or_emb, table, colors, counts: bool):
-    """(H, W, 3) image of each cell's majority class (counts) or most similar h* (dense)."""
+# The binary query panel: members and observed non-members (viridis' ends, as before).
+MEMBER = (0.993, 0.906, 0.144)
+NON_MEMBER = (0.267, 0.005, 0.329)
+
+
+def majority_classes(counts_or_emb, table, counts: bool) -> np.ndarray:
+    """(H, W) row of each cell's majority class (counts) or most similar h* (dense); -1
+    where unobserved."""
     if counts:
         seen = counts_or_emb.sum(-1) > 0
         cls = counts_or_emb.argmax(-1)
     else:
         seen = np.linalg.norm(counts_or_emb, axis=-1) > 0
         cls = (counts_or_emb @ table.T).argmax(-1)
-    img = colors[cls].astype(float) / 255.0
-    img[~seen] = 0.0
+    return np.where(seen, cls, -1)
+
+
+def class_image(classes: np.ndarray, colors) -> np.ndarray:
+    """(H, W, 3) image of `majority_classes` in class colours, unobserved `UNOBSERVED`."""
+    img = np.asarray(colors, float)[np.maximum(classes, 0)] / 255.0
+    img[classes < 0] = UNOBSERVED
     return img
+
+
+def sensor_pose(augmentation, span_m: float) -> tuple[float, float, float, float]:
+    """Where the sensor is in an augmented map, in the metres of `plotting.grid_extent`:
+    (right, ahead) of the grid centre and its heading as a unit vector (d_right, d_ahead).
+    Before augmentation the sensor sits at the centre facing up; the copy's transform
+    (bevbuild.accumulate.augment: rotation, translation, zoom, warp) moves both."""
+    from .accumulate.augment import apply_xy
+
+    step = 1e-3 * span_m
+    x, y = apply_xy(np.array([0.0, step]), np.array([0.0, 0.0]), augmentation, span_m)
+    dx, dy = x[1] - x[0], y[1] - y[0]
+    norm = float(np.hypot(dx, dy)) or 1.0
+    return float(-y[0]), float(x[0]), float(-dy / norm), float(dx / norm)  # ego y is left
+
+
+def augmentation_note(info: dict) -> str:
+    """The sample's copy in words: original, or how its augmentation moved the map."""
+    from .accumulate.augment import is_identity
+
+    aug = np.asarray(info["augmentation"], float)
+    if is_identity(aug):
+        return f"copy {info['copy']}, not augmented: the sensor at the centre, heading up"
+    rot, tx, ty, zoom, wx, wy = aug
+    return (
+        f"augmented copy {info['copy']}: rotated {np.degrees(rot):+.0f}°, shifted"
+        f" ({tx:+.1f}, {ty:+.1f}) m, zoom {zoom:.2f}, warp ({wx:+.1f}, {wy:+.1f}) m;"
+        " the sensor drawn where it moved"
+    )
 
 
 def query_threshold(ws, query: str, model: str) -> tuple[float | None, str]:
@@ -36,6 +82,16 @@ def query_threshold(ws, query: str, model: str) -> tuple[float | None, str]:
     if tau is not None:
         return tau, f"τ = {tau:.3f}"
     return None, f"no τ for {query!r} in {ws.thresholds}"
+
+
+def cosine_range(sims: list[np.ndarray]) -> tuple[float, float]:
+    """The colour range of a cosine map: the 1st-99th percentile of its observed cells (a
+    range of ±1 would show every cell alike: sentence embeddings sit in a narrow band)."""
+    values = np.concatenate([s[np.isfinite(s)] for s in sims])
+    if values.size == 0:
+        return -1.0, 1.0
+    lo, hi = np.percentile(values, [1, 99])
+    return (float(lo), float(hi)) if hi > lo else (float(lo) - 1e-3, float(lo) + 1e-3)
 
 
 def dataset_taxonomy(store):
@@ -63,87 +119,128 @@ def query_taxonomy(store):
     return tax
 
 
+def _classes_of(store, table, plt):
+    """(names, colours 0-255) of the dataset's classes: the taxonomy's where it matches."""
+    tax = dataset_taxonomy(store)
+    if tax is not None and len(tax) == len(table):
+        return tax.names, tax.colors
+    names = list(store.attrs.get("class_names") or [f"class {i}" for i in range(len(table))])
+    colors = (plt.get_cmap("tab20")(np.arange(len(table)) % 20)[:, :3] * 255).astype(np.uint8)
+    return names, colors
+
+
 def render(store, index: int, out: Path, query: str | None, ws) -> Path:
     """Write the figure of sample `index` of `store` to `out`."""
     from .atomic import atomic_file
-    from .errors import BevbuildError
-    from .pca_colours import pca_rgb
     from .plotting import pyplot
-    from .taxonomy import Taxonomy
+
+    fig = figure(store, index, query, ws)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_file(out, "wb") as f:
+        fig.savefig(f, format="png", dpi=110, bbox_inches="tight", pad_inches=0.15)
+    pyplot().close(fig)
+    return out
+
+
+def figure(store, index: int, query: str | None, ws):
+    """The matplotlib figure of sample `index` of `store` (with `query`'s panels)."""
+    from .pca_colours import class_key, pca_fit, pca_rgb
+    from .plotting import draw_sensor, grid_extent, pyplot, sensor_handle, swatches
 
     plt = pyplot()
-
     attrs = store.attrs
     table = store.embedding_table.astype(np.float32)
     present, future = store.embeddings(index)
     info = store.sample_info(index)
-    tax = None
-    try:
-        tax = Taxonomy.load(attrs["taxonomy"])
-    except BevbuildError:
-        pass
-    if tax is not None and len(tax) == len(table):
-        colors = tax.colors
-    else:
-        colors = (plt.get_cmap("tab20")(np.arange(len(table)) % 20)[:, :3] * 255).astype(np.uint8)
+    names, colors = _classes_of(store, table, plt)
     if store.mode == "counts":
         cp, cf = store.counts(index)
-        classes = [class_image(cp, table, colors, True), class_image(cf, table, colors, True)]
+        classes = [majority_classes(cp, table, True), majority_classes(cf, table, True)]
     else:
-        classes = [class_image(m, table, colors, False) for m in (present, future)]
-    rgb = pca_rgb(present, future)
+        classes = [majority_classes(m, table, False) for m in (present, future)]
+    basis = pca_fit([present, future])
+    rgb = pca_rgb(present, future, basis)
+    # the classes either map shows, most frequent in x* first
+    freq = np.bincount(np.concatenate([c[c >= 0] for c in classes]), minlength=len(table))
+    shown = np.argsort(-freq, kind="stable")[: int((freq > 0).sum())]
+
+    side = store.grid_size * store.resolution_m
+    extent = grid_extent(store.grid_size, store.resolution_m)
+    pose = sensor_pose(info["augmentation"], side)
+    tau, q_note, sims = None, "", []
+    if query:
+        e_q = query_taxonomy(store).query_embedding(query).astype(np.float32)
+        tau, q_note = query_threshold(ws, query, attrs.get("embedding_model", ""))
+        for emb in (present, future):
+            seen = np.linalg.norm(emb, axis=-1) > 0
+            sims.append(np.where(seen, emb @ e_q, np.nan))
 
     cols = 3 if query else 2
-    fig, axes = plt.subplots(2, cols, figsize=(4.2 * cols, 8.4), squeeze=False)
-    extent_note = f"{store.grid_size}×{store.grid_size} cells, {store.resolution_m:g} m"
-    rows = [
-        ("x (past→present)", present, rgb[0], classes[0]),
-        ("x* (past→future)", future, rgb[1], classes[1]),
-    ]
-    q_note = ""
-    if query:
-        if tax is None or tax.embedding_model != attrs.get("embedding_model"):
-            raise BevbuildError(
-                f"cannot embed {query!r} with {attrs.get('embedding_model')!r}: taxonomy "
-                f"{attrs.get('taxonomy')!r} with those embeddings is not installed",
-                store.path,
-            )
-        e_q = tax.query_embedding(query).astype(np.float32)
-        tau, q_note = query_threshold(ws, query, attrs.get("embedding_model", ""))
-    for r, (title, emb, img, cls) in enumerate(rows):
-        axes[r, 0].imshow(img, interpolation="nearest")
-        axes[r, 0].set_title(f"{title}: PCA-RGB")
-        axes[r, 1].imshow(cls, interpolation="nearest")
-        axes[r, 1].set_title(f"{title}: classes")
+    width = 3.9 * cols + (0.6 if query else 0)
+    fig, axes = plt.subplots(2, cols, figsize=(width, 9.0), squeeze=False, layout="constrained")
+    lo, hi = cosine_range(sims) if sims and tau is None else (0.0, 1.0)
+    cmap = plt.get_cmap("viridis").with_extremes(bad=UNOBSERVED)
+    image = None
+    for r, title in enumerate(("x (past→present)", "x* (past→future)")):
+        axes[r, 0].imshow(rgb[r], interpolation="nearest", extent=extent)
+        axes[r, 0].set_title(f"{title}: PCA-RGB", fontsize=10)
+        axes[r, 1].imshow(class_image(classes[r], colors), interpolation="nearest", extent=extent)
+        axes[r, 1].set_title(f"{title}: classes", fontsize=10)
         if query:
-            seen = np.linalg.norm(emb, axis=-1) > 0
-            sim = emb @ e_q
             if tau is not None:
-                shown = np.where(seen, (sim > tau).astype(float), np.nan)
-                axes[r, 2].imshow(shown, cmap="viridis", vmin=0, vmax=1, interpolation="nearest")
-                axes[r, 2].set_title(f"{title}: {query!r} (cos > τ)")
+                shown_q = np.full((*sims[r].shape, 3), UNOBSERVED)
+                seen = np.isfinite(sims[r])
+                shown_q[seen & (sims[r] > tau)] = MEMBER
+                shown_q[seen & ~(sims[r] > tau)] = NON_MEMBER
+                axes[r, 2].imshow(shown_q, interpolation="nearest", extent=extent)
+                axes[r, 2].set_title(f"{title}: {query!r}, cos > τ", fontsize=10)
             else:
-                shown = np.where(seen, sim, np.nan)
-                im = axes[r, 2].imshow(
-                    shown, cmap="viridis", vmin=-1, vmax=1, interpolation="nearest"
+                image = axes[r, 2].imshow(
+                    sims[r], cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest", extent=extent
                 )
-                axes[r, 2].set_title(f"{title}: cos to {query!r}")
-                fig.colorbar(im, ax=axes[r, 2], fraction=0.046)
+                axes[r, 2].set_title(f"{title}: cos to {query!r}", fontsize=10)
         for ax in axes[r]:
-            ax.set_facecolor("black")
-            c = store.grid_size / 2 - 0.5
-            ax.plot([c], [c], marker="^", color="red", markersize=6)
-            ax.set_xticks([])
-            ax.set_yticks([])
-    aug = ", ".join(f"{v:.2f}" for v in info["augmentation"])
+            draw_sensor(ax, pose, side)
+            ax.set_xlim(extent[0], extent[1])
+            ax.set_ylim(extent[2], extent[3])
+            ax.tick_params(labelsize=7, labelleft=ax in axes[:, 0], labelbottom=r == 1)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("m ahead of the grid centre", fontsize=8)
+    for ax in axes[1]:
+        ax.set_xlabel("m right of the grid centre", fontsize=8)
+
+    unobserved = swatches([UNOBSERVED], ["unobserved"])
+    pca_colors, pca_names = class_key(basis, table, names, np.isin(np.arange(len(table)), shown))
+    order = {n: k for k, n in enumerate(names[i] for i in shown)}
+    key = sorted(zip(pca_colors, pca_names, strict=True), key=lambda cn: order[cn[1]])
+    _column_key(axes[1, 0], "PCA colour of each class's h*",
+                swatches([c for c, _ in key], [n for _, n in key]) + unobserved)  # fmt: skip
+    class_colors = [tuple(np.asarray(colors[i], float) / 255) for i in shown]
+    _column_key(axes[1, 1], "majority class of the cell's points",
+                swatches(class_colors, [names[i] for i in shown]) + unobserved)  # fmt: skip
+    if query and tau is not None:
+        labels = [f"cos > τ: {query!r}", "cos ≤ τ", "unobserved"]
+        _column_key(axes[1, 2], q_note, swatches([MEMBER, NON_MEMBER, UNOBSERVED], labels))
+    elif query:
+        bar = fig.colorbar(image, ax=list(axes[:, 2]), location="right", shrink=0.6)
+        bar.set_label(f"cos to {query!r} (range: 1st–99th percentile of observed cells)",
+                      fontsize=8)  # fmt: skip
+        bar.ax.tick_params(labelsize=7)
+        _column_key(axes[1, 2], f"{q_note}; white: unobserved", [])
+    fig.legend(handles=[sensor_handle()], loc="outside upper right", fontsize=8, frameon=False)
     fig.suptitle(
-        f"{store.path.name} #{index}: {info['sequence']} frame {info['frame']}, copy "
-        f"{info['copy']} [{aug}]; {extent_note}" + (f"\n{query!r}: {q_note}" if query else ""),
+        f"{store.path.name} #{index}: {info['sequence']} frame {info['frame']};"
+        f" {store.grid_size}×{store.grid_size} cells of {store.resolution_m:g} m"
+        f" ({side:g} m square)\n{augmentation_note(info)}",
         fontsize=9,
     )
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_file(out, "wb") as f:
-        fig.savefig(f, format="png", dpi=110)
-    plt.close(fig)
-    return out
+    return fig
+
+
+def _column_key(ax, title: str, handles: list) -> None:
+    """A key below the bottom panel of a column: what the colours above it mean."""
+    ax.legend(
+        handles=handles, title=title, title_fontsize=8, fontsize=7, ncol=2,
+        loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False,
+        handlelength=1.2, columnspacing=1.0,
+    )  # fmt: skip

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..pca_colours import PcaBasis
-from ..plotting import pyplot
+from ..pca_colours import PcaBasis, class_key
+from ..plotting import NO_QUERY, UNOBSERVED, pyplot, scale_bar, swatches
 
 
 def query_colors(queries: list[str]) -> np.ndarray:
@@ -54,9 +54,62 @@ def inference_map(dense: torch.Tensor, inputs) -> np.ndarray:
 
 
 def _label_rgb(label: np.ndarray, colors: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    rgb = np.where(label[..., None] >= 0, colors[np.maximum(label, 0)], 0.85)
-    rgb[~observed] = 1.0
+    rgb = np.where(label[..., None] >= 0, colors[np.maximum(label, 0)], NO_QUERY)
+    rgb[~observed] = UNOBSERVED
     return rgb
+
+
+def overlap_note(inputs) -> str:
+    """Which query an inference map shows where a cell is a member of several: the last one
+    painted (`paint_order`), named in order of precedence."""
+    names = inputs.queries.names
+    ranked = [names[k] for k in reversed(paint_order(inputs))]
+    return "where queries overlap the first wins: " + " > ".join(ranked)
+
+
+def report_classes(inputs, basis: PcaBasis) -> list[str] | None:
+    """The class names of the table the report's PCA basis was fit on (from the taxonomy the
+    thresholds were fit with); None where they cannot be told (a dense dataset's basis)."""
+    from ..errors import BevbuildError
+    from ..taxonomy import Taxonomy
+
+    if basis.table is None:
+        return None
+    try:
+        tax = Taxonomy.load(getattr(inputs.thresholds, "taxonomy", None) or "carla")
+    except BevbuildError:
+        return None
+    return tax.names if len(tax) == len(basis.table) else None
+
+
+def pca_key(basis: PcaBasis, names: list[str] | None, maps: list[torch.Tensor]) -> list:
+    """Legend handles of the PCA colours: each class that is the nearest h* of at least 1 %
+    of the observed cells of `maps` ((D, H, W) each), in its h*'s colour."""
+    if names is None or not maps:
+        return []
+    table = basis.table.float()
+    counts = torch.zeros(len(table), dtype=torch.int64)
+    for m in maps:
+        cells = m.float().flatten(1).T
+        cells = cells[(cells != 0).any(dim=1)]
+        if len(cells):
+            counts += torch.bincount((cells @ table.T).argmax(dim=1), minlength=len(table))
+    shown = (counts >= max(1, 0.01 * counts.sum())).numpy()
+    colors, labels = class_key(basis, table.numpy(), names, shown)
+    by_count = sorted(zip(labels, colors, strict=True), key=lambda lc: -counts[names.index(lc[0])])
+    return swatches([c for _, c in by_count], [n for n, _ in by_count])
+
+
+def grid_side_m(inputs, split: str | None = None) -> float | None:
+    """The side in metres of the grid of `split` (or any evaluation split)."""
+    from ..dataset import open_dataset
+
+    paths = [inputs.splits[split]] if split in inputs.splits else list(inputs.splits.values())
+    try:
+        store = open_dataset(paths[0])
+        return store.grid_size * store.resolution_m
+    except Exception:  # a figure without a scale bar rather than no report
+        return None
 
 
 def write_curves(path: Path, split: str, res: dict, results: dict) -> None:
@@ -103,7 +156,8 @@ def write_qualitative(
     path: Path, split: str, examples: list[dict], basis: PcaBasis, inputs, results: dict
 ) -> None:
     """The paper's Figure 5: x, a sample x̂*, its sufficient-similarity inference, x*, and the
-    inference of x* for comparison; embeddings shown by PCA projection."""
+    inference of x* for comparison; embeddings shown by PCA projection. Keys below: the
+    queries' colours and which wins where they overlap, and the PCA colour of each class."""
     plt = pyplot()
     colors = query_colors(inputs.queries.names)
     model = results["model"]
@@ -111,13 +165,16 @@ def write_qualitative(
     cols = ["x (present)", "x̂* (a sample)", "inference of x̂*", "x* (future)", "inference of x*"]
     if not has_model:
         cols = ["x (present)", "x* (future)", "inference of x*"]
+    height = 2.4 * len(examples) + 0.4
+    keys = 1.3  # inches below the panels for the two keys
     fig, axes = plt.subplots(
         len(examples),
         len(cols),
-        figsize=(2.4 * len(cols), 2.4 * len(examples) + 0.6),
+        figsize=(2.4 * len(cols), height + keys),
         dpi=100,
         squeeze=False,
     )
+    side = grid_side_m(inputs, split)
     for r, ex in enumerate(examples):
         future_seen = (ex["future"] != 0).any(dim=0).numpy()
         images = [basis.rgb(ex["present"])]
@@ -139,32 +196,57 @@ def write_qualitative(
             ax.set_yticks([])
             if r == 0:
                 ax.set_title(cols[c], fontsize=9)
-    from matplotlib.patches import Patch
-
-    handles = [Patch(color=colors[k], label=q) for k, q in enumerate(inputs.queries.names)]
-    fig.legend(handles=handles, loc="lower center", ncol=len(handles), fontsize=8)
-    fig.suptitle(f"{split}: conditional samples (white: unobserved)", fontsize=10)
-    fig.tight_layout(rect=(0, 0.06, 1, 0.97))
-    fig.savefig(path)
+        if side is not None:
+            scale_bar(axes[r, 0], img.shape[0], side / img.shape[0])
+    fig.suptitle(f"{split}: conditional samples", fontsize=10)
+    bottom = keys / (height + keys)
+    fig.tight_layout(rect=(0, bottom, 1, 1 - 0.3 / (height + keys)))
+    queries = swatches(list(colors), inputs.queries.names)
+    queries += swatches([NO_QUERY, UNOBSERVED], ["observed, no query", "unobserved"])
+    fig.legend(handles=queries, loc="upper center", bbox_to_anchor=(0.5, bottom),
+               ncol=min(len(queries), 8), fontsize=8, title_fontsize=8, frameon=False,
+               title="inference: the cells sufficiently similar to each query;"
+               f" {overlap_note(inputs)}")  # fmt: skip
+    key = pca_key(basis, report_classes(inputs, basis), [ex["future"] for ex in examples])
+    if key:
+        key += swatches([UNOBSERVED], ["unobserved"])
+        fig.legend(handles=key, loc="upper center", bbox_to_anchor=(0.5, bottom * 0.5),
+                   ncol=min(len(key), 8), fontsize=8, title_fontsize=8, frameon=False,
+                   title="PCA-RGB: the colour of each class's h* (the report's one basis)",
+                   )  # fmt: skip
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
 
 
-def write_unconditional(path: Path, maps: torch.Tensor, basis: PcaBasis) -> None:
-    """The paper's Figure 6: maps generated from the prior, by PCA projection."""
+def write_unconditional(
+    path: Path, maps: torch.Tensor, basis: PcaBasis, inputs=None, temperature: float = 0.8
+) -> None:
+    """The paper's Figure 6: maps generated from the prior, by PCA projection, with the key
+    of the PCA colours and a scale bar where `inputs` tells the classes and the grid."""
     plt = pyplot()
     n = len(maps)
     cols = min(4, n)
     rows = math.ceil(n / cols)
     fig, axes = plt.subplots(
-        rows, cols, figsize=(2.4 * cols, 2.4 * rows + 0.3), dpi=100, squeeze=False
-    )
+        rows, cols, figsize=(2.4 * cols, 2.4 * rows + 1.0), dpi=100, squeeze=False,
+        layout="constrained",
+    )  # fmt: skip
     for ax in axes.flat:
         ax.axis("off")
-    for ax, m in zip(axes.flat, maps, strict=False):
+    side = grid_side_m(inputs) if inputs is not None else None
+    for k, (ax, m) in enumerate(zip(axes.flat, maps, strict=False)):
         ax.imshow(basis.rgb(m), interpolation="nearest")
-    fig.suptitle("unconditional samples from the prior (temperature 0.8)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
+        if side is not None and k == 0:
+            scale_bar(ax, m.shape[-1], side / m.shape[-1])
+    names = report_classes(inputs, basis) if inputs is not None else None
+    key = pca_key(basis, names, list(maps))
+    if key:
+        fig.legend(handles=key, loc="outside lower center", ncol=min(len(key), 6), fontsize=8,
+                   title="PCA-RGB: the colour of each class's h* (the report's basis)",
+                   title_fontsize=8, frameon=False)  # fmt: skip
+    fig.suptitle(f"unconditional samples from the prior (temperature {temperature:g})",
+                 fontsize=10)  # fmt: skip
+    fig.savefig(path, bbox_inches="tight", pad_inches=0.1)
     plt.close(fig)
 
 

@@ -28,4 +28,4 @@ def write_report(directory, recipe, results, inputs, figures, table, uncondition
                     tmp / f"samples-{split}.png", split, figures[split], basis, inputs, results
                 )
         if unconditional is not None:
-            write_unconditional(tmp / "unconditional.png", unconditional, basis)
+            write_unconditional(tmp / "unconditional.png", unconditional, basis, inputs)
