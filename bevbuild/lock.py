@@ -42,7 +42,18 @@ def _start_time(pid: int) -> str | None:
     return stat.rsplit(")", 1)[-1].split()[19]  # field 22 of proc(5), after the command
 
 
+def _pid_max() -> int:
+    try:
+        return int(Path("/proc/sys/kernel/pid_max").read_text())
+    except (OSError, ValueError):
+        return 1 << 22  # Linux's largest
+
+
 def _alive(pid: int) -> bool:
+    """Whether process `pid` runs; only a pid a process can have (1..pid_max) is asked
+    about: kill(0) and kill(-1) signal groups, and always succeed."""
+    if isinstance(pid, bool) or not 0 < pid <= _pid_max():
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -59,7 +70,7 @@ def _is_stale(holder: dict | None, age_s: float) -> bool:
         return False
     pid = holder.get("pid")
     if not isinstance(pid, int) or not _alive(pid):
-        return True
+        return True  # (a pid no process can have: 0, -1, 1e20, "x")
     started = holder.get("started_ticks")
     return started is not None and _start_time(pid) not in (None, started)
 
@@ -164,8 +175,15 @@ def acquire(root: str | Path) -> Path:
             continue
         except OSError as exc:
             raise BevbuildError(f"the workspace is not writable ({exc.strerror})", root) from None
-        with os.fdopen(fd, "w") as f:
-            f.write(json.dumps(me) + "\n")
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(json.dumps(me) + "\n")
+        except OSError as exc:  # a full disk: no empty lock is left behind
+            with contextlib.suppress(OSError):
+                path.unlink()
+            raise BevbuildError(
+                f"cannot write the workspace lock ({exc.strerror}); free some space", path
+            ) from None
         _held[path] = 1
         return path
     raise BevbuildError(f"could not take the workspace lock {path}", root)

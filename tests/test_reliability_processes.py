@@ -97,3 +97,76 @@ def test_stale_temporary_folders_are_swept_and_a_live_writers_kept(tmp_path):
     finally:
         live.kill()
         live.wait()
+
+
+# ---- the workspace lock ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("pid", [0, -1, 10**20, 1e20, "4242", True])
+def test_a_lock_of_a_pid_no_process_can_have_is_stale(tmp_path, pid):
+    """pids 0 and -1 counted as held forever (kill(0) and kill(-1) signal process groups and
+    succeed), 10**20 raised OverflowError: each is a lock no process holds, taken over."""
+    import json
+    import socket
+
+    from bevbuild import lock
+
+    root = tmp_path / "ws"
+    root.mkdir()
+    path = root / lock.LOCK_NAME
+    path.write_text(json.dumps({"pid": pid, "host": socket.gethostname(), "command": "x"}))
+    taken = lock.acquire(root)
+    assert json.loads(path.read_text())["pid"] == os.getpid()
+    lock.release(taken)
+    assert not path.exists()
+
+
+def test_an_empty_lock_is_held_while_young_and_stale_when_old(tmp_path):
+    from bevbuild import lock
+    from bevbuild.errors import BevbuildError
+
+    root = tmp_path / "ws"
+    root.mkdir()
+    path = root / lock.LOCK_NAME
+    path.write_bytes(b"")  # a writer between its O_EXCL create and its write
+    with pytest.raises(BevbuildError, match="in use by another process"):
+        lock.acquire(root)
+    os.utime(path, (0, 0))  # ... or one a crash left long ago
+    lock.release(lock.acquire(root))
+    assert not path.exists()
+
+
+def _on_a_full_disk(folder: Path, args: list[str]) -> subprocess.CompletedProcess:
+    """`bevbuild ARGS` with `folder` a full 64 KB tmpfs (a private mount namespace), then
+    the folder's listing: what a full disk leaves."""
+    import shutil
+
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("a full disk is made as root in a private mount namespace")
+    script = (
+        'mount -t tmpfs -o size=64k tmpfs "$1" && mkdir "$1/ws" &&'
+        ' (dd if=/dev/zero of="$1/fill" bs=4k 2>/dev/null; true) && d="$1" && shift &&'
+        ' "$@"; rc=$?; echo "left: $(ls -A "$d/ws")"; exit $rc'
+    )
+    probe = subprocess.run(["unshare", "-m", "true"], capture_output=True)
+    if probe.returncode != 0:
+        pytest.skip(f"no private mount namespace here ({probe.stderr.decode().strip()})")
+    cli = [sys.executable, "-m", "bevbuild.cli", *args]
+    return subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", str(folder), *cli],
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+
+
+def test_a_full_disk_on_the_lock_write_is_one_line_and_leaves_no_lock(tmp_path):
+    """The lock's O_EXCL create succeeds on a full disk and its write fails: a traceback
+    and a 0-byte lock were left (held for 5 s, then stale)."""
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    recipe = tmp_path / "r.toml"
+    recipe.write_text('name = "full"\n')
+    done = _on_a_full_disk(disk, ["-w", str(disk / "ws"), "-p", str(recipe), "generate-world"])
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip() == (
+        f"error: {disk / 'ws' / '.bevbuild.lock'}: cannot write the workspace lock (No space"
+        " left on device); free some space"
+    )
+    assert done.stdout.strip().splitlines()[-1] == "left:"
