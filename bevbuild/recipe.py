@@ -230,7 +230,13 @@ class BenchmarkConfig(Section):
     predictor: str | None = Field(
         None,
         description="score this predictor instead of the trained model: module:attr, an entry "
-        "point of bevbuild.predictors, or a baseline (present, nearest); unset: the model",
+        "point of bevbuild.predictors, or a baseline (present, nearest, jitter); unset: the model",
+    )
+    temperature: float = Field(
+        1.0,
+        gt=0,
+        description="the trained model's sampling temperature: its posterior-matching latents'"
+        " noise scaled by this (1: the distribution as trained); recorded in results.json",
     )
 
 

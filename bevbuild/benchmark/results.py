@@ -10,6 +10,7 @@ def new_results(recipe, samples: int, scored, inputs) -> dict:
     """results.json before any split is scored."""
     from .. import __version__
     from ..metrics import best_of_n_values
+    from ..model.device import runtime
 
     return {
         "protocol": PROTOCOL,
@@ -23,6 +24,8 @@ def new_results(recipe, samples: int, scored, inputs) -> dict:
         "thresholds": {q: inputs.thresholds.tau(q) for q in inputs.queries.names},
         "downsample": scored.description.get("downsample", 1),
         "device": str(scored.device),
+        "runtime": runtime(),  # the CPU kernels and threads the draws were made with
+        "temperature": recipe.benchmark.temperature,
         "hashes": {
             "model": (scored.description.get("identity") or {}).get("checkpoint_hash"),
             "thresholds": inputs.thresholds_hash,

@@ -36,7 +36,9 @@ def workspace_model(ws, recipe, model: str | None, device: str) -> Scored:
     model_dir = ws.model(name)
     if not checkpoint_path(model_dir).is_file():
         raise BevbuildError(f"no trained model {name!r}; run `bevbuild train`", model_dir)
-    predictor = HVAEPredictor(load_predictor(model_dir, device=device))
+    predictor = HVAEPredictor(
+        load_predictor(model_dir, device=device), recipe.benchmark.temperature
+    )
     desc = P.describe(predictor, name)
     return Scored(name, predictor, desc, torch.device(predictor.device))
 

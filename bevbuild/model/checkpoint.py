@@ -19,6 +19,7 @@ from .. import __version__
 from ..atomic import atomic_file
 from ..errors import BevbuildError
 from ..hashing import short
+from .device import runtime
 
 CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
 MODEL_FORMAT = "bevbuild-model/1"  # model.json
@@ -75,6 +76,7 @@ def model_record(
         "seed": seed,
         "device": device,
         "processes": processes,
+        "runtime": runtime(),
         "version": __version__,
     }
 

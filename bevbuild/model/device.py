@@ -57,3 +57,19 @@ def one_thread_worker(_worker_id: int) -> None:
         threadpool_limits(1)
     except ImportError:  # an optional speed-up only
         pass
+
+
+def runtime() -> dict:
+    """What of the numeric runtime a model or a score depends on: torch's version, the CPU
+    kernels it dispatches to (AVX2, AVX512, …; `ATEN_CPU_CAPABILITY` overrides), the oneDNN
+    version and the thread count. Float rounding differs between kernels, so two CPUs can
+    train two models from the same seed."""
+    import re
+
+    onednn = re.search(r"(?:MKL-DNN|oneDNN) v([\w.]+)", torch.__config__.show())
+    return {
+        "torch": torch.__version__,
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "onednn": onednn.group(1) if onednn else None,
+        "threads": torch.get_num_threads(),
+    }

@@ -120,8 +120,9 @@ class HVAEPredictor:
     `downsample` is the pooling it was trained at. `sample_head` is the protocol's optional
     fast path: the draws before their 1x1 head, so scores skip the D-channel maps."""
 
-    def __init__(self, predictor: Predictor):
+    def __init__(self, predictor: Predictor, temperature: float = 1.0):
         self.predictor = predictor
+        self.temperature = float(temperature)  # of the posterior-matching noise
         self.device = predictor.device
         self.downsample = predictor.downsample
         self.dim = predictor.dim  # checked against the dataset before any draw
@@ -137,7 +138,8 @@ class HVAEPredictor:
         normalise(W h + b)."""
         self._check(x)
         with autocast(self.device):
-            h = self.model.sample_features(x.to(self.device, torch.float32), n, dense=True)
+            x = x.to(self.device, torch.float32)
+            h = self.model.sample_features(x, n, dense=True, temperature=self.temperature)
         head = self.model.decoder.out
         return h.float(), head.weight.flatten(1).float(), head.bias.float()
 
@@ -162,6 +164,7 @@ class HVAEPredictor:
             "train_minutes": p.meta.get("train_minutes"),
             # the limit the model was trained to (None: a model.json from before it was kept)
             "train_limit": p.meta.get("train_limit"),
+            "temperature": self.temperature,
         }
 
 

@@ -212,7 +212,8 @@ class DecoderBlock(nn.Module):
         cond: Tensor | None = None,
     ) -> tuple[Tensor, BlockStats]:
         """`source`: which distribution z is drawn from: "oracle" (training), "pm"
-        (conditional sampling) or "prior" (unconditional, at `temperature`). `noise` draws
+        (conditional sampling) or "prior" (unconditional); `temperature` scales the noise of
+        "pm" and "prior" draws (1: the distribution as trained). `noise` draws
         the oracle latents' noise (default: torch's global RNG). `cond`: the posterior-
         matching encoder's activation, added first (through `self.cond`) in a conditioned
         decoder."""
@@ -235,7 +236,7 @@ class DecoderBlock(nn.Module):
                 kl_pm = gaussian_kl(q_mu, q_logsig, m_mu, m_logsig).flatten(1).sum(1)
         elif source == "pm":
             m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([x, act_pm], 1)))
-            z = m_mu + torch.exp(m_logsig) * torch.randn_like(m_mu)
+            z = m_mu + torch.exp(m_logsig) * torch.randn_like(m_mu) * temperature
         elif source == "prior":
             z = p_mu + torch.exp(p_logsig) * torch.randn_like(p_mu) * temperature
         else:
@@ -446,14 +447,18 @@ class HVAE(nn.Module):
         pred = self.project(features.flatten(0, 1))
         return pred.view(*features.shape[:2], *pred.shape[1:])
 
-    def sample_features(self, present: Tensor, n: int = 1, dense: bool = False) -> Tensor:
+    def sample_features(
+        self, present: Tensor, n: int = 1, dense: bool = False, temperature: float = 1.0
+    ) -> Tensor:
         """(B, n, width, H, W): the decoder features of `sample`'s draws, before the 1x1
         head (x̂ = normalise(W h + b) with W, b = self.decoder.out). `dense`: present is a
-        (B, D, H, W) embedding map even for a counts model (the same first convolution)."""
+        (B, D, H, W) embedding map even for a counts model (the same first convolution).
+        `temperature` scales the posterior-matching latents' noise (1: as trained)."""
         b = present.shape[0]
         acts_pm = self.encoder_pm(present, None if dense else self.embedding_table)
         acts_pm = {r: a.repeat_interleave(n, dim=0) for r, a in acts_pm.items()}
-        features, _ = self.decoder(b * n, None, acts_pm, "pm", cond=self._cond(acts_pm))
+        cond = self._cond(acts_pm)
+        features, _ = self.decoder(b * n, None, acts_pm, "pm", temperature, cond=cond)
         return features.view(b, n, *features.shape[1:])
 
     def unconditional(self, n: int, temperature: float = 0.8) -> Tensor:
