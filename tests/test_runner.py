@@ -202,7 +202,7 @@ def test_run_builds_everything_from_a_tiny_world_then_reruns_only_what_changed(
     report = tmp_path / "ws" / "reports" / "tiny" / "results.json"
     first = json.loads(report.read_text())
     methods = set(first["splits"]["urban"]["methods"])
-    assert {"present", "nearest"} < methods and len(methods) == 3  # and the model
+    assert {"present", "nearest", "jitter"} < methods and len(methods) == 4  # and the model
     assert main(args) == 0
     assert "stages run: none" in capsys.readouterr().out
     # New thresholds change the benchmark's input, not the model's.

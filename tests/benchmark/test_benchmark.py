@@ -533,13 +533,16 @@ def test_results_json_identifies_what_was_scored(bench_trained):
     report = ws.report("tiny")
     results = json.loads((report / "results.json").read_text())
     loaded = load_predictor(ws.model("tiny"), "cpu")
-    assert results["protocol"] == "bevbuild-benchmark/2" and results["version"] == __version__
+    assert results["protocol"] == "bevbuild-benchmark/3" and results["version"] == __version__
     assert results["recipe_hash"] == recipe.section_hash()
     assert results["samples"] == 4 and results["n_values"] == [1, 2, 4]
     identity = results["predictor"]["identity"]
     assert identity["checkpoint_hash"] == loaded.model_hash == results["hashes"]["model"]
     assert identity["step"] == loaded.step == 6
     assert identity["train_limit"] == {"steps": 6, "minutes": None}
+    assert identity["temperature"] == results["temperature"] == 1.0
+    assert results["runtime"]["torch"] == torch.__version__
+    assert results["runtime"]["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert results["hashes"]["thresholds"] == thresholds_hash(ws.thresholds)
     assert results["hashes"]["datasets"]["urban"] == {
         "content_hash": ContentHashes().of(ws.dataset("urban")),
@@ -548,12 +551,19 @@ def test_results_json_identifies_what_was_scored(bench_trained):
     }
     assert results["odometry_fallback"] == {"urban": []}
     split = results["splits"]["urban"]
-    assert split["samples"] == 3 and set(split["methods"]) == {"tiny", "present", "nearest"}
+    assert split["samples"] == 3
+    assert set(split["methods"]) == {"tiny", "present", "nearest", "jitter"}
     assert split["methods"]["tiny"]["seconds_per_sample"] > 0
     md = (report / "table.md").read_text()
     assert "## urban (3 samples)" in md and "| **mIoU** | All |" in md
-    assert "| split | mask | model n = 1 | present | nearest | model n = 4 | gain |" in md
-    for name in ("curves-urban.png", "samples-urban.png", "unconditional.png"):
+    head = "| split | mask | model n = 1 | present | nearest | jitter | model n = 4 | gain |"
+    assert head + " model E[draw] | GED | Brier |" in md
+    for name in (
+        "curves-urban.png",
+        "samples-urban.png",
+        "unconditional.png",
+        "reliability-urban.png",
+    ):
         assert (report / name).read_bytes()[:4] == b"\x89PNG"
     assert (report / "recipe.toml").is_file()
 
@@ -747,7 +757,8 @@ def test_the_recipe_names_the_predictor(scored_ws, tmp_path, roll_module):
     recipe = bench_recipe(benchmark={"samples": 2, "figures": 0, "predictor": "rollmod:RollFine"})
     results = bm.benchmark(ws, recipe, progress=False)
     assert results["model"] == "rollmod:RollFine"
-    assert set(results["splits"]["urban"]["methods"]) == {"rollmod:RollFine", "present", "nearest"}
+    methods = set(results["splits"]["urban"]["methods"])
+    assert methods == {"rollmod:RollFine", "present", "nearest", "jitter"}
     # The command line wins over the recipe.
     assert bm.benchmark(ws, recipe, predictor="nearest", progress=False)["model"] == "nearest"
 
