@@ -77,7 +77,8 @@ def render() -> str:
         "the file and the key. Every stage writes the resolved recipe (all defaults filled in) "
         "next to its output as `recipe.toml`, so a run can be repeated exactly. Shipped "
         "recipes: `quickstart` (the demo), `paper` (the paper's scale), `semantickitti` (an "
-        "imported real sequence), `tiny` (a smoke test of every stage, under a minute)."
+        "imported real sequence), `nuscenes` (imported nuScenes-lidarseg scenes), `tiny` (a "
+        "smoke test of every stage, under a minute)."
     )
     lines = [
         "# Recipes",
