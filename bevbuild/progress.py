@@ -57,9 +57,9 @@ class Quiet:
 
 class LogLines:
     """Progress as lines, for output that is not a terminal (a log, a pipe), where a bar
-    draws nothing until it ends: one line of every unfinished task at least every
-    `interval` seconds while started, and a line when a task completes. The same methods
-    as a rich `Progress`."""
+    draws nothing until it ends: a line at least every `interval` seconds while started
+    (the unfinished tasks, or the last one finished while the stage works on), and a line
+    when a task completes. The same methods as a rich `Progress`."""
 
     def __init__(self, interval: float | None = None):
         import threading
@@ -126,9 +126,12 @@ class LogLines:
     def _beat(self) -> None:
         while not self._stopped.wait(self.interval):
             with self._lock:
-                running = [dict(t) for t in self._tasks.values() if not t["said_done"]]
-            if running:
-                self._print(running, "")
+                tasks = [dict(t) for t in self._tasks.values()]
+            running = [t for t in tasks if not t["said_done"]]
+            if running or not tasks:
+                self._print(running, "" if running else "working")
+            else:  # every task done, the stage not yet: what it finished last
+                self._print(tasks[-1:], "done; still working")
 
     def _print(self, tasks: list[dict], state: str) -> None:
         import sys
@@ -144,6 +147,7 @@ class LogLines:
         if len(tasks) > MAX_TASKS_A_LINE:
             parts.append(f"{len(tasks) - MAX_TASKS_A_LINE} more running")
         line = f"[{_clock(elapsed)}] " + "; ".join(parts) + (f" {state}" if state else "")
+        line = line.replace("]  ", "] ")
         print(line, file=sys.stdout, flush=True)
 
 

@@ -185,3 +185,14 @@ def test_export_inputs_of_train_names_train_samples(ws_recipe, tmp_path, capsys)
     argv = ["-w", str(ws.root), "-p", str(path), "export-inputs", "--split", "train"]
     assert main([*argv, str(tmp_path / "in.zarr")]) == 0
     assert zarr.open_group(str(tmp_path / "in.zarr"), mode="r")["sample_id"].shape == (2,)
+
+
+def test_run_refuses_a_mistyped_recipe_query_before_any_stage(tmp_path, capsys):
+    recipe = bench_recipe(thresholds={"queries": ["road", "vegetaton"]})
+    path = recipe.write_resolved(tmp_path)
+    empty = tmp_path / "ws"
+    assert main(["-w", str(empty), "-p", str(path), "run"]) == 2
+    err = capsys.readouterr().err
+    assert "[thresholds] queries: query 'vegetaton'" in err
+    assert "(did you mean 'vegetation'?)" in err
+    assert not empty.exists()  # nothing started

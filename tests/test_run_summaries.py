@@ -85,7 +85,11 @@ def test_log_lines_report_unfinished_tasks_at_every_interval(capsys):
         tasks, state = printed[-1]
         assert tasks[0]["completed"] == 3 and state == ""
         lines.update(task, completed=10)
-    assert printed[-1][1] == "done"
+        seen.clear()
+        assert seen.wait(10)  # every task done, the stage still working: a line still
+        assert printed[-1][1] in ("done", "done; still working")
+        assert seen.wait(10) and printed[-1][1] == "done; still working"
+    assert any(state == "done" for _, state in printed)
     count = len(printed)
     lines._stopped.wait(0.05)
     assert len(printed) == count  # stopped: silent

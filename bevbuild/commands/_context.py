@@ -65,3 +65,30 @@ def free_text_note(tax, text: str, free_text: bool, option: str = "--query") -> 
             option,
         )
     return f"{text!r} is free text, not a taxonomy term: embedded with {tax.embedding_model}"
+
+
+def check_terms(queries: list[str], recipe, where: str, typos_only: bool = False) -> None:
+    """Each query of a threshold fit or a benchmark must be a term of the recipe's taxonomy
+    (membership labels exist only for terms); a near miss names the term meant. With
+    `typos_only`, only near misses are refused, and a taxonomy that does not load is left to
+    the stage that reads it. `where`: the option or recipe key that named them."""
+    from ..errors import BevbuildError
+    from ..taxonomy import Taxonomy
+
+    try:
+        tax = Taxonomy.load(recipe.taxonomy, recipe.embeddings)
+    except BevbuildError:
+        if typos_only:
+            return
+        raise
+    for q in queries:
+        if not tax.is_term(q):
+            near = nearest_term(tax, q)
+            if near is None and typos_only:
+                continue
+            raise BevbuildError(
+                f"query {q!r} is not a term of taxonomy {tax.name!r}"
+                + (f" (did you mean {near!r}?)" if near else "")
+                + ", so no cell has a membership label for it (see `bevbuild taxonomy show`)",
+                where,
+            )

@@ -8,6 +8,7 @@ import typer
 
 from ..recipe_docs import help_for
 from . import PipelineOpt, QuietOpt, WorkspaceOpt, console, resolve
+from ._context import check_terms
 
 ORDER = 30
 
@@ -40,25 +41,6 @@ def threshold_table(result: dict):
         table.add_row(q, "—", "", "", "", "", "", "", "", style="dim")
         table.caption = (table.caption or "") + f"{q}: not fit, {why}. "
     return table
-
-
-def _check_terms(queries: list[str], recipe) -> None:
-    """Each query must be a taxonomy term (membership labels exist only for terms); a near
-    miss names the term meant."""
-    from ..errors import BevbuildError
-    from ..taxonomy import Taxonomy
-    from ._context import nearest_term
-
-    tax = Taxonomy.load(recipe.taxonomy, recipe.embeddings)
-    for q in queries:
-        if not tax.is_term(q):
-            near = nearest_term(tax, q)
-            raise BevbuildError(
-                f"query {q!r} is not a term of taxonomy {tax.name!r}"
-                + (f" (did you mean {near!r}?)" if near else "")
-                + ", so no cell has a membership label for it (see `bevbuild taxonomy show`)",
-                "--queries",
-            )
 
 
 def register(app: typer.Typer) -> None:
@@ -100,7 +82,7 @@ def register(app: typer.Typer) -> None:
         names = None
         if queries is not None:
             names = [q.strip() for q in queries.split(",") if q.strip()]
-            _check_terms(names, recipe)
+            check_terms(names, recipe, "--queries")
         hold(ctx, ws, ws.root, ws.figures)  # before the fit, not after it (bevbuild/lock.py)
         result = fit_thresholds(ws, recipe, split=split, queries=names, progress=not quiet)
         summary(ws, recipe, result, console())

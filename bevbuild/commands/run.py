@@ -7,6 +7,7 @@ from typing import Annotated
 import typer
 
 from . import PipelineOpt, WorkspaceOpt, console, resolve
+from ._context import check_terms
 
 ORDER = 60
 
@@ -63,6 +64,10 @@ def register(app: typer.Typer) -> None:
         for name in (start, until):  # a mistyped stage is refused before the lock is taken
             if name is not None:
                 stage_name(name)
+        # and a mistyped query, before the stages before its own run for minutes
+        for section in ("thresholds", "benchmark"):
+            where = f"{recipe.source}: [{section}] queries"
+            check_terms(getattr(recipe, section).queries, recipe, where, typos_only=True)
         fresh = not ws.root.is_dir() or not any(ws.root.iterdir())
         hold(ctx, ws, *output_folders(ws, recipe))  # one writer; writable (bevbuild/lock.py)
         out = console()
