@@ -158,6 +158,37 @@ def _probe(address: str) -> None:
         raise BevbuildError(f"cannot reach a Ray cluster here: {reason}", address) from None
 
 
+# ---- worker processes die with their parent ------------------------------------------------
+
+_PR_SET_PDEATHSIG = 1  # prctl(2)
+
+
+def die_with_parent(parent: int) -> None:
+    """Make this process (a spawned worker, the cast-ahead child) end when `parent` does, so
+    a SIGKILL of the command leaves no worker running on (and writing) under PID 1: the
+    kernel's parent-death signal on Linux, else a thread watching the parent's pid."""
+    import ctypes
+    import signal
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        armed = libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        armed = False
+    if os.getppid() != parent:  # it died before the signal was armed
+        os._exit(1)
+    if not armed:
+
+        def watch() -> None:
+            import time
+
+            while os.getppid() == parent:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 # ---- progress from units -------------------------------------------------------------------
 
 
@@ -185,7 +216,10 @@ def progress_channel(
     if in_process(executor, workers, units):
         yield _Direct(callback)
         return
-    manager = multiprocessing.get_context("spawn").Manager()
+    from multiprocessing.managers import SyncManager
+
+    manager = SyncManager(ctx=multiprocessing.get_context("spawn"))
+    manager.start(die_with_parent, (os.getpid(),))
     queue = manager.Queue()
 
     def drain() -> None:
@@ -368,7 +402,12 @@ class TaskQueue:
 
     def _pool(self, channel) -> Iterator[tuple[Any, Any]]:
         ctx = multiprocessing.get_context("spawn")
-        pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+        pool = ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=ctx,
+            initializer=die_with_parent,  # (workers are spawned by this thread, which lives on)
+            initargs=(os.getpid(),),
+        )
         failure = None
         running: dict[Any, Task] = {}
         try:

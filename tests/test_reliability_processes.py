@@ -170,3 +170,145 @@ def test_a_full_disk_on_the_lock_write_is_one_line_and_leaves_no_lock(tmp_path):
         " left on device); free some space"
     )
     assert done.stdout.strip().splitlines()[-1] == "left:"
+
+
+# ---- orphans -----------------------------------------------------------------------------
+
+
+def _children() -> dict[int, int]:
+    """{pid: parent pid} of every process this machine runs (Linux /proc), zombies left out."""
+    out = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                out[int(entry)] = int(fields[1])
+    return out
+
+
+def _descendants(pid: int) -> set[int]:
+    table, found, todo = _children(), set(), [pid]
+    while todo:
+        parent = todo.pop()
+        kids = {p for p, pp in table.items() if pp == parent} - found
+        found |= kids
+        todo += kids
+    return found
+
+
+def test_parts_workers_die_with_a_killed_generate_world(tmp_path):
+    """SIGKILL of generate-world while a long sequence is generated in parts: its spawn
+    workers (and the progress manager) ran on under PID 1, published the log without the
+    lock and never exited; now they end with it."""
+    import time
+
+    import tomli_w
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(tomli_w.dumps({
+        "name": "orphans", "splits": {"train": ["w-a"]},
+        "world": {"sensor": {"channels": 16, "azimuth_steps": 256}, "workers": 2,
+                  "sequences": [{"name": "w-a", "scenario": "town", "seed": 1,
+                                 "frames": 20000}]},
+    }))  # fmt: skip
+    ws = tmp_path / "ws"
+    cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(ws), "-p", str(recipe)]
+    proc = subprocess.Popen([*cli, "generate-world", "-q"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)  # fmt: skip
+    workers: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            staged = list((ws / "logs").glob(".w-a.parts.tmp-*/*")) if ws.exists() else []
+            workers = _descendants(proc.pid)
+            if staged and len(workers) >= 3:  # two workers and the manager, parts started
+                break
+            time.sleep(0.2)
+        assert proc.poll() is None and len(workers) >= 3, proc.stderr.read()[-2000:]
+        proc.kill()
+        proc.wait()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and workers & set(_children()):
+            time.sleep(0.2)
+        assert not workers & set(_children()), "orphans still running"
+        assert not (ws / "logs" / "w-a").exists()
+    finally:
+        for pid in workers & set(_children()):
+            os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_a_shared_file_of_a_killed_cast_start_up_is_swept(tmp_path):
+    """A SIGKILL during the cast-ahead child's start-up left /dev/shm/bevbuild-cast-* (the
+    rays, results and mesh of a sweep: megabytes of RAM) that no rerun removed."""
+    from bevbuild.recipe import SensorConfig, SequenceSpec
+    from bevbuild.world import generate_sequence
+
+    folder = Path("/dev/shm")
+    if not folder.is_dir():
+        pytest.skip("no /dev/shm")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        stale = folder / f"bevbuild-cast-{dead.pid}-k1ll3d00"
+        running = folder / f"bevbuild-cast-{live.pid}-l1ve0000"
+        for path in (stale, running):
+            path.write_bytes(b"\0" * 4096)
+        spec = SequenceSpec(name="s", scenario="town", seed=1, frames=2)
+        sensor = SensorConfig(channels=8, azimuth_steps=64)
+        generate_sequence(spec, sensor, tmp_path / "s", cast_ahead=True)
+        assert not stale.exists() and running.exists()
+    finally:
+        live.kill()
+        live.wait()
+        for path in folder.glob("bevbuild-cast-*-l1ve0000"):
+            path.unlink()
+        for path in folder.glob("bevbuild-cast-*-k1ll3d00"):
+            path.unlink()
+
+
+def test_the_cast_child_dying_is_one_line(tmp_path):
+    """The cast-ahead child killed mid-sequence: one line and exit 2, not a traceback."""
+    import time
+
+    import tomli_w
+
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(tomli_w.dumps({
+        "name": "cast", "splits": {"train": ["w-a"]},
+        "world": {"sensor": {"channels": 16, "azimuth_steps": 256},
+                  "sequences": [{"name": "w-a", "scenario": "town", "seed": 1,
+                                 "frames": 20000}]},
+    }))  # fmt: skip
+    code = (
+        "import sys; import bevbuild.world.casting as c; c.spare_cores = lambda: 8;"
+        " from bevbuild.cli import main; sys.exit(main(sys.argv[1:]))"
+    )  # (a cast-ahead child even on a machine of two cores)
+    args = ["-w", str(tmp_path / "ws"), "-p", str(recipe), "generate-world", "-q"]
+    proc = subprocess.Popen([sys.executable, "-c", code, *args], stderr=subprocess.PIPE,
+                            stdout=subprocess.DEVNULL, text=True)  # fmt: skip
+    try:
+        deadline, child = time.monotonic() + 120, None
+        while time.monotonic() < deadline and proc.poll() is None and child is None:
+            for pid in _descendants(proc.pid):
+                with open(f"/proc/{pid}/cmdline", "rb") as f:
+                    if b"bevbuild.world.casting" in f.read():
+                        child = pid
+            time.sleep(0.2)
+        assert child is not None, proc.stderr.read()[-2000:]
+        time.sleep(1.0)  # casting sweeps
+        os.kill(child, signal.SIGKILL)
+        err = proc.communicate(timeout=120)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 2 and "Traceback" not in err, err[-2000:]
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith("error: the ray-casting process failed: "), err

@@ -15,6 +15,7 @@ submitted and not yet collected.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -23,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import BevbuildError
 from .mesh import Mesh
 
 SLOTS = 2
@@ -96,8 +98,10 @@ def serve(path: str, n_rays: int, n_vertices: int, n_triangles: int) -> None:
     casts that slot's rays into its t_hit and primitive ids and writes the byte back."""
     import sys
 
+    from ..executor import die_with_parent
     from .lidar import StaticScene
 
+    die_with_parent(int(os.environ.get(PARENT_ENV, os.getppid())))
     a = _arrays(path, _layout(n_rays, n_vertices, n_triangles), "r+")
     # the same scene and cast as InlineCaster's; the labels stay with the caller
     none = np.zeros(0, np.uint32)
@@ -110,6 +114,25 @@ def serve(path: str, n_rays: int, n_vertices: int, n_triangles: int) -> None:
         a["t_hit"][k], a["prim"][k] = static.cast(a["rays"][k])
         stdout.write(slot)
         stdout.flush()
+
+
+SHARED_PREFIX = "bevbuild-cast-"  # + the creating pid + "-": the shared file's name
+PARENT_ENV = "BEVBUILD_CAST_PARENT"
+
+
+def sweep_shared_files(folder: str) -> None:
+    """Remove the shared files of casting processes a SIGKILL ended during the child's
+    start-up (the file is unlinked once both sides have it open): those whose creating pid
+    no longer runs."""
+    import glob
+
+    from ..atomic import _pid_runs
+
+    for path in glob.glob(os.path.join(glob.escape(folder), f"{SHARED_PREFIX}*-*")):
+        pid = os.path.basename(path)[len(SHARED_PREFIX) :].split("-", 1)[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not _pid_runs(int(pid)):
+            with contextlib.suppress(OSError):
+                os.unlink(path)
 
 
 class CastAhead:
@@ -129,8 +152,9 @@ class CastAhead:
 
         v, t = len(self.mesh.vertices), len(self.mesh.triangles)
         layout = _layout(self.n_rays, v, t)
-        folder = "/dev/shm" if os.path.isdir("/dev/shm") else None
-        fd, path = tempfile.mkstemp(prefix="bevbuild-cast-", dir=folder)
+        folder = "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
+        sweep_shared_files(folder)
+        fd, path = tempfile.mkstemp(prefix=f"{SHARED_PREFIX}{os.getpid()}-", dir=folder)
         try:
             os.ftruncate(fd, layout["size"])
             os.close(fd)
@@ -141,6 +165,7 @@ class CastAhead:
             # the child imports this very bevbuild, wherever the caller found it
             root = str(Path(bevbuild.__file__).resolve().parents[1])
             env["PYTHONPATH"] = os.pathsep.join(filter(None, [root, env.get("PYTHONPATH")]))
+            env[PARENT_ENV] = str(os.getpid())
             self._stderr = tempfile.TemporaryFile()
             self._process = subprocess.Popen(
                 [sys.executable, "-m", "bevbuild.world.casting", path, str(self.n_rays),
@@ -184,7 +209,7 @@ class CastAhead:
         self._stderr.seek(0)
         lines = self._stderr.read().decode(errors="replace").strip().splitlines()
         why = lines[-1] if lines else f"exit code {self._process.returncode}"
-        raise RuntimeError(f"the ray-casting process failed: {why}")
+        raise BevbuildError(f"the ray-casting process failed: {why}")
 
     def rays_buffer(self, frame: int) -> np.ndarray:
         if len(self._pending) >= SLOTS:

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from bevbuild.errors import BevbuildError
 from bevbuild.recipe import SensorConfig, SequenceSpec
 from bevbuild.world import generate_sequence
 from bevbuild.world.casting import CastAhead, InlineCaster
@@ -88,7 +89,7 @@ def test_a_dead_casting_process_is_an_error_not_a_hang():
         ahead._process.kill()
         ahead._process.wait()
         lidar.rays(poses[0], poses[1], out=ahead.rays_buffer(0))
-        with pytest.raises(RuntimeError, match="ray-casting process failed"):
+        with pytest.raises(BevbuildError, match="ray-casting process failed"):  # one line
             ahead.submit(0)
             ahead.result(0)
 
