@@ -69,7 +69,7 @@ class LogLines:
         self._lock = threading.Lock()
         self._stopped = threading.Event()
         self._thread: threading.Thread | None = None
-        self._t0 = 0.0
+        self._t0 = self._last = 0.0
 
     def __enter__(self):
         self.start()
@@ -111,7 +111,7 @@ class LogLines:
 
         if self._thread is not None:
             return
-        self._t0 = time.monotonic()
+        self._t0 = self._last = time.monotonic()
         self._stopped.clear()
         self._thread = threading.Thread(target=self._beat, daemon=True, name="progress-lines")
         self._thread.start()
@@ -124,7 +124,14 @@ class LogLines:
         self._thread = None
 
     def _beat(self) -> None:
-        while not self._stopped.wait(self.interval):
+        import time
+
+        while True:
+            quiet_for = time.monotonic() - self._last
+            if quiet_for < self.interval:  # a line was printed lately: wait for the rest
+                if self._stopped.wait(self.interval - quiet_for):
+                    return
+                continue
             with self._lock:
                 tasks = [dict(t) for t in self._tasks.values()]
             running = [t for t in tasks if not t["said_done"]]
@@ -137,7 +144,8 @@ class LogLines:
         import sys
         import time
 
-        elapsed = time.monotonic() - self._t0
+        self._last = time.monotonic()
+        elapsed = self._last - self._t0
         parts = []
         for t in tasks[:MAX_TASKS_A_LINE]:
             done, total = t["completed"], t["total"]
