@@ -305,19 +305,28 @@ class SampleSet:
         for m, (inter, sizes) in {"all": (iu + io, su + so), "unobs": (iu, su),
                                   "observed": (io, so)}.items():  # fmt: skip
             self._diversity[m].append(pair_diversity(inter, sizes).cpu())
-        p = pred.float().mean(dim=0)
-        bands = self.bands.to(pred.device)
-        for m in MASKS:
+        members = pred.flatten(-2).float()  # (N, Q, cells)
+        p = members.mean(dim=0).view(target.shape)
+        # Range bands: counts within each mask x band as one product with their 0/1 columns.
+        bands = self.bands.to(pred.device).flatten(-2)  # (R, cells)
+        cols = torch.cat([masks[m].flatten()[None] & bands for m in MASKS]).float().t()
+        both = (pred & target[None]).flatten(-2).float() @ cols  # (N, Q, 2R)
+        drawn = members @ cols
+        truth = target.flatten(-2).float() @ cols  # (Q, 2R)
+        r = len(bands)
+        for j, m in enumerate(MASKS):
             brier, bins = calibration_counts(p, target, masks[m])
             self._brier[m] += brier
             self._bins[m] += bins
             self._cells[m] += int(masks[m].sum())
-            within = masks[m][None] & bands  # (R, H, W)
-            t = (target[None] & within[:, None]).flatten(-2)  # (R, Q, cells)
-            pr = pred[None] & within[:, None, None]  # (R, N, Q, H, W)
-            inter = (pr.flatten(-2) & t[:, None]).sum(dim=-1)  # (R, N, Q)
-            union = (pr.flatten(-2) | t[:, None]).sum(dim=-1)
-            self._range[m].append((inter.cpu(), union.cpu(), t.sum(dim=-1).cpu()))
+            band = slice(j * r, (j + 1) * r)
+            inter = both[..., band].round().long()
+            union = drawn[..., band].round().long() + truth[None, :, band].round().long() - inter
+            t = truth[:, band].round().long()
+            # stored as (R, N, Q) and (R, Q), band first
+            self._range[m].append(
+                (inter.permute(2, 0, 1).cpu(), union.permute(2, 0, 1).cpu(), t.t().cpu())
+            )
 
     def compute(self, iou: BestOfNIoU, queries: Sequence[str]) -> dict:
         """results.json's `sample_set` and `by_range` of the method (fractions; IoUs in
