@@ -130,11 +130,31 @@ class Taxonomy:
             raise BevbuildError(
                 f"no term embeddings; run `bevbuild taxonomy embed {self.name}`", path
             )
-        with np.load(path, allow_pickle=False) as z:
-            terms = [str(t) for t in z["terms"]]
-            emb = np.asarray(z["embeddings"], dtype=np.float32)
-            model = str(z["model"])
-            stored_hash = str(z["terms_hash"])
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                terms = [str(t) for t in z["terms"]]
+                emb = np.asarray(z["embeddings"], dtype=np.float32)
+                model = str(z["model"])
+                stored_hash = str(z["terms_hash"])
+        except Exception as exc:  # zip, npy and key errors all mean a damaged file
+            text = " ".join(str(exc).split())[:160] or type(exc).__name__
+            raise BevbuildError(
+                f"unreadable term embeddings ({type(exc).__name__}: {text}); recompute them"
+                f" with `bevbuild taxonomy embed {self.name}`",
+                path,
+            ) from None
+        if emb.ndim != 2 or len(emb) != len(terms):
+            raise BevbuildError(
+                f"term embeddings are {emb.shape}, not one row per term ({len(terms)})", path
+            )
+        norms = np.linalg.norm(emb, axis=1)
+        if not np.isfinite(emb).all() or np.any(np.abs(norms - 1) > 1e-3):
+            bad = int(np.count_nonzero(~np.isfinite(emb).all(axis=1) | (np.abs(norms - 1) > 1e-3)))
+            raise BevbuildError(
+                f"{bad} term embeddings are not finite unit vectors; recompute them with"
+                f" `bevbuild taxonomy embed {self.name}`",
+                path,
+            )
         if stored_hash != terms_hash(terms) or not set(self.terms()) <= set(terms):
             raise BevbuildError(
                 f"embeddings do not cover the terms of taxonomy {self.name!r}; recompute them with"

@@ -11,6 +11,28 @@ from .errors import BevbuildError
 RESERVED_LOG_NAMES = {"recipe.toml": "the resolved recipe the stage writes"}
 
 
+# bytes of a sequence, split, model or report name: a file system takes 255 a folder name,
+# and the stages' hidden siblings add up to 40 (`.<name>.parts.tmp-<pid>-<8 hex>`)
+MAX_NAME_BYTES = 200
+
+
+def _check_length(kind: str, name: str, folder: Path) -> None:
+    size = len(name.encode("utf-8", "surrogateescape"))
+    if size > MAX_NAME_BYTES:
+        raise BevbuildError(
+            f"the {kind} name {name[:24]!r}... is {size} bytes, more than the {MAX_NAME_BYTES}"
+            " a name may have (a folder name and its temporary siblings must fit the file"
+            " system's 255)",
+            folder,
+        )
+
+
+def portable(path: str | Path) -> str:
+    """A path as an output records it, free of where the workspace lies (`bev/train.zarr`):
+    the same recipe gives the same bytes, and the same content hashes, in any workspace."""
+    return "/".join(Path(path).parts[-2:])
+
+
 @dataclass(frozen=True)
 class Workspace:
     root: Path
@@ -24,6 +46,7 @@ class Workspace:
 
     def log(self, sequence: str) -> Path:
         """logs/<sequence>; a name of what the stages keep beside the logs is refused."""
+        _check_length("sequence", sequence, self.logs)
         if sequence in RESERVED_LOG_NAMES:
             raise BevbuildError(
                 f"a sequence may not be named {sequence!r}: logs/{sequence} is"
@@ -37,6 +60,7 @@ class Workspace:
         return self.root / "bev"
 
     def dataset(self, split: str) -> Path:
+        _check_length("split", split, self.bev)
         return self.bev / f"{split}.zarr"
 
     @property
@@ -48,9 +72,11 @@ class Workspace:
         return self.root / "thresholds.json"
 
     def model(self, name: str) -> Path:
+        _check_length("model", name, self.root / "models")
         return self.root / "models" / name
 
     def report(self, name: str) -> Path:
+        _check_length("report", name, self.root / "reports")
         return self.root / "reports" / name
 
     @property

@@ -458,3 +458,95 @@ def test_a_sequence_named_as_the_resolved_recipe_is_refused(tmp_path, capsys):
             " is the resolved recipe the stage writes; rename the sequence"
         ), line
         assert not (ws / "logs" / "recipe.toml").exists()
+
+
+# ---- what outputs record, and files a stage reads ------------------------------------------
+
+
+def test_thresholds_and_checkpoints_record_no_absolute_path(tmp_path):
+    """The same recipe in two workspaces gave thresholds.json and checkpoints that differ
+    (each held its workspace's absolute path), so their content hashes differed too."""
+    import torch
+    from fixtures.model import model_make_workspace, model_recipe
+
+    from bevbuild.model.checkpoint import load_checkpoint
+
+    recipe = tmp_path / "recipe.toml"
+    model_recipe(train={"steps": 2, "checkpoint_every": 2}).write_resolved(tmp_path)
+    recorded = []
+    for where in ("a", "b/deeper"):
+        ws = model_make_workspace(tmp_path / where / "ws")
+        args = ["-w", str(ws.root), "-p", str(recipe)]
+        assert main([*args, "fit-thresholds", "-q"]) == 0
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            assert main([*args, "train", "-q"]) == 0
+        finally:
+            torch.set_num_threads(threads)
+        model = json.loads((ws.model("hvae") / "model.json").read_text())
+        ckpt = load_checkpoint(ws.model("hvae") / "checkpoint.pt")
+        text = ws.thresholds.read_text() + json.dumps(model)
+        assert str(tmp_path) not in text and str(tmp_path) not in json.dumps(ckpt["dataset"])
+        recorded.append((ws.thresholds.read_bytes(), model["dataset"], ckpt["dataset"]))
+    assert recorded[0] == recorded[1]
+    assert recorded[0][1]["path"] == "bev/train.zarr"
+
+
+def _taxonomy_copy(tmp_path):
+    """The shipped carla taxonomy table and its embeddings, copied to `tmp_path`."""
+    from bevbuild.taxonomy import Taxonomy
+
+    tax = Taxonomy.load("carla")
+    table = tmp_path / "mytax.toml"
+    shutil.copy(tax.path, table)
+    npz = Taxonomy.load(str(table), str(tax.embeddings_path)).default_embeddings_path()
+    shutil.copy(tax.embeddings_path, npz)
+    return table, npz
+
+
+def test_a_damaged_or_non_finite_taxonomy_embedding_file_is_one_line(tmp_path, capsys):
+    """A damaged .npz gave a traceback; NaN embeddings were loaded and made datasets that
+    `validate` rejects. Both are refused when the taxonomy is loaded."""
+    from bevbuild.errors import BevbuildError
+    from bevbuild.taxonomy import Taxonomy
+
+    table, npz = _taxonomy_copy(tmp_path)
+    assert Taxonomy.load(str(table)).embedding_table.shape == (29, 384)
+    good = npz.read_bytes()
+    npz.write_bytes(good[: len(good) // 2])  # truncated
+    with pytest.raises(BevbuildError, match="unreadable term embeddings") as exc:
+        Taxonomy.load(str(table))
+    assert str(exc.value).startswith(f"{npz}: ") and "\n" not in str(exc.value)
+    assert "unreadable term embeddings" in _one_line(capsys, main(["taxonomy", "show", str(table)]))
+    npz.write_bytes(good)
+    with np.load(npz, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["embeddings"] = arrays["embeddings"].copy()
+    arrays["embeddings"][3, 7] = np.nan
+    np.savez(npz, **arrays)
+    with pytest.raises(BevbuildError, match="1 term embeddings are not finite unit vectors"):
+        Taxonomy.load(str(table))
+
+
+def test_names_too_long_for_the_file_system_are_one_line(tmp_path, capsys):
+    """A 250-character sequence name failed deep in a stage with ENAMETOOLONG (its hidden
+    temporary sibling is longer still); a store's long name makes a report folder that fits."""
+    import tomli_w
+    from fixtures.recipes import TINY_WORLD
+
+    from bevbuild.benchmark.predictors import report_name
+
+    long = "s" * 250
+    data = {**TINY_WORLD, "splits": {"train": [long], "urban": ["t-e"]}}
+    data["world"] = {**TINY_WORLD["world"], "sequences": [
+        {"name": long, "scenario": "town", "seed": 1, "frames": 10}]}  # fmt: skip
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(tomli_w.dumps(data))
+    ws = tmp_path / "ws"
+    line = _one_line(capsys, main(["-w", str(ws), "-p", str(recipe), "generate-world", "-q"]))
+    assert "the sequence name 'ssssssssssssssssssssssss'... is 250 bytes, more than the 200" in line
+    assert not (ws / "logs").exists() or not any((ws / "logs").iterdir())
+    name = report_name("x" * 1000)
+    assert len(name) <= 120 and name != report_name("x" * 999)
+    (tmp_path / "reports" / f".{name}.tmp-4194304-01234567").mkdir(parents=True)  # it fits

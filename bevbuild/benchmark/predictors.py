@@ -211,4 +211,8 @@ def report_name(spec: str) -> str:
     """A folder name under reports/ for a predictor spec (module:attr -> module-attr): never
     '.', '..' or hidden (a store's `name` attribute is anyone's text)."""
     name = "".join(c if c.isalnum() or c in "._-" else "-" for c in spec).lstrip(".")
+    if len(name.encode()) > 120:  # (a folder name must fit the file system: cut, + a hash)
+        from ..hashing import short_hash
+
+        name = f"{name.encode()[:100].decode(errors='ignore')}-{short_hash(spec)}"
     return name or "unnamed"

@@ -19,6 +19,7 @@ from .. import __version__
 from ..atomic import atomic_file
 from ..errors import BevbuildError
 from ..hashing import short
+from ..workspace import portable
 from .device import runtime
 
 CHECKPOINT_FORMAT = "bevbuild-hvae-checkpoint/1"
@@ -52,8 +53,15 @@ def state_hash(state: dict[str, torch.Tensor]) -> str:
     return short(h)
 
 
+def _portable(info: dict) -> dict:
+    """The data's record with its path as the workspace names it (`workspace.portable`)."""
+    return {**info, "path": portable(info["path"])} if "path" in info else info
+
+
 def save_checkpoint(path: Path, blob: dict) -> None:
-    """Write the checkpoint dict `blob` (every key of REQUIRED) to `path`, atomically."""
+    """Write the checkpoint dict `blob` (every key of REQUIRED) to `path`, atomically; no
+    absolute path is recorded (the same training gives the same record in any workspace)."""
+    blob = {**blob, "dataset": _portable(blob["dataset"])} if "dataset" in blob else blob
     with atomic_file(path, "wb") as f:
         torch.save(blob, f)
 
@@ -65,7 +73,7 @@ def model_record(
     return {
         "format": MODEL_FORMAT,
         "config": cfg.to_dict(),
-        "dataset": info,
+        "dataset": _portable(info),
         "step": state.step,
         "skipped": state.skipped,
         "skip_rate": round(state.skipped / state.step, 5) if state.step else 0.0,

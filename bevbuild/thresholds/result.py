@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from ..workspace import portable
+
 
 def thresholds_result(
     inputs, cfg, split: str, seed: int, stats, fitted: dict, skipped: dict, recipe_hash: str
@@ -13,7 +15,7 @@ def thresholds_result(
         "embedding_model": inputs.taxonomy.embedding_model,
         "dataset": {
             "split": split,
-            "path": str(inputs.path),
+            "path": portable(inputs.path),  # (no absolute path: hashes equal everywhere)
             "samples": len(inputs.store),
             "recipe_hash": inputs.store.attrs.get("recipe_hash"),
         },
