@@ -52,9 +52,39 @@ def remove(path: Path) -> None:
         path.unlink()
 
 
+def _size(path: Path) -> int:
+    if path.is_file():
+        return path.stat().st_size
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def disk_full(exc: BaseException, path: Path, written: int = 0):
+    """The BevbuildError for a write of `path` that failed on a full disk (ENOSPC, EDQUOT;
+    torch and zarr raise their own types, so also any failure while the device has under
+    1 MiB left), naming the path and the space; None for any other failure."""
+    folder = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+    try:
+        free = shutil.disk_usage(folder).free
+    except OSError:
+        free = None
+    from .errors import BevbuildError
+
+    full = isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    other = isinstance(exc, Exception) and not isinstance(exc, BevbuildError)
+    if not full and not (other and free is not None and free < 2**20):
+        return None
+
+    done = f"{written / 1e6:.1f} MB of it written, " if written else ""
+    left = f"{free / 1e6:.1f} MB" if free is not None else "no space"
+    return BevbuildError(
+        f"no space left on the device ({done}{left} free); free some space and rerun", path
+    )
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary directory that replaces `path` only if the block completes."""
+    """Yield a temporary directory that replaces `path` only if the block completes; a full
+    disk is one line naming `path` (`disk_full`), the temporary directory removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sweep_stale(path)
@@ -62,8 +92,12 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     tmp.mkdir()
     try:
         yield tmp
-    except BaseException:
+    except BaseException as exc:
+        written = _size(tmp) if isinstance(exc, Exception) else 0
         shutil.rmtree(tmp, ignore_errors=True)
+        full = disk_full(exc, path, written)
+        if full is not None:
+            raise full from None
         raise
     replace_dir(tmp, path)
 
@@ -125,9 +159,13 @@ def atomic_file(path: str | Path, mode: str = "w") -> Iterator[Any]:
             yield f
             f.flush()
             os.fsync(f.fileno())
-    except BaseException:
+    except BaseException as exc:
+        written = tmp.stat().st_size if isinstance(exc, Exception) and tmp.exists() else 0
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        full = disk_full(exc, path, written)
+        if full is not None:
+            raise full from None
         raise
     os.replace(tmp, path)
 

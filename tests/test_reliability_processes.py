@@ -312,3 +312,41 @@ def test_the_cast_child_dying_is_one_line(tmp_path):
     assert proc.returncode == 2 and "Traceback" not in err, err[-2000:]
     assert len(err.strip().splitlines()) == 1, err
     assert err.startswith("error: the ray-casting process failed: "), err
+
+
+def test_a_full_disk_in_fit_thresholds_names_the_output_in_one_line(tmp_path):
+    """fit-thresholds computed everything, then a full disk gave a traceback; now one line
+    naming what it was writing and the space, and no temporary folder is left."""
+    import shutil
+
+    import tomli_w
+    from fixtures.bench import bench_make_workspace
+
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("a full disk is made as root in a private mount namespace")
+    src = bench_make_workspace(tmp_path / "src", train=4, evaluation=2, grid=16)
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(tomli_w.dumps({"name": "full", "splits": {"train": ["train-seq"]}}))
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    # a tmpfs holding the workspace, filled but for two pages (the lock takes one)
+    script = (
+        'mount -t tmpfs -o size=4m tmpfs "$1" && cp -a "$2" "$1/ws" && i=0 &&'
+        ' while dd if=/dev/zero of="$1/fill$i" bs=4k count=1 2>/dev/null; do i=$((i+1)); done;'
+        ' rm -f "$1/fill0" "$1/fill1"; d="$1"; shift 2; "$@"; rc=$?;'
+        ' echo "left: $(ls -A "$d/ws")"; exit $rc'
+    )
+    cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(disk / "ws"), "-p", str(recipe)]
+    done = subprocess.run(
+        ["unshare", "-m", "sh", "-c", script, "sh", str(disk), str(src.root), *cli,
+         "fit-thresholds", "-q"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    if "mount:" in done.stderr:
+        pytest.skip(f"no tmpfs here ({done.stderr.strip()})")
+    err = done.stderr.strip()
+    assert done.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert err.startswith(f"error: {disk / 'ws'}") and "no space left on the device (" in err
+    assert "free); free some space and rerun" in err
+    left = done.stdout.strip().splitlines()[-1]
+    assert ".tmp-" not in left and ".bevbuild.lock" not in left, left
