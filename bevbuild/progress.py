@@ -126,12 +126,11 @@ class LogLines:
     def _beat(self) -> None:
         import time
 
-        while True:
-            quiet_for = time.monotonic() - self._last
-            if quiet_for < self.interval:  # a line was printed lately: wait for the rest
-                if self._stopped.wait(self.interval - quiet_for):
-                    return
+        # after any line, wait for the rest of the interval; stop() ends the wait
+        while not self._stopped.wait(max(0.0, self.interval - (time.monotonic() - self._last))):
+            if time.monotonic() - self._last < self.interval:
                 continue
+            self._last = time.monotonic()
             with self._lock:
                 tasks = [dict(t) for t in self._tasks.values()]
             running = [t for t in tasks if not t["said_done"]]

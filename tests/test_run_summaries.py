@@ -77,7 +77,9 @@ def test_log_lines_report_unfinished_tasks_at_every_interval(capsys):
     lines = progress.LogLines(interval=0.01)
     seen = threading.Event()
     printed = []
-    lines._print = lambda tasks, state: (printed.append((tasks, state)), seen.set())
+    say = lines._print
+    lines._print = lambda tasks, state: (say(tasks, state), printed.append((tasks, state)),
+                                         seen.set())  # fmt: skip
     with lines:
         task = lines.add_task("benchmark urban", total=10)
         lines.advance(task, 3)
