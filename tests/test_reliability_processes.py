@@ -227,13 +227,14 @@ def test_parts_workers_die_with_a_killed_generate_world(tmp_path):
             if staged and len(workers) >= 3:  # two workers and the manager, parts started
                 break
             time.sleep(0.2)
-        assert proc.poll() is None and len(workers) >= 3, proc.stderr.read()[-2000:]
+        assert proc.poll() is None and len(workers) >= 3, (workers, proc.poll())
         proc.kill()
         proc.wait()
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline and workers & set(_children()):
             time.sleep(0.2)
-        assert not workers & set(_children()), "orphans still running"
+        left = workers & set(_children())
+        assert not left, [Path(f"/proc/{p}/cmdline").read_bytes()[:120] for p in left]
         assert not (ws / "logs" / "w-a").exists()
     finally:
         for pid in workers & set(_children()):
