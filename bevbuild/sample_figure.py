@@ -216,7 +216,8 @@ def figure(store, index: int, query: str | None, ws):
     _column_key(axes[1, 0], "PCA colour of each class's h*",
                 swatches([c for c, _ in key], [n for _, n in key]) + unobserved)  # fmt: skip
     class_colors = [tuple(np.asarray(colors[i], float) / 255) for i in shown]
-    _column_key(axes[1, 1], "majority class of the cell's points",
+    by = "majority class of the cell's points" if store.mode == "counts" else "most similar h*"
+    _column_key(axes[1, 1], by,
                 swatches(class_colors, [names[i] for i in shown]) + unobserved)  # fmt: skip
     if query and tau is not None:
         labels = [f"cos > τ: {query!r}", "cos ≤ τ", "unobserved"]

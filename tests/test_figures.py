@@ -114,6 +114,23 @@ def _legend_labels(ax) -> list[str]:
     return [t.get_text() for t in ax.get_legend().get_texts()]
 
 
+def test_show_of_a_dense_dataset_keys_the_most_similar_classes(tmp_path):
+    p, f = bench_scene_counts(2, 16, seed=4)
+    dense = open_dataset(bench_write_dataset(tmp_path / "d.zarr", p, f, mode="dense"))
+    fig = figure(dense, 0, None, Workspace(tmp_path / "ws"))
+    axes = np.array(fig.axes).reshape(2, 2)
+    table = dense.embedding_table.astype(np.float32)
+    names = Taxonomy.load("carla").names
+    drawn = set()
+    for emb in dense.embeddings(0):
+        classes = majority_classes(emb, table, False)
+        drawn |= {names[c] for c in np.unique(classes[classes >= 0])}
+    assert {"road", "sidewalk", "building"} <= drawn
+    assert set(_legend_labels(axes[1, 1])) == drawn | {"unobserved"}
+    assert axes[1, 1].get_legend().get_title().get_text() == "most similar h*"
+    pyplot().close(fig)
+
+
 def test_show_keys_every_class_colour_and_has_metre_axes(store, tmp_path):
     ws = Workspace(tmp_path / "ws")
     fig = figure(store, 1, None, ws)
