@@ -550,3 +550,18 @@ def test_names_too_long_for_the_file_system_are_one_line(tmp_path, capsys):
     name = report_name("x" * 1000)
     assert len(name) <= 120 and name != report_name("x" * 999)
     (tmp_path / "reports" / f".{name}.tmp-4194304-01234567").mkdir(parents=True)  # it fits
+
+
+def test_an_import_of_empty_frames_only_is_warned(tmp_path, capsys):
+    """A recording whose every scan is empty was imported as if it were data."""
+    from fixtures.importing import make_kitti_layout
+
+    root = make_kitti_layout(tmp_path / "src" / "04", frames=3, points=300)["root"]
+    for scan in (root / "velodyne").glob("*.bin"):
+        scan.write_bytes(b"")
+    for label in (root / "labels").glob("*.label"):
+        label.write_bytes(b"")
+    args = ["-w", str(tmp_path / "ws"), "import-logs", str(root), "--format", "semantickitti"]
+    assert main([*args, "-q"]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert f"warning: {root}: all 3 frames are empty (no points)" in err, err

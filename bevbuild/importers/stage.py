@@ -105,6 +105,9 @@ def _import_one(ws, recipe, src, fmt, source, sequence, bar, started, task=None)
         out, sequence=name, source=fmt, taxonomy=taxonomy.name, sensor=source.sensor, extra=meta
     ) as writer:
         written = write_frames(writer, source, taxonomy, policy, bar, task)
+        if written.points == 0 and len(source):  # (a log, but nothing to accumulate)
+            notes.append(f"{src}: all {len(source)} frames are empty (no points)")
+            warn(notes[-1])
         if written.unknown:
             notes.append(unknown_labels_note(src, source, written.unknown, taxonomy))
             warn(notes[-1])
