@@ -565,3 +565,18 @@ def test_an_import_of_empty_frames_only_is_warned(tmp_path, capsys):
     assert main([*args, "-q"]) == 0
     err = " ".join(capsys.readouterr().err.split())
     assert f"warning: {root}: all 3 frames are empty (no points)" in err, err
+
+
+def test_an_inputs_store_declaring_1e10_samples_is_refused_unread(outside_ws, tmp_path):
+    ws, recipe = outside_ws
+    out = tmp_path / "in.zarr"
+    args = ["-w", str(ws.root), "-p", recipe]
+    assert main([*args, "export-inputs", "--split", "urban", "-q", str(out)]) == 0
+
+    def change(meta):
+        meta["shape"] = [10**10]
+        meta["chunk_grid"]["configuration"]["chunk_shape"] = [10**10]
+
+    _edit_meta(out / "sample_id", change)
+    err = _capped([*args, "validate", str(out)])
+    assert "array 'sample_id' (int64, shape (10000000000,), chunks (10000000000,)) needs" in err

@@ -70,7 +70,14 @@ def validate_inputs(path: Path) -> list[str]:
     if ids.ndim != 1:
         out.append(f"{path}: array 'sample_id' is {tuple(ids.shape)}, not (S,)")
     else:
-        values = np.asarray(ids[...])
+        try:  # (bounded: its shape is anyone's)
+            check_read(ids, "sample_id", tuple(ids.shape), "", path)
+            check_chunk_files(ids, path / "sample_id", whole(ids), "sample_id", "", path, False)
+            values = np.asarray(ids[...])
+        except BevbuildError as exc:
+            return [*out, str(exc)]
+        except Exception as exc:  # zarr and its codecs raise many types for a damaged chunk
+            return [*out, f"{path}: array 'sample_id': unreadable chunk ({one_line(exc)})"]
         if len(np.unique(values)) != len(values) or (values < 0).any():
             out.append(f"{path}: array 'sample_id' holds repeated or negative ids")
     return out
