@@ -90,7 +90,8 @@ def test_the_estimate_is_above_what_a_sequence_takes(tmp_path):
         " print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)"
     )
     done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "m")], capture_output=True,
-                          text=True, timeout=300, check=True)  # fmt: skip
+                          text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
     peak = int(done.stdout.split()[-1])
     estimate = job_bytes(SensorConfig(channels=64, azimuth_steps=16384), 3, "town")
     assert peak < estimate, (peak, estimate)
