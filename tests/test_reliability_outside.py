@@ -365,8 +365,9 @@ def test_a_predictor_failing_outside_sample_is_one_line_naming_it(
     monkeypatch.syspath_prepend(str(folder))
     bench_recipe(benchmark={"samples": 2, "figures": 1}).write_resolved(tmp_path)
     args = ["-w", str(ws.root), "-p", str(tmp_path / "recipe.toml"), "benchmark", "-q"]
-    assert main([*args, "--predictor", "faulty:Good"]) == 0
-    capsys.readouterr()
+    if name == "IdentityRaises":  # (once: the module's own predictor scores)
+        assert main([*args, "--predictor", "faulty:Good"]) == 0
+        capsys.readouterr()
     line = _one_line(capsys, main([*args, "--predictor", f"faulty:{name}"]))
     assert line == f"error: predictor 'faulty:{name}': {FAULTS[name]}" or (
         line.startswith(f"error: predictor 'faulty:{name}': {FAULTS[name]}")
