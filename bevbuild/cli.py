@@ -147,7 +147,26 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(INTERRUPTED_MESSAGE, file=sys.stderr)
         return INTERRUPTED
+    except OSError as exc:  # a full disk anywhere (zarr, torch, a log): one line, the path
+        from .atomic import disk_full
+
+        where = exc.filename or _workspace_of(sys.argv[1:] if argv is None else argv)
+        full = disk_full(exc, Path(where)) if exc.errno is not None else None
+        if full is None:
+            raise
+        print(f"error: {full}", file=sys.stderr)
+        return 2
     return 0
+
+
+def _workspace_of(argv: list[str]) -> str:
+    """The workspace a command line names (-w/--workspace), for an error that names no file."""
+    for i, arg in enumerate(argv):
+        if arg in ("-w", "--workspace") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--workspace="):
+            return arg.split("=", 1)[1]
+    return "workspace"
 
 
 INTERRUPTED = 130  # 128 + SIGINT, what a shell reports for Ctrl-C

@@ -351,3 +351,32 @@ def test_a_full_disk_in_fit_thresholds_names_the_output_in_one_line(tmp_path):
     assert "free); free some space and rerun" in err
     left = done.stdout.strip().splitlines()[-1]
     assert ".tmp-" not in left and ".bevbuild.lock" not in left, left
+
+
+def test_a_full_disk_in_accumulate_is_one_line(tmp_path, inputs_log):
+    """accumulate's staged rows (zarr, outside bevbuild/atomic.py) on a full disk: zarr's
+    OSError was a traceback; the CLI names the workspace (zarr's error names no file)."""
+    import shutil
+
+    from fixtures.inputs import inputs_workspace
+
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("a full disk is made as root in a private mount namespace")
+    ws, _, recipe = inputs_workspace(tmp_path, inputs_log)
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    script = (
+        'mount -t tmpfs -o size=8m tmpfs "$1" && cp -a "$2" "$1/ws" && i=0 &&'
+        ' while dd if=/dev/zero of="$1/fill$i" bs=4k count=1 2>/dev/null; do i=$((i+1)); done;'
+        ' rm -f "$1/fill0" "$1/fill1" "$1/fill2"; shift 2; exec "$@"'
+    )
+    cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(disk / "ws"), "-p", str(recipe)]
+    done = subprocess.run(
+        ["unshare", "-m", "sh", "-c", script, "sh", str(disk), str(ws), *cli, "accumulate", "-q"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    if "mount:" in done.stderr:
+        pytest.skip(f"no tmpfs here ({done.stderr.strip()})")
+    err = done.stderr.strip()
+    assert done.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert err.startswith(f"error: {disk / 'ws'}") and "no space left on the device (" in err
