@@ -315,19 +315,26 @@ def test_the_cast_child_dying_is_one_line(tmp_path):
     assert err.startswith("error: the ray-casting process failed: "), err
 
 
-def test_a_full_disk_in_fit_thresholds_names_the_output_in_one_line(tmp_path):
-    """fit-thresholds computed everything, then a full disk gave a traceback; now one line
-    naming what it was writing and the space, and no temporary folder is left."""
+@pytest.mark.parametrize("command", ["fit-thresholds", "benchmark"])
+def test_a_full_disk_in_a_stage_names_the_output_in_one_line(tmp_path, command):
+    """fit-thresholds and benchmark computed everything, then a full disk gave a traceback;
+    now one line naming what it was writing and the space, and no temporary folder is left."""
     import shutil
 
     import tomli_w
-    from fixtures.bench import bench_make_workspace
+    from fixtures.bench import bench_make_workspace, bench_recipe
+
+    from bevbuild.thresholds import fit_thresholds
 
     if os.geteuid() != 0 or shutil.which("unshare") is None:
         pytest.skip("a full disk is made as root in a private mount namespace")
     src = bench_make_workspace(tmp_path / "src", train=4, evaluation=2, grid=16)
     recipe = tmp_path / "r.toml"
-    recipe.write_text(tomli_w.dumps({"name": "full", "splits": {"train": ["train-seq"]}}))
+    data = {"name": "full", "splits": {"train": ["train-seq"], "urban": ["urban-seq"]}}
+    data["benchmark"] = {"samples": 2, "figures": 1, "predictor": "present"}
+    recipe.write_text(tomli_w.dumps(data))
+    if command == "benchmark":
+        fit_thresholds(src, bench_recipe(), progress=False)
     disk = tmp_path / "disk"
     disk.mkdir()
     # a tmpfs holding the workspace, filled but for two pages (the lock takes one)
@@ -340,7 +347,7 @@ def test_a_full_disk_in_fit_thresholds_names_the_output_in_one_line(tmp_path):
     cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(disk / "ws"), "-p", str(recipe)]
     done = subprocess.run(
         ["unshare", "-m", "sh", "-c", script, "sh", str(disk), str(src.root), *cli,
-         "fit-thresholds", "-q"],
+         command, "-q"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     if "mount:" in done.stderr:
