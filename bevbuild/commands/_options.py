@@ -50,7 +50,9 @@ def with_workspace_options(callback):
     import inspect
 
     signature = inspect.signature(callback, eval_str=True)
-    if "workspace" in signature.parameters:
+    options = {"workspace": WorkspaceOpt, "pipeline": PipelineOpt}
+    missing = [name for name in options if name not in signature.parameters]
+    if not missing:
         return callback
     takes_ctx = next(
         (p.name for p in signature.parameters.values() if p.annotation is typer.Context), None
@@ -58,26 +60,27 @@ def with_workspace_options(callback):
 
     @functools.wraps(callback)
     def wrapper(*args, **kwargs):
-        ctx = kwargs[takes_ctx] if takes_ctx else kwargs.pop("_ctx")
-        workspace, pipeline = kwargs.pop("workspace"), kwargs.pop("pipeline")
         from ._context import Globals
 
+        ctx = kwargs[takes_ctx] if takes_ctx else kwargs.pop("_ctx")
+        given = {name: kwargs.pop(name) for name in missing}
         g = ctx.find_object(Globals)
-        if g is not None:
-            g.workspace = workspace or g.workspace
-            g.pipeline = pipeline or g.pipeline
+        for name, value in given.items():
+            if g is not None and value is not None:
+                setattr(g, name, value)
         return callback(*args, **kwargs)
 
     extra = [
-        inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=kind)
-        for name, kind in (("workspace", WorkspaceOpt), ("pipeline", PipelineOpt))
+        inspect.Parameter(
+            name, inspect.Parameter.KEYWORD_ONLY, default=None, annotation=options[name]
+        )  # fmt: skip
+        for name in missing
     ]
     if not takes_ctx:
         extra.append(
             inspect.Parameter("_ctx", inspect.Parameter.KEYWORD_ONLY, annotation=typer.Context)
         )
-    params = [*signature.parameters.values()]
-    # keyword-only parameters after the others, as a signature requires
-    wrapper.__signature__ = signature.replace(parameters=[*params, *extra])
-    wrapper.__annotations__ = {p.name: p.annotation for p in [*params, *extra]}
+    params = [*signature.parameters.values(), *extra]  # keyword-only ones last, as required
+    wrapper.__signature__ = signature.replace(parameters=params)
+    wrapper.__annotations__ = {p.name: p.annotation for p in params}
     return wrapper
