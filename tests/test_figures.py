@@ -194,7 +194,8 @@ def test_the_report_names_which_query_wins_where_queries_overlap():
     and static) is shown as the first of those the note names."""
     inputs = _inputs(["static", "road", "drivable"], {"static": 90, "road": 40, "drivable": 50})
     note = report_figures.overlap_note(inputs)
-    assert note.endswith("road > drivable > static")
+    assert note.endswith("the first wins: road > drivable > static")
+    assert report_figures.overlap_note(_inputs(["road"], {"road": 1})) == ""  # nothing overlaps
     tax = Taxonomy.load("carla")
     road = torch.from_numpy(tax.embedding_table[tax.names.index("road")])
     cells = road[:, None, None].expand(-1, 2, 2).clone()

@@ -63,8 +63,10 @@ def overlap_note(inputs) -> str:
     """Which query an inference map shows where a cell is a member of several: the last one
     painted (`paint_order`), named in order of precedence."""
     names = inputs.queries.names
+    if len(names) < 2:
+        return ""
     ranked = [names[k] for k in reversed(paint_order(inputs))]
-    return "where queries overlap the first wins: " + " > ".join(ranked)
+    return "; where queries overlap the first wins: " + " > ".join(ranked)
 
 
 def report_classes(inputs, basis: PcaBasis) -> list[str] | None:
@@ -205,8 +207,8 @@ def write_qualitative(
     queries += swatches([NO_QUERY, UNOBSERVED], ["observed, no query", "unobserved"])
     fig.legend(handles=queries, loc="upper center", bbox_to_anchor=(0.5, bottom),
                ncol=min(len(queries), 8), fontsize=8, title_fontsize=8, frameon=False,
-               title="inference: the cells sufficiently similar to each query;"
-               f" {overlap_note(inputs)}")  # fmt: skip
+               title="inference: the cells sufficiently similar to each query"
+               + overlap_note(inputs))  # fmt: skip
     key = pca_key(basis, report_classes(inputs, basis), [ex["future"] for ex in examples])
     if key:
         key += swatches([UNOBSERVED], ["unobserved"])
