@@ -61,10 +61,11 @@ class LogLines:
     (the unfinished tasks, or the last one finished while the stage works on), and a line
     when a task completes. The same methods as a rich `Progress`."""
 
-    def __init__(self, interval: float | None = None):
+    def __init__(self, interval: float | None = None, label: str | None = None):
         import threading
 
         self.interval = LOG_INTERVAL_S if interval is None else interval
+        self.label = label  # a stage's heartbeat (`heartbeat`): quiet while bars print
         self._tasks: dict[int, dict] = {}
         self._lock = threading.Lock()
         self._stopped = threading.Event()
@@ -127,10 +128,13 @@ class LogLines:
         import time
 
         # after any line, wait for the rest of the interval; stop() ends the wait
-        while not self._stopped.wait(max(0.0, self.interval - (time.monotonic() - self._last))):
-            if time.monotonic() - self._last < self.interval:
+        while not self._stopped.wait(max(0.0, self.interval - (time.monotonic() - self._since()))):
+            if time.monotonic() - self._since() < self.interval:
                 continue
             self._last = time.monotonic()
+            if self.label is not None:
+                self._print([], f"{self.label}: working")
+                continue
             with self._lock:
                 tasks = [dict(t) for t in self._tasks.values()]
             running = [t for t in tasks if not t["said_done"]]
@@ -139,11 +143,16 @@ class LogLines:
             else:  # every task done, the stage not yet: what it finished last
                 self._print(tasks[-1:], "done; still working")
 
+    def _since(self) -> float:
+        """When the last line this beat counts was printed: its own, or for a heartbeat
+        any progress line's."""
+        return max(self._last, _LAST_LINE[0]) if self.label is not None else self._last
+
     def _print(self, tasks: list[dict], state: str) -> None:
         import sys
         import time
 
-        self._last = time.monotonic()
+        self._last = _LAST_LINE[0] = time.monotonic()
         elapsed = self._last - self._t0
         parts = []
         for t in tasks[:MAX_TASKS_A_LINE]:
@@ -160,6 +169,16 @@ class LogLines:
 
 LOG_INTERVAL_S = 30.0  # the longest a long stage stays silent in a log
 MAX_TASKS_A_LINE = 4
+_LAST_LINE = [0.0]  # when any LogLines last printed (time.monotonic)
+
+
+def heartbeat(label: str, enabled: bool = True) -> Quiet | LogLines:
+    """Around a whole stage where the output is not a terminal: `[elapsed] LABEL: working`
+    whenever no progress line was printed for LOG_INTERVAL_S (between a stage's bars, or in
+    work that has none), so a log never goes quiet for longer; on a terminal, nothing."""
+    import sys
+
+    return LogLines(label=label) if enabled and not sys.stdout.isatty() else Quiet()
 
 
 def _clock(seconds: float) -> str:

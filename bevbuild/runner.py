@@ -33,6 +33,7 @@ from pathlib import Path
 from .content import ContentHashes
 from .errors import BevbuildError
 from .hashing import short_hash
+from .progress import heartbeat
 from .thresholds import HASHED_SECTIONS as THRESHOLDS_SECTIONS
 
 STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
@@ -395,7 +396,8 @@ def _run_stage(stage: Stage, ws, recipe, force, progress, hashes, log) -> StageR
     verb = "resuming" if resumed else "running"
     log(f"[bold]{stage.name}[/]: {verb} `bevbuild {stage.command}`")
     t0 = time.perf_counter()
-    made = stage.run(ws, recipe, resume, progress, hashes)
+    with heartbeat(stage.name, enabled=progress):  # a line at least every 30 s in a log
+        made = stage.run(ws, recipe, resume, progress, hashes)
     seconds = time.perf_counter() - t0
     after = stage.state(ws, recipe, hashes)
     _write_stamp(

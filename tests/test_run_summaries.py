@@ -106,3 +106,20 @@ def test_progress_in_a_log_is_lines(monkeypatch, capsys):
             lines.advance(task)
     out = capsys.readouterr().out.splitlines()
     assert out == ["[0:00:00] thresholds on train: 4/4 (100 %) done"]
+
+
+def test_a_stage_heartbeat_speaks_only_when_its_bars_are_quiet(capsys):
+    assert isinstance(progress.heartbeat("benchmark"), progress.LogLines)  # not a terminal
+    assert isinstance(progress.heartbeat("benchmark", enabled=False), progress.Quiet)
+    beat = progress.LogLines(interval=0.05, label="benchmark")
+    bar = progress.LogLines(interval=60)
+    task = bar.add_task("scoring", total=1)
+    bar.start()
+    bar.advance(task)  # a bar's line ...
+    bar.stop()
+    assert beat._since() == progress._LAST_LINE[0] > 0  # ... counts as the heartbeat's
+    own = progress.LogLines(interval=0.05)
+    assert own._since() == own._last  # a bar counts only its own lines
+    with beat:  # nothing else prints: the heartbeat does
+        while "benchmark: working" not in capsys.readouterr().out:
+            beat._stopped.wait(0.05)
