@@ -113,6 +113,8 @@ class LogLines:
         if self._thread is not None:
             return
         self._t0 = self._last = time.monotonic()
+        if self.label is None:
+            _ACTIVE[0] += 1
         self._stopped.clear()
         self._thread = threading.Thread(target=self._beat, daemon=True, name="progress-lines")
         self._thread.start()
@@ -123,6 +125,8 @@ class LogLines:
         self._stopped.set()
         self._thread.join()
         self._thread = None
+        if self.label is None:
+            _ACTIVE[0] -= 1
 
     def _beat(self) -> None:
         import time
@@ -131,10 +135,14 @@ class LogLines:
         while not self._stopped.wait(max(0.0, self.interval - (time.monotonic() - self._since()))):
             if time.monotonic() - self._since() < self.interval:
                 continue
-            self._last = time.monotonic()
             if self.label is not None:
+                if _ACTIVE[0] > 0:  # a bar is up and beats itself: look again shortly
+                    if self._stopped.wait(min(1.0, self.interval)):
+                        return
+                    continue
                 self._print([], f"{self.label}: working")
                 continue
+            self._last = time.monotonic()
             with self._lock:
                 tasks = [dict(t) for t in self._tasks.values()]
             running = [t for t in tasks if not t["said_done"]]
@@ -170,6 +178,7 @@ class LogLines:
 LOG_INTERVAL_S = 30.0  # the longest a long stage stays silent in a log
 MAX_TASKS_A_LINE = 4
 _LAST_LINE = [0.0]  # when any LogLines last printed (time.monotonic)
+_ACTIVE = [0]  # bars (LogLines without a label) started and not stopped
 
 
 def heartbeat(label: str, enabled: bool = True) -> Quiet | LogLines:

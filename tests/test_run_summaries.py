@@ -114,9 +114,12 @@ def test_a_stage_heartbeat_speaks_only_when_its_bars_are_quiet(capsys):
     beat = progress.LogLines(interval=0.05, label="benchmark")
     bar = progress.LogLines(interval=60)
     task = bar.add_task("scoring", total=1)
+    active = progress._ACTIVE[0]
     bar.start()
+    assert progress._ACTIVE[0] == active + 1  # a bar up: the heartbeat leaves it the beat
     bar.advance(task)  # a bar's line ...
     bar.stop()
+    assert progress._ACTIVE[0] == active
     assert beat._since() == progress._LAST_LINE[0] > 0  # ... counts as the heartbeat's
     own = progress.LogLines(interval=0.05)
     assert own._since() == own._last  # a bar counts only its own lines
