@@ -9,11 +9,12 @@ class's h*, the class colours, the query's colours; unobserved cells are
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .plotting import UNOBSERVED
+from .plotting import UNOBSERVED, grid_extent
 
 # The binary query panel: members and observed non-members (viridis' ends, as before).
 MEMBER = (0.993, 0.906, 0.144)
@@ -142,100 +143,136 @@ def render(store, index: int, out: Path, query: str | None, ws) -> Path:
     return out
 
 
-def figure(store, index: int, query: str | None, ws):
-    """The matplotlib figure of sample `index` of `store` (with `query`'s panels)."""
-    from .pca_colours import class_key, pca_fit, pca_rgb
-    from .plotting import draw_sensor, grid_extent, pyplot, sensor_handle, swatches
+@dataclass(frozen=True)
+class Sample:
+    """What the figure of one sample draws: its maps, classes and where the sensor is."""
 
-    plt = pyplot()
-    attrs = store.attrs
+    present: np.ndarray  # (H, W, D) cell embeddings
+    future: np.ndarray
+    classes: list[np.ndarray]  # `majority_classes` of x and x*
+    shown: np.ndarray  # rows of the classes either map shows, most frequent first
+    names: list[str]
+    colors: np.ndarray  # (C, 3) 0-255
+    table: np.ndarray  # (C, D)
+    info: dict
+    extent: tuple[float, float, float, float]
+    side_m: float
+
+
+def read_sample(store, index: int, plt) -> Sample:
     table = store.embedding_table.astype(np.float32)
     present, future = store.embeddings(index)
-    info = store.sample_info(index)
     names, colors = _classes_of(store, table, plt)
     if store.mode == "counts":
-        cp, cf = store.counts(index)
-        classes = [majority_classes(cp, table, True), majority_classes(cf, table, True)]
+        classes = [majority_classes(c, table, True) for c in store.counts(index)]
     else:
         classes = [majority_classes(m, table, False) for m in (present, future)]
-    basis = pca_fit([present, future])
-    rgb = pca_rgb(present, future, basis)
-    # the classes either map shows, most frequent in x* first
     freq = np.bincount(np.concatenate([c[c >= 0] for c in classes]), minlength=len(table))
     shown = np.argsort(-freq, kind="stable")[: int((freq > 0).sum())]
-
     side = store.grid_size * store.resolution_m
     extent = grid_extent(store.grid_size, store.resolution_m)
-    pose = sensor_pose(info["augmentation"], side)
-    tau, q_note, sims = None, "", []
-    if query:
-        e_q = query_taxonomy(store).query_embedding(query).astype(np.float32)
-        tau, q_note = query_threshold(ws, query, attrs.get("embedding_model", ""))
-        for emb in (present, future):
-            seen = np.linalg.norm(emb, axis=-1) > 0
-            sims.append(np.where(seen, emb @ e_q, np.nan))
+    info = store.sample_info(index)
+    return Sample(present, future, classes, shown, names, colors, table, info, extent, side)
 
+
+def figure(store, index: int, query: str | None, ws):
+    """The matplotlib figure of sample `index` of `store` (with `query`'s panels)."""
+    from .pca_colours import pca_fit, pca_rgb
+    from .plotting import draw_sensor, pyplot, sensor_handle
+
+    plt = pyplot()
+    s = read_sample(store, index, plt)
+    basis = pca_fit([s.present, s.future])
+    rgb = pca_rgb(s.present, s.future, basis)
     cols = 3 if query else 2
     width = 3.9 * cols + (0.6 if query else 0)
     fig, axes = plt.subplots(2, cols, figsize=(width, 9.0), squeeze=False, layout="constrained")
-    lo, hi = cosine_range(sims) if sims and tau is None else (0.0, 1.0)
-    cmap = plt.get_cmap("viridis").with_extremes(bad=UNOBSERVED)
-    image = None
     for r, title in enumerate(("x (past→present)", "x* (past→future)")):
-        axes[r, 0].imshow(rgb[r], interpolation="nearest", extent=extent)
+        axes[r, 0].imshow(rgb[r], interpolation="nearest", extent=s.extent)
         axes[r, 0].set_title(f"{title}: PCA-RGB", fontsize=10)
-        axes[r, 1].imshow(class_image(classes[r], colors), interpolation="nearest", extent=extent)
+        image = class_image(s.classes[r], s.colors)
+        axes[r, 1].imshow(image, interpolation="nearest", extent=s.extent)
         axes[r, 1].set_title(f"{title}: classes", fontsize=10)
-        if query:
-            if tau is not None:
-                shown_q = np.full((*sims[r].shape, 3), UNOBSERVED)
-                seen = np.isfinite(sims[r])
-                shown_q[seen & (sims[r] > tau)] = MEMBER
-                shown_q[seen & ~(sims[r] > tau)] = NON_MEMBER
-                axes[r, 2].imshow(shown_q, interpolation="nearest", extent=extent)
-                axes[r, 2].set_title(f"{title}: {query!r}, cos > τ", fontsize=10)
-            else:
-                image = axes[r, 2].imshow(
-                    sims[r], cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest", extent=extent
-                )
-                axes[r, 2].set_title(f"{title}: cos to {query!r}", fontsize=10)
-        for ax in axes[r]:
-            draw_sensor(ax, pose, side)
-            ax.set_xlim(extent[0], extent[1])
-            ax.set_ylim(extent[2], extent[3])
-            ax.tick_params(labelsize=7, labelleft=ax in axes[:, 0], labelbottom=r == 1)
-    for ax in axes[:, 0]:
-        ax.set_ylabel("m ahead of the grid centre", fontsize=8)
-    for ax in axes[1]:
-        ax.set_xlabel("m right of the grid centre", fontsize=8)
-
-    unobserved = swatches([UNOBSERVED], ["unobserved"])
-    pca_colors, pca_names = class_key(basis, table, names, np.isin(np.arange(len(table)), shown))
-    order = {n: k for k, n in enumerate(names[i] for i in shown)}
-    key = sorted(zip(pca_colors, pca_names, strict=True), key=lambda cn: order[cn[1]])
-    _column_key(axes[1, 0], "PCA colour of each class's h*",
-                swatches([c for c, _ in key], [n for _, n in key]) + unobserved)  # fmt: skip
-    class_colors = [tuple(np.asarray(colors[i], float) / 255) for i in shown]
-    by = "majority class of the cell's points" if store.mode == "counts" else "most similar h*"
-    _column_key(axes[1, 1], by,
-                swatches(class_colors, [names[i] for i in shown]) + unobserved)  # fmt: skip
-    if query and tau is not None:
-        labels = [f"cos > τ: {query!r}", "cos ≤ τ", "unobserved"]
-        _column_key(axes[1, 2], q_note, swatches([MEMBER, NON_MEMBER, UNOBSERVED], labels))
-    elif query:
-        bar = fig.colorbar(image, ax=list(axes[:, 2]), location="right", shrink=0.6)
-        bar.set_label(f"cos to {query!r} (range: 1st–99th percentile of observed cells)",
-                      fontsize=8)  # fmt: skip
-        bar.ax.tick_params(labelsize=7)
-        _column_key(axes[1, 2], f"{q_note}; white: unobserved", [])
+    _metre_axes(axes, s.extent)
+    _draw_keys(axes, s, basis, store.mode)
+    if query:
+        _draw_query(fig, axes[:, 2], s, store, query, ws, plt)
+    pose = sensor_pose(s.info["augmentation"], s.side_m)
+    for ax in axes.flat:
+        draw_sensor(ax, pose, s.side_m)
     fig.legend(handles=[sensor_handle()], loc="outside upper right", fontsize=8, frameon=False)
     fig.suptitle(
-        f"{store.path.name} #{index}: {info['sequence']} frame {info['frame']};"
+        f"{store.path.name} #{index}: {s.info['sequence']} frame {s.info['frame']};"
         f" {store.grid_size}×{store.grid_size} cells of {store.resolution_m:g} m"
-        f" ({side:g} m square)\n{augmentation_note(info)}",
+        f" ({s.side_m:g} m square)\n{augmentation_note(s.info)}",
         fontsize=9,
     )
     return fig
+
+
+def _metre_axes(axes, extent) -> None:
+    """Every panel in metres from the grid centre; tick labels on the outer ones."""
+    for (r, c), ax in np.ndenumerate(axes):
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
+        ax.tick_params(labelsize=7, labelleft=c == 0, labelbottom=r == axes.shape[0] - 1)
+    for ax in axes[:, 0]:
+        ax.set_ylabel("m ahead of the grid centre", fontsize=8)
+    for ax in axes[-1]:
+        ax.set_xlabel("m right of the grid centre", fontsize=8)
+
+
+def _draw_keys(axes, s: Sample, basis, mode: str) -> None:
+    """The keys of the PCA and class columns: the classes either map shows."""
+    from .pca_colours import class_key
+    from .plotting import swatches
+
+    unobserved = swatches([UNOBSERVED], ["unobserved"])
+    colors, names = class_key(basis, s.table, s.names, np.isin(np.arange(len(s.table)), s.shown))
+    order = {n: k for k, n in enumerate(s.names[i] for i in s.shown)}
+    key = sorted(zip(colors, names, strict=True), key=lambda cn: order[cn[1]])
+    _column_key(axes[1, 0], "PCA colour of each class's h*",
+                swatches([c for c, _ in key], [n for _, n in key]) + unobserved)  # fmt: skip
+    class_colors = [tuple(np.asarray(s.colors[i], float) / 255) for i in s.shown]
+    by = "majority class of the cell's points" if mode == "counts" else "most similar h*"
+    _column_key(axes[1, 1], by,
+                swatches(class_colors, [s.names[i] for i in s.shown]) + unobserved)  # fmt: skip
+
+
+def _draw_query(fig, column, s: Sample, store, query: str, ws, plt) -> None:
+    """The query's column: cos > τ where the workspace has τ, else the cosine map over its
+    cells' 1st-99th percentile with a colour bar."""
+    from .plotting import swatches
+
+    e_q = query_taxonomy(store).query_embedding(query).astype(np.float32)
+    tau, note = query_threshold(ws, query, store.attrs.get("embedding_model", ""))
+    sims = []
+    for emb in (s.present, s.future):
+        seen = np.linalg.norm(emb, axis=-1) > 0
+        sims.append(np.where(seen, emb @ e_q, np.nan))
+    lo, hi = cosine_range(sims)
+    cmap = plt.get_cmap("viridis").with_extremes(bad=UNOBSERVED)
+    for ax, sim, title in zip(column, sims, ("x (past→present)", "x* (past→future)"), strict=True):
+        if tau is not None:
+            shown = np.full((*sim.shape, 3), UNOBSERVED)
+            seen = np.isfinite(sim)
+            shown[seen & (sim > tau)] = MEMBER
+            shown[seen & ~(sim > tau)] = NON_MEMBER
+            ax.imshow(shown, interpolation="nearest", extent=s.extent)
+            ax.set_title(f"{title}: {query!r}, cos > τ", fontsize=10)
+        else:
+            image = ax.imshow(sim, cmap=cmap, vmin=lo, vmax=hi, interpolation="nearest",
+                              extent=s.extent)  # fmt: skip
+            ax.set_title(f"{title}: cos to {query!r}", fontsize=10)
+    if tau is not None:
+        labels = [f"cos > τ: {query!r}", "cos ≤ τ", "unobserved"]
+        _column_key(column[1], note, swatches([MEMBER, NON_MEMBER, UNOBSERVED], labels))
+        return
+    bar = fig.colorbar(image, ax=list(column), location="right", shrink=0.6)
+    bar.set_label(f"cos to {query!r} (range: 1st–99th percentile of observed cells)",
+                  fontsize=8)  # fmt: skip
+    bar.ax.tick_params(labelsize=7)
+    _column_key(column[1], f"{note}; white: unobserved", [])
 
 
 def _column_key(ax, title: str, handles: list) -> None:
