@@ -18,7 +18,7 @@ MAX_CHANNELS = 1024  # vertical beams (sensors have 16 to 128)
 MAX_AZIMUTH_STEPS = 1 << 17  # horizontal samples a sweep (sensors have 512 to 4096)
 MAX_FRAMES = 1_000_000  # sweeps a sequence (a day at 10 Hz)
 
-BASE_BYTES = 700 * 10**6
+BASE_BYTES = 1000 * 10**6
 RAY_BYTES = 200
 FRAME_BYTES = {"highway": 600 * 10**3}
 OTHER_FRAME_BYTES = 100 * 10**3
