@@ -93,6 +93,11 @@ def _garbage_chunk(store):
     chunk.write_bytes(np.random.default_rng(0).bytes(500))
 
 
+def _oversized_chunk(store):  # larger than its 196 KB chunk could ever compress to
+    chunk = store / "urban" / "draws" / "c" / "2" / "0" / "0" / "0" / "0"
+    chunk.write_bytes(np.random.default_rng(1).bytes(400_000))
+
+
 def _garbage_meta(store):
     (store / "urban" / "draws" / "zarr.json").write_text('{"zarr_format": 3, "node_type": ')
 
@@ -136,6 +141,7 @@ DAMAGES = {
     "-inf draw": (_inf_draw, "sample 2: 1 draw values are not finite"),
     "missing chunk": (_missing_chunk, "array 'draws': chunk c/2/1/0/0/0 is missing"),
     "garbage chunk": (_garbage_chunk, "array 'draws' sample 1: unreadable chunk"),
+    "oversized chunk": (_oversized_chunk, "chunk c/2/0/0/0/0 is 400000 bytes, more than a"),
     "garbage zarr.json": (_garbage_meta, "array 'draws': unreadable zarr.json"),
     "unknown codec": (_unknown_codec, "array 'draws': unreadable zarr.json"),
     "odd dtype": (_odd_dtype, "draws are StringDType(), expected float16"),
