@@ -343,19 +343,7 @@ FAULTS = {
 }
 
 
-# evaluation.unconditional_maps is to call predictors.unconditional_of (which checks them)
-_NEEDS_EVALUATION = pytest.mark.xfail(
-    strict=True, reason="benchmark.evaluation.unconditional_maps does not call unconditional_of"
-)
-
-
-@pytest.mark.parametrize(
-    "name",
-    [
-        pytest.param(n, marks=_NEEDS_EVALUATION) if n.startswith("Unconditional") else n
-        for n in FAULTS
-    ],
-)
+@pytest.mark.parametrize("name", list(FAULTS))
 def test_a_predictor_failing_outside_sample_is_one_line_naming_it(
     outside_ws, tmp_path, monkeypatch, capsys, name
 ):
@@ -390,12 +378,7 @@ def test_a_predictor_failing_outside_sample_is_one_line_naming_it(
         "present",
         "nearest",
         "jitter",
-        pytest.param(
-            "hvae",
-            marks=pytest.mark.xfail(
-                strict=True, reason="benchmark.scored.choose does not pass reserved= the model name"
-            ),
-        ),  # fmt: skip
+        "hvae",
     ],
 )
 def test_a_store_named_as_a_baseline_or_the_model_is_refused(outside_ws, tmp_path, capsys, name):

@@ -78,8 +78,7 @@ def evaluate_split(
 def unconditional_maps(scored: Scored, cfg, seed: int) -> torch.Tensor | None:
     """8 maps from the predictor's prior at temperature 0.8 (its optional `unconditional`),
     when the report has figures; else None."""
-    draw_prior = getattr(scored.predictor, "unconditional", None)
-    if not (cfg.figures and callable(draw_prior)):
+    if not cfg.figures or scored.predictor is None:
         return None
     torch.manual_seed(seed)
-    return draw_prior(8, 0.8).cpu()
+    return P.unconditional_of(scored.predictor, scored.name, 8, 0.8)

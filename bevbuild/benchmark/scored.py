@@ -60,7 +60,7 @@ def choose(
             )
         from .predictions import StoredPredictions
 
-        store = StoredPredictions(predictions)
+        store = StoredPredictions(predictions, reserved=(recipe.model.name,))
         desc = {"name": store.name, "predictions": str(Path(predictions).resolve())}
         if isinstance(store.attrs.get("identity"), dict):
             desc["identity"] = store.attrs["identity"]

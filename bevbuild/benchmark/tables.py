@@ -232,6 +232,7 @@ def _fmt3(v) -> str:
 
 def rich_tables(results: dict) -> list:
     """The summary (the model at n = 1 against the baselines) and the table of each split."""
+    from rich.markup import escape
     from rich.table import Table
 
     n_values = results["n_values"]
@@ -241,7 +242,7 @@ def rich_tables(results: dict) -> list:
         title=f"mIoU (%): {model!r} at n = 1 against the baselines; best-of-N beside it"
     )
     for k, name in enumerate(_summary_head(results)):
-        summary.add_column(name, justify="left" if k < 2 else "right")
+        summary.add_column(escape(name), justify="left" if k < 2 else "right")  # E[draw]
     for split, label, *vals in summary_rows(results):
         summary.add_row(split, label, *_summary_cells(vals))
     out.append(summary)
