@@ -76,12 +76,20 @@ class HeadDraws:
         sims = head_dots(h, w, b, q_emb) * inv[:, None]
         key = (self.weight.data_ptr(), tuple(self.weight.shape), sums.data_ptr())
         pulled = None if cache is None else cache.get(key)
-        if pulled is None:  # Wᵀ sums: (M, K, H, W)
-            pulled = torch.nn.functional.conv2d(sums, w.t()[:, :, None, None])
+        if pulled is None:  # Wᵀ sums (M, K, H, W) and b·sums (M, cells)
+            pulled = (
+                torch.nn.functional.conv2d(sums, w.t()[:, :, None, None]),
+                torch.einsum("d,mdhw->mhw", b, sums).flatten(1),
+            )
             if cache is not None:
                 cache[key] = pulled
-        num = torch.einsum("nkhw,mkhw->nmhw", h, pulled) + torch.einsum("d,mdhw->mhw", b, sums)
-        return sims[None], (num * inv[:, None]).sum(dim=(-2, -1))[None]
+        pulled, bias_dots = pulled
+        # Σ_cells (h·Wᵀs + b·s) / |y| as two matrix products over (channels x cells).
+        n, m = h.shape[0], pulled.shape[0]
+        scaled = (h * inv[:, None]).reshape(n, -1)
+        dots = scaled @ pulled.reshape(m, -1).t()
+        dots = dots + inv.reshape(n, -1) @ bias_dots.t()
+        return sims[None], dots[None]
 
 
 def plain_scores(draws: torch.Tensor, q_emb: torch.Tensor, sums: torch.Tensor):
