@@ -80,17 +80,34 @@ class Jitter:
     def __init__(self, seed: int = 0, basis: torch.Tensor | None = None):
         self.generator = torch.Generator().manual_seed(int(seed))
         self.basis = basis
+        self._last: tuple | None = None  # (key of x, what _prepare made of it)
 
-    def _draws(self, x: torch.Tensor, n: int) -> torch.Tensor:
-        """(B, C, H, W) -> (B, n, C, H, W) jittered fills, in whatever channels x has."""
+    def _prepared(self, x: torch.Tensor, coords: bool) -> tuple:
+        """x (in the basis' coordinates when `coords`), its `nearest` fill and observed
+        cells: kept for the next call on the same x, as the benchmark draws one map's draws
+        in several chunks."""
+        # The key holds x itself: while it is kept, no other tensor can be this object.
+        key = (x, x._version, coords)
+        last = self._last
+        if last is None or last[0][0] is not x or last[0][1:] != key[1:]:
+            maps = x
+            if coords:
+                w = self.basis.to(x.device, torch.float32)
+                maps = torch.einsum("dr,bdhw->brhw", w, x.float())
+            filled = torch.stack([nearest(m) for m in maps])
+            self._last = last = (key, (maps, filled, (maps != 0).any(dim=1)))
+        return last[1]
+
+    def _draws(self, x: torch.Tensor, n: int, coords: bool = False) -> torch.Tensor:
+        """(B, D, H, W) -> (B, n, C, H, W) jittered fills, in x's channels (C = D) or the
+        basis' coordinates (`coords`: C = r)."""
+        x, filled, observed = self._prepared(x, coords)
         s = self.max_shift
         offsets = torch.randint(-s, s + 1, (x.shape[0], n, 2), generator=self.generator)
         out = []
-        for m, off in zip(x, offsets, strict=True):
-            filled = nearest(m)
-            observed = (m != 0).any(dim=0)
-            shifted = [shift_replicated(filled, int(dy), int(dx)) for dy, dx in off.tolist()]
-            out.append(torch.where(observed, m, torch.stack(shifted)))
+        for m, fill, seen, off in zip(x, filled, observed, offsets, strict=True):
+            shifted = [shift_replicated(fill, int(dy), int(dx)) for dy, dx in off.tolist()]
+            out.append(torch.where(seen, m, torch.stack(shifted)))
         return torch.stack(out)
 
     def sample(self, x: torch.Tensor, n: int) -> torch.Tensor:
@@ -106,8 +123,7 @@ class Jitter:
 
         def head(x: torch.Tensor, n: int):
             w = self.basis.to(x.device, torch.float32)
-            coords = torch.einsum("dr,bdhw->brhw", w, x.float())
-            return self._draws(coords, n), w, torch.zeros(w.shape[0], device=x.device)
+            return self._draws(x, n, coords=True), w, torch.zeros(w.shape[0], device=x.device)
 
         return head
 

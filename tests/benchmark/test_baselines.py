@@ -55,3 +55,39 @@ def test_baseline_predictors_draw_the_baseline_for_every_map_of_a_batch():
         for b in range(3):
             for k in range(4):
                 assert torch.equal(draws[b, k], fill(x[b]))
+
+
+def test_jitter_keeps_x_and_shifts_nearests_fill_by_at_most_three_cells():
+    from bevbuild.baselines import Jitter, embedding_basis
+
+    table = torch.from_numpy(np.random.default_rng(4).normal(size=(5, 12))).float()
+    counts = torch.from_numpy(np.random.default_rng(5).integers(0, 3, size=(2, 5, 17, 13)))
+    counts[:, :, np.random.default_rng(6).random((17, 13)) > 0.3] = 0
+    x = torch.nn.functional.normalize(torch.einsum("bchw,cd->bdhw", counts.float(), table), dim=1)
+    draws = Jitter(seed=3).sample(x, 6)
+    assert torch.equal(draws, Jitter(seed=3).sample(x, 6))  # seeded
+    assert not torch.equal(draws, Jitter(seed=4).sample(x, 6))
+    for b in range(2):
+        observed = (x[b] != 0).any(dim=0)
+        filled = torch.from_numpy(nearest(x[b].numpy()))
+        for k in range(6):
+            assert torch.equal(draws[b, k][:, observed], x[b][:, observed])
+            # Some offset in {-3..3}² (edges replicated) gives the unobserved cells.
+            fits = []
+            for dy in range(-3, 4):
+                for dx in range(-3, 4):
+                    rows = (torch.arange(17) - dy).clamp(0, 16)
+                    cols = (torch.arange(13) - dx).clamp(0, 12)
+                    moved = filled[:, rows][:, :, cols]
+                    fits.append(torch.equal(moved[:, ~observed], draws[b, k][:, ~observed]))
+            assert any(fits)
+    # In the embedding table's span: the same maps from the same seed, and for one map
+    # (as the benchmark draws) the same whether its draws come in one call or in chunks.
+    basis = embedding_basis(table)
+    h, w, _ = Jitter(seed=3, basis=basis).sample_head(x, 6)
+    maps = torch.einsum("dr,bnrhw->bndhw", w, h)
+    assert (maps - draws).abs().max() < 1e-5  # float32 rounding of the basis
+    one = Jitter(seed=3, basis=basis).sample_head
+    chunked = torch.cat([one(x[:1], 4)[0], one(x[:1], 2)[0]], dim=1)
+    assert torch.equal(chunked, Jitter(seed=3, basis=basis).sample_head(x[:1], 6)[0])
+    assert Jitter().sample_head is None  # without a basis it is scored by its maps
