@@ -82,12 +82,15 @@ def test_the_estimate_is_above_what_a_sequence_takes(tmp_path):
     from bevbuild.recipe import SensorConfig
 
     code = (
-        "import resource, sys; from pathlib import Path;"
+        "import sys; from pathlib import Path;"
         " from bevbuild.recipe import SensorConfig, SequenceSpec;"
         " from bevbuild.world import generate_sequence;"
         " generate_sequence(SequenceSpec(name='m', scenario='town', seed=1, frames=3),"
         " SensorConfig(channels=64, azimuth_steps=16384), Path(sys.argv[1]), cast_ahead=False);"
-        " print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024)"
+        # VmHWM is this process's own peak: ru_maxrss also counts the forking parent's
+        # (Linux carries the old memory's high-water mark across exec), here pytest's.
+        " hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM')][0];"
+        " print(int(hwm.split()[1]) * 1024)"
     )
     done = subprocess.run([sys.executable, "-c", code, str(tmp_path / "m")], capture_output=True,
                           text=True, timeout=300)  # fmt: skip
