@@ -38,6 +38,7 @@ def evaluate(
     name: str | None = None,
     device: str = "auto",
     progress: bool = False,
+    batch_size: int | None = None,
 ) -> Results:
     """Score `predictor` beside the baselines on the workspace's evaluation splits.
 
@@ -51,6 +52,7 @@ def evaluate(
         splits: the evaluation splits to score (default: every one of the recipe).
         samples: N, the draws per sample (default the recipe's `[benchmark] samples`).
         name: the method's name in the results (default the class's name).
+        batch_size: maps given to `sample` in one call (default `[benchmark] batch_size`).
 
     Nothing is written to the workspace: `Results.save(dir)` writes results.json and table.md.
     """
@@ -66,6 +68,7 @@ def evaluate(
         device=device,
         progress=progress,
         report=False,
+        batch_size=batch_size,
     )
     return Results(results)
 

@@ -232,6 +232,13 @@ class BenchmarkConfig(Section):
         description="score this predictor instead of the trained model: module:attr, an entry "
         "point of bevbuild.predictors, or a baseline (present, nearest, jitter); unset: the model",
     )
+    batch_size: int = Field(
+        1,
+        ge=1,
+        description="maps given to the predictor under test in one sample(x, n) call (B); the"
+        " scores are those of B = 1 for a predictor whose draws of a map do not depend on the"
+        " other maps of its batch (the reference HVAE's noise does: its draws differ)",
+    )
     temperature: float = Field(
         1.0,
         gt=0,

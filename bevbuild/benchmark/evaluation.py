@@ -37,10 +37,18 @@ def warn_fallback(split: str, sequences: list[str]) -> None:
 
 
 def evaluate_split(
-    split: str, reader: SplitReader, scored: Scored, inputs, samples: int, recipe, bar
+    split: str,
+    reader: SplitReader,
+    scored: Scored,
+    inputs,
+    samples: int,
+    recipe,
+    bar,
+    batch_size: int = 1,
 ) -> SplitScore:
     """Score `scored` and the baselines on the samples of `reader` the benchmark scores
-    (`split.scored_indices`); time the predictor's sampling when it is an object."""
+    (`split.scored_indices`), the predictor given `batch_size` maps a call; time the
+    predictor's sampling when it is an object."""
     cfg, seed = recipe.benchmark, recipe.seed
     indices = scored_indices(split, reader, recipe)
     method = scored_method(scored, split, reader, samples, indices)
@@ -62,6 +70,7 @@ def evaluate_split(
         keep=cfg.figures,
         progress_bar=bar,
         description=f"benchmark {split}",
+        batch_size=batch_size,
     )
     if scored.predictor is not None:
         latency = split_latency(

@@ -134,6 +134,9 @@ class Method:
     draw: Draw
     downsample: int = 1
     deterministic: bool = False
+    # A predictor's draws for several maps in one call: x (B, D, h, w), start, k ->
+    # (B, k, D, h, w) maps or HeadDraws; None: one map a call (stores).
+    draw_batch: Callable | None = None
 
 
 def predictor_method(name: str, predictor) -> Method:
@@ -142,7 +145,7 @@ def predictor_method(name: str, predictor) -> Method:
 
     head = getattr(predictor, "sample_head", None)
 
-    def draw(_index, x, _start, k):
+    def draw_batch(x, _start, k):
         try:
             return HeadDraws(*head(x, k)) if callable(head) else predictor.sample(x, k)
         except BevbuildError:
@@ -153,7 +156,48 @@ def predictor_method(name: str, predictor) -> Method:
                 f"predictor {name!r}: {call}(x, {k}) failed ({type(exc).__name__}: {exc})"
             ) from None
 
-    return Method(name, draw, downsample_of(predictor), is_deterministic(predictor))
+    def draw(_index, x, start, k):
+        return draw_batch(x, start, k)
+
+    return Method(
+        name, draw, downsample_of(predictor), is_deterministic(predictor), draw_batch=draw_batch
+    )
+
+
+def chunk_size(total: int, xin: torch.Tensor, maps: int = 1) -> int:
+    """Draws a call so that `maps` maps' draws of x's size fit MAP_BUDGET_BYTES (float32)."""
+    per_map = max(1, int(xin[0].numel()) * 4) * maps
+    return max(1, min(total, MAP_BUDGET_BYTES // per_map))
+
+
+def _split_draws(draws, b: int):
+    """Map b of a batch's draws, as one map's: (1, k, ...) maps or HeadDraws."""
+    if isinstance(draws, HeadDraws):
+        return HeadDraws(draws.features[b : b + 1], draws.weight, draws.bias)
+    return draws[b : b + 1]
+
+
+def batched(
+    method: Method, xins: list[torch.Tensor], indices: list[int], total: int
+) -> tuple[Method, int]:
+    """`method` drawing the maps `indices` (their x in `xins`) together, B at a call, in the
+    chunks `draw_counts` then asks for one map at a time (`chunk_size` of B maps): a Method
+    whose `draw` hands each map its share, and that chunk."""
+    x = torch.cat(xins)
+    chunk = chunk_size(total, xins[0], len(xins))
+    held: dict[tuple[int, int], object] = {}
+    for start in range(0, total, chunk):
+        k = min(chunk, total - start)
+        draws = method.draw_batch(x, start, k)
+        _check_draws(method.name, draws, (len(xins), k, *x.shape[1:]))
+        for b, index in enumerate(indices):
+            held[(index, start)] = _split_draws(draws, b)
+        del draws
+
+    def draw(index, _x, start, _k):
+        return held.pop((index, start))
+
+    return Method(method.name, draw, method.downsample, method.deterministic), chunk
 
 
 def _check_draws(name: str, draws, want: tuple[int, ...]) -> None:
@@ -263,14 +307,21 @@ class DrawCounts:
 
 
 def draw_counts(
-    method: Method, index: int, xin, total: int, truth: SampleTruth, q_emb, tau, example=None
+    method: Method,
+    index: int,
+    xin,
+    total: int,
+    truth: SampleTruth,
+    q_emb,
+    tau,
+    example=None,
+    chunk: int | None = None,
 ) -> DrawCounts:
     """`total` draws of `method` from x (pooled by its downsample), in chunks that fit
-    MAP_BUDGET_BYTES, reduced to `DrawCounts`; the first draw goes into `example` (when
-    given)."""
+    MAP_BUDGET_BYTES (or of `chunk` draws), reduced to `DrawCounts`; the first draw goes into
+    `example` (when given)."""
     f = method.downsample
-    per_map = max(1, int(xin[0].numel()) * 4)
-    chunk = max(1, min(total, MAP_BUDGET_BYTES // per_map))
+    chunk = chunk or chunk_size(total, xin)
     counts = DrawCounts()
     cache: dict = {}
     drawn = 0
@@ -304,12 +355,14 @@ def score_split(
     keep: int = 0,
     progress_bar=None,
     description: str = "",
+    batch_size: int = 1,
 ) -> tuple[dict, list[dict], list[str]]:
     """Score `methods` on the samples `indices` of `split` (a `SplitReader`).
 
     Returns ({name: summary}, examples, {mask: absent queries}): `examples` holds, for the
     first `keep` samples, x, x* and the first draw of each method as dense (D, H, W) tensors
-    at the dataset's resolution, for figures."""
+    at the dataset's resolution, for figures. With `batch_size` B > 1 a method that can
+    (`draw_batch`: a predictor) draws B maps in one call; the scoring is the same."""
     n_values = best_of_n_values(samples)
     tau = queries.tau.to(device)
     q_emb = queries.embeddings.to(device)
@@ -318,21 +371,36 @@ def score_split(
     factors = sorted({m.downsample for m in methods})
     examples: list[dict] = []
     task = progress_bar.add_task(description, total=len(indices)) if progress_bar else None
-    for order, i in enumerate(indices):
-        x, xs, pooled = split.sample(i, factors, device)
-        truth = sample_truth(x, xs, q_emb, tau, factors)
-        example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
-        for method in methods:
-            total = 1 if method.deterministic else samples
-            # Each method reads its own copy: a predictor that writes into x in place must
-            # not change what the next method (or a figure) is given.
-            xin = pooled[method.downsample].clone()
-            counts = draw_counts(method, i, xin, total, truth, q_emb, tau, example)
-            scores[method.name].update(counts, truth)
-        if example is not None:
-            examples.append(example)
-        if progress_bar is not None:
-            progress_bar.advance(task)
+    step = max(1, int(batch_size))
+    for first in range(0, len(indices), step):
+        batch = indices[first : first + step]
+        read = [split.sample(i, factors, device) for i in batch]
+        # Each method reads its own copy: a predictor that writes into x in place must not
+        # change what the next method (or a figure) is given.
+        drawn = {
+            m.name: batched(
+                m,
+                [r[2][m.downsample].clone() for r in read],
+                batch,
+                1 if m.deterministic else samples,
+            )  # fmt: skip
+            for m in methods
+            if m.draw_batch is not None and len(batch) > 1
+        }
+        for order, (i, (x, xs, pooled)) in enumerate(zip(batch, read, strict=True), first):
+            truth = sample_truth(x, xs, q_emb, tau, factors)
+            example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
+            for method in methods:
+                total = 1 if method.deterministic else samples
+                scored, chunk = drawn.get(method.name, (method, None))
+                xin = pooled[method.downsample]
+                xin = xin if chunk else xin.clone()  # (batched draws were made from copies)
+                counts = draw_counts(scored, i, xin, total, truth, q_emb, tau, example, chunk)
+                scores[method.name].update(counts, truth)
+            if example is not None:
+                examples.append(example)
+            if progress_bar is not None:
+                progress_bar.advance(task)
     # Presence depends on the ground truth only: the same for every method.
     truth_of = scores[methods[0].name].iou.counts if methods else None
     absent = {

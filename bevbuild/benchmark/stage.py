@@ -32,6 +32,7 @@ def benchmark(
     splits: list[str] | None = None,
     name: str | None = None,
     report: bool = True,
+    batch_size: int | None = None,
 ) -> dict:
     """Score one predictor and the baselines on every evaluation split (protocol 2), or on
     `splits`; write ws.report(<name>) unless `report` is False, and return results.json.
@@ -44,6 +45,9 @@ def benchmark(
     samples = int(samples or cfg.samples)
     if samples < 1:
         raise BevbuildError("--samples must be at least 1")
+    batch_size = int(batch_size or cfg.batch_size)
+    if batch_size < 1:
+        raise BevbuildError("--batch-size must be at least 1")
     inputs = read_inputs(ws, recipe, list(cfg.queries))
     scored = choose(ws, recipe, model=model, predictor=predictor, predictions=predictions,
                     device=device, name=name)  # fmt: skip
@@ -52,12 +56,13 @@ def benchmark(
     if scored.store is not None:  # a store is scored on the evaluation splits it holds
         inputs.splits = scored.store.scored_splits(inputs.splits)
     results = new_results(recipe, samples, scored, inputs)
+    results["batch_size"] = batch_size
     figures: dict[str, list[dict]] = {}
     table = None
     with progress_bar(progress, transient=True) as bar:
         for split, path in inputs.splits.items():
             reader = SplitReader(path)
-            score = evaluate_split(split, reader, scored, inputs, samples, recipe, bar)
+            score = evaluate_split(split, reader, scored, inputs, samples, recipe, bar, batch_size)
             record_split(results, split, reader, score)
             figures[split] = score.examples
             table = reader.embedding_table

@@ -1,4 +1,4 @@
-"""`bevbuild benchmark`: best-of-N scoring of a predictor and the baselines (protocol 2)."""
+"""`bevbuild benchmark`: best-of-N scoring of a predictor and the baselines (protocol 3)."""
 
 from __future__ import annotations
 
@@ -40,12 +40,21 @@ def register(app: typer.Typer) -> None:
             str,
             typer.Option("--device", help="auto | cpu | cuda | cuda:N", rich_help_panel="Advanced"),
         ] = "auto",
+        batch_size: Annotated[
+            int | None,
+            typer.Option(
+                "--batch-size",
+                min=1,
+                help=help_for("benchmark", "batch_size"),
+                rich_help_panel="Advanced",
+            ),
+        ] = None,
         quiet: QuietOpt = False,
         workspace: WorkspaceOpt = None,
         pipeline: PipelineOpt = None,
     ) -> None:
         """Score a predictor on every evaluation split, best of n = 1, 2, 4, …, N samples
-        (protocol bevbuild-benchmark/2).
+        (protocol bevbuild-benchmark/3).
 
         Per query and mask (All: cells observed in x*; Unobs.: observed in x* but not in x)
         the pooled best-of-n IoU (one draw per sample, chosen jointly over the queries), mIoU
@@ -61,7 +70,7 @@ def register(app: typer.Typer) -> None:
 
           bevbuild benchmark --samples 32
           bevbuild benchmark --samples 8 --model hvae-small
-          bevbuild benchmark --predictor mypkg.world_model:Predictor
+          bevbuild benchmark --predictor mypkg.world_model:Predictor --batch-size 8
           bevbuild benchmark --predictions preds.zarr --samples 8
           bevbuild -w /data/ws -p paper benchmark --device cuda
         """
@@ -78,6 +87,7 @@ def register(app: typer.Typer) -> None:
             predictor=predictor,
             predictions=predictions,
             device=device,
+            batch_size=batch_size,
             progress=not quiet,
         )
         summary(ws, recipe, results, console())
