@@ -177,27 +177,26 @@ def _split_draws(draws, b: int):
     return draws[b : b + 1]
 
 
-def batched(
-    method: Method, xins: list[torch.Tensor], indices: list[int], total: int
-) -> tuple[Method, int]:
-    """`method` drawing the maps `indices` (their x in `xins`) together, B at a call, in the
-    chunks `draw_counts` then asks for one map at a time (`chunk_size` of B maps): a Method
-    whose `draw` hands each map its share, and that chunk."""
+def batch_counts(
+    method: Method, xins: list[torch.Tensor], total: int, truths: list, q_emb, tau, examples
+) -> list[DrawCounts]:
+    """`total` draws of each of B maps (their x in `xins`) drawn together, B maps a call, in
+    chunks that fit MAP_BUDGET_BYTES for the B maps; each map's share of a chunk is reduced
+    as `draw_counts` reduces one map's, so memory stays at one chunk."""
     x = torch.cat(xins)
     chunk = chunk_size(total, xins[0], len(xins))
-    held: dict[tuple[int, int], object] = {}
+    counts = [DrawCounts() for _ in xins]
+    caches: list[dict] = [{} for _ in xins]
     for start in range(0, total, chunk):
         k = min(chunk, total - start)
         draws = method.draw_batch(x, start, k)
         _check_draws(method.name, draws, (len(xins), k, *x.shape[1:]))
-        for b, index in enumerate(indices):
-            held[(index, start)] = _split_draws(draws, b)
+        for b, truth in enumerate(truths):
+            example = examples[b] if start == 0 else None
+            _add_chunk(counts[b], method, _split_draws(draws, b), truth, q_emb, tau, example,
+                       caches[b])  # fmt: skip
         del draws
-
-    def draw(index, _x, start, _k):
-        return held.pop((index, start))
-
-    return Method(method.name, draw, method.downsample, method.deterministic), chunk
+    return counts
 
 
 def _check_draws(name: str, draws, want: tuple[int, ...]) -> None:
@@ -306,41 +305,38 @@ class DrawCounts:
     members: list = field(default_factory=list)
 
 
+def _add_chunk(counts: DrawCounts, method, draws, truth: SampleTruth, q_emb, tau, example,
+               cache: dict) -> None:  # fmt: skip
+    """One chunk of one map's draws reduced into `counts`; its first draw into `example`."""
+    f = method.downsample
+    sim, dot = _scores(draws, q_emb, truth.sums[f], cache)  # (1, k, Q, h, w), (1, k, 2)
+    pred = upsample(sim > tau[None, None, :, None, None], f)
+    for m in MASKS:
+        inter, union = intersection_union(pred, truth.target, truth.masks[m])
+        counts.inters[m].append(inter)
+        counts.unions[m].append(union)
+    counts.dots.append(dot)
+    counts.members.append(pred)
+    if example is not None:
+        example[method.name] = first_map(draws, f)
+
+
 def draw_counts(
-    method: Method,
-    index: int,
-    xin,
-    total: int,
-    truth: SampleTruth,
-    q_emb,
-    tau,
-    example=None,
-    chunk: int | None = None,
+    method: Method, index: int, xin, total: int, truth: SampleTruth, q_emb, tau, example=None
 ) -> DrawCounts:
     """`total` draws of `method` from x (pooled by its downsample), in chunks that fit
-    MAP_BUDGET_BYTES (or of `chunk` draws), reduced to `DrawCounts`; the first draw goes into
-    `example` (when given)."""
-    f = method.downsample
-    chunk = chunk or chunk_size(total, xin)
+    MAP_BUDGET_BYTES, reduced to `DrawCounts`; the first draw goes into `example` (when
+    given)."""
+    chunk = chunk_size(total, xin)
     counts = DrawCounts()
     cache: dict = {}
-    drawn = 0
-    while drawn < total:
-        k = min(chunk, total - drawn)
-        draws = method.draw(index, xin, drawn, k)
+    for start in range(0, total, chunk):
+        k = min(chunk, total - start)
+        draws = method.draw(index, xin, start, k)
         _check_draws(method.name, draws, (1, k, *xin.shape[1:]))
-        sim, dot = _scores(draws, q_emb, truth.sums[f], cache)  # (1, k, Q, h, w), (1, k, 2)
-        pred = upsample(sim > tau[None, None, :, None, None], f)
-        for m in MASKS:
-            inter, union = intersection_union(pred, truth.target, truth.masks[m])
-            counts.inters[m].append(inter)
-            counts.unions[m].append(union)
-        counts.dots.append(dot)
-        counts.members.append(pred)
-        if example is not None and drawn == 0:
-            example[method.name] = first_map(draws, f)
-        drawn += k
-        del draws, sim
+        _add_chunk(counts, method, draws, truth, q_emb, tau, example if start == 0 else None,
+                   cache)  # fmt: skip
+        del draws
     return counts
 
 
@@ -375,30 +371,30 @@ def score_split(
     for first in range(0, len(indices), step):
         batch = indices[first : first + step]
         read = [split.sample(i, factors, device) for i in batch]
+        truths = [sample_truth(x, xs, q_emb, tau, factors) for x, xs, _ in read]
+        shown = [
+            {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
+            for order, (x, xs, _) in enumerate(read, first)
+        ]
         # Each method reads its own copy: a predictor that writes into x in place must not
         # change what the next method (or a figure) is given.
         drawn = {
-            m.name: batched(
-                m,
-                [r[2][m.downsample].clone() for r in read],
-                batch,
-                1 if m.deterministic else samples,
-            )  # fmt: skip
+            m.name: batch_counts(m, [r[2][m.downsample].clone() for r in read],
+                                 1 if m.deterministic else samples, truths, q_emb, tau, shown)
             for m in methods
             if m.draw_batch is not None and len(batch) > 1
-        }
-        for order, (i, (x, xs, pooled)) in enumerate(zip(batch, read, strict=True), first):
-            truth = sample_truth(x, xs, q_emb, tau, factors)
-            example = {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
+        }  # fmt: skip
+        for b, (i, (_, _, pooled)) in enumerate(zip(batch, read, strict=True)):
             for method in methods:
                 total = 1 if method.deterministic else samples
-                scored, chunk = drawn.get(method.name, (method, None))
-                xin = pooled[method.downsample]
-                xin = xin if chunk else xin.clone()  # (batched draws were made from copies)
-                counts = draw_counts(scored, i, xin, total, truth, q_emb, tau, example, chunk)
-                scores[method.name].update(counts, truth)
-            if example is not None:
-                examples.append(example)
+                if method.name in drawn:
+                    counts = drawn[method.name][b]
+                else:
+                    xin = pooled[method.downsample].clone()
+                    counts = draw_counts(method, i, xin, total, truths[b], q_emb, tau, shown[b])
+                scores[method.name].update(counts, truths[b])
+            if shown[b] is not None:
+                examples.append(shown[b])
             if progress_bar is not None:
                 progress_bar.advance(task)
     # Presence depends on the ground truth only: the same for every method.
