@@ -13,9 +13,11 @@ import torch
 import zarr
 from fixtures.bench import (
     bench_copy_workspace,
+    bench_dense,
     bench_make_workspace,
     bench_model_recipe,
     bench_recipe,
+    bench_reference_inputs,
 )
 from torchmetrics.classification import BinaryJaccardIndex
 
@@ -24,7 +26,6 @@ from bevbuild.baselines import Jitter, nearest
 from bevbuild.benchmark.split import evenly_spaced
 from bevbuild.cli import main
 from bevbuild.content import ContentHashes
-from bevbuild.taxonomy import Taxonomy
 from bevbuild.thresholds import fit_thresholds
 
 QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
@@ -87,12 +88,6 @@ def _recipe_file(tmp_path, **benchmark):
 # ---- the independent computation ---------------------------------------------------------------
 
 
-def _dense(counts: np.ndarray, table: np.ndarray) -> np.ndarray:
-    d = counts.astype(np.float64) @ table
-    n = np.linalg.norm(d, axis=-1, keepdims=True)
-    return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
-
-
 def _pool_counts(counts: np.ndarray, f: int) -> np.ndarray:
     h, w, c = counts.shape
     return counts.astype(np.float64).reshape(h // f, f, w // f, f, c).sum(axis=(1, 3))
@@ -103,18 +98,13 @@ def _protocol2(ws, split, draws_of, f=1, n_values=(1, 2, 4), indices=None):
     draws; upsampled nearest by f; joint selection by hand; pooled IoU by torchmetrics'
     BinaryJaccardIndex fed every cell of the split at once. Returns {mask: {query: [per n]}},
     {mask: [mIoU per n]} in percent (None: absent)."""
-    g = zarr.open_group(str(ws.dataset(split)), mode="r")
-    table = np.asarray(g["embedding_table"][:], np.float64)
-    thresholds = json.loads(ws.thresholds.read_text())["queries"]
-    tax = Taxonomy.load("carla")
-    e = np.stack([tax.query_embedding(q) for q in QUERIES]).astype(np.float64)
-    tau = np.array([thresholds[q]["tau"] for q in QUERIES])
+    g, table, e, tau = bench_reference_inputs(ws, split, QUERIES)
     indices = range(g["future"].shape[0]) if indices is None else indices
     truth, preds, masks = [], [], {"all": [], "unobs": []}
     for s in indices:
-        xs = _dense(g["future"][s], table)
-        x = _dense(g["present"][s], table)
-        pooled = _dense(_pool_counts(g["present"][s], f), table).transpose(2, 0, 1)
+        xs = bench_dense(g["future"][s], table)
+        x = bench_dense(g["present"][s], table)
+        pooled = bench_dense(_pool_counts(g["present"][s], f), table).transpose(2, 0, 1)
         draws = np.asarray(draws_of(s, pooled), np.float64)
         draws = draws.repeat(f, axis=-2).repeat(f, axis=-1).transpose(0, 2, 3, 1)
         norm = np.linalg.norm(draws, axis=-1, keepdims=True)

@@ -11,14 +11,19 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from fixtures.bench import bench_copy_workspace, bench_make_workspace, bench_recipe
+from fixtures.bench import (
+    bench_copy_workspace,
+    bench_dense,
+    bench_make_workspace,
+    bench_recipe,
+    bench_reference_inputs,
+)
 from sklearn.metrics import brier_score_loss
 from torchmetrics.classification import BinaryCalibrationError
 
 from bevbuild import benchmark as bm
 from bevbuild.baselines import nearest
 from bevbuild.cli import main
-from bevbuild.taxonomy import Taxonomy
 from bevbuild.thresholds import fit_thresholds
 
 QUERIES = ["road", "road marking", "sidewalk", "vegetation", "static", "drivable"]
@@ -31,12 +36,6 @@ def scored_ws(tmp_path_factory):
     ws = bench_make_workspace(tmp_path_factory.mktemp("p3"), train=12, evaluation=6, grid=16)
     fit_thresholds(ws, bench_recipe(), progress=False)
     return ws
-
-
-def _dense(counts: np.ndarray, table: np.ndarray) -> np.ndarray:
-    d = counts.astype(np.float64) @ table
-    n = np.linalg.norm(d, axis=-1, keepdims=True)
-    return np.divide(d, n, out=np.zeros_like(d), where=n > 0)
 
 
 def _iou_counts(a: np.ndarray, b: np.ndarray, m: np.ndarray) -> tuple[int, int]:
@@ -104,16 +103,11 @@ def _mask_figures(preds, truth, ms, keep) -> dict:
 def _reference(ws, split, draws_of_sample):
     """Protocol 3 from the raw arrays: ({mask: figures}, {mask: [[band mIoU at n = 1, at
     n = N]]}). draws_of_sample(s) -> (N, H, W, D) float draws of dataset sample s."""
-    g = zarr.open_group(str(ws.dataset(split)), mode="r")
-    table = np.asarray(g["embedding_table"][:], np.float64)
-    thresholds = json.loads(ws.thresholds.read_text())["queries"]
-    tax = Taxonomy.load("carla")
-    e = np.stack([tax.query_embedding(q) for q in QUERIES]).astype(np.float64)
-    tau = np.array([thresholds[q]["tau"] for q in QUERIES])
+    g, table, e, tau = bench_reference_inputs(ws, split, QUERIES)
     truth, preds, masks = [], [], {"all": [], "unobs": [], "observed": []}
     for s in range(g["future"].shape[0]):
-        xs = _dense(g["future"][s], table)
-        x = _dense(g["present"][s], table)
+        xs = bench_dense(g["future"][s], table)
+        x = bench_dense(g["present"][s], table)
         draws = np.asarray(draws_of_sample(s), np.float64)
         norm = np.linalg.norm(draws, axis=-1, keepdims=True)
         draws = np.divide(draws, norm, out=np.zeros_like(draws), where=norm > 0)
