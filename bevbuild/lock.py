@@ -1,12 +1,10 @@
 """One writer per workspace, and writable outputs checked before the work starts.
 
-A command that writes into a workspace takes its lock, the file `WORKSPACE/.bevbuild.lock`
-created with O_EXCL and holding the writer's PID, host, process start time and command line.
-A second writer is refused in one line (`workspace is in use by PID …`). The stale-lock
-rule: a lock left by a process of this host that no longer runs (a SIGKILL, a power cut),
-or whose PID now belongs to a process started later, is taken over; a lock of another
-host (a shared disk) cannot be checked from here, so it is named with the way to clear it.
-Commands that only read (validate, show, taxonomy show/query) take no lock.
+A command that writes into a workspace holds an exclusive `flock` on `WORKSPACE/.bevbuild.lock`,
+which names the writer (PID, host, command line, start date) for the one-line refusal a second
+writer gets (`workspace is in use by PID …`). The kernel drops the lock when its process dies
+(a SIGKILL, a crash), so a lock file left behind holds nothing and is simply taken. Commands
+that only read (validate, show, taxonomy show/query) take no lock.
 
 Before any work, every output folder of the command is checked: each must be a directory
 (or creatable under one) where a file can be created, so a read-only disk or a `bev` that is
@@ -16,6 +14,7 @@ a file fails in one line at the start, not after an hour of work.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import socket
@@ -27,83 +26,22 @@ from pathlib import Path
 from .errors import BevbuildError
 
 LOCK_NAME = ".bevbuild.lock"
-YOUNG_S = 5.0  # an unreadable lock younger than this may be one being written: in use
 
-_held: dict[Path, int] = {}  # locks this process holds, with a count (re-entrant)
+_held: dict[Path, list[int]] = {}  # lock -> [its descriptor, a count] (re-entrant)
 _created: dict[Path, Path] = {}  # lock -> the top-most workspace folder its acquire created
 
 
-def _start_time(pid: int) -> str | None:
-    """The start time of `pid` in clock ticks since boot (Linux), or None where unknown."""
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    return stat.rsplit(")", 1)[-1].split()[19]  # field 22 of proc(5), after the command
+def _close_in_child() -> None:
+    """A forked child (a DataLoader worker) closes its copy of each held lock, so the lock
+    dies with the process that took it, not with the last of its children."""
+    for fd, _ in _held.values():
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    _held.clear()
+    _created.clear()
 
 
-def _pid_max() -> int:
-    try:
-        return int(Path("/proc/sys/kernel/pid_max").read_text())
-    except (OSError, ValueError):
-        return 1 << 22  # Linux's largest
-
-
-def _alive(pid: int) -> bool:
-    """Whether process `pid` runs; only a pid a process can have (1..pid_max) is asked
-    about: kill(0) and kill(-1) signal groups, and always succeed."""
-    if isinstance(pid, bool) or not 0 < pid <= _pid_max():
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: it exists
-        return True
-    return True
-
-
-def _is_stale(holder: dict | None, age_s: float) -> bool:
-    if holder is None:
-        return age_s > YOUNG_S
-    if holder.get("host") != socket.gethostname():
-        return False
-    pid = holder.get("pid")
-    if not isinstance(pid, int) or not _alive(pid):
-        return True  # (a pid no process can have: 0, -1, 1e20, "x")
-    started = holder.get("started_ticks")
-    return started is not None and _start_time(pid) not in (None, started)
-
-
-def _read(path: Path) -> tuple[dict | None, float, str | None]:
-    """(the holder, the lock's age in seconds, its text); age -1 when there is no lock."""
-    try:
-        text, age = path.read_text(), time.time() - path.stat().st_mtime
-    except FileNotFoundError:
-        return None, -1.0, None
-    except (OSError, UnicodeDecodeError):
-        return None, 0.0, None
-    try:
-        holder = json.loads(text)
-    except ValueError:
-        return None, age, text
-    return (holder if isinstance(holder, dict) else None), age, text
-
-
-def _take_stale(path: Path, seen: str | None) -> None:
-    """Remove the stale lock whose text was `seen`, and only it: it is renamed aside first,
-    and put back when it turns out to be a fresh lock another process took meanwhile."""
-    aside = path.with_name(f"{path.name}.stale-{os.getpid()}")
-    try:
-        os.rename(path, aside)
-    except FileNotFoundError:
-        return
-    try:
-        if aside.read_text() != seen:
-            with contextlib.suppress(OSError):  # taken again meanwhile, or no hard links
-                os.link(aside, path)
-    finally:
-        aside.unlink(missing_ok=True)
+os.register_at_fork(after_in_child=_close_in_child)
 
 
 def _check_root(root: Path) -> Path | None:
@@ -137,69 +75,93 @@ def _remove_if_empty(root: Path, top: Path) -> None:
         folder = folder.parent
 
 
+def _in_use(path: Path, root: Path) -> BevbuildError:
+    """The refusal naming the writer that holds `path` (its file may still be being written)."""
+    try:
+        holder = json.loads(path.read_text())
+    except (OSError, ValueError):
+        holder = None
+    if not isinstance(holder, dict):
+        holder = None
+    who = f"PID {holder.get('pid')}" if holder else "another process"
+    what = f" on {holder.get('host')} (`{holder.get('command')}`, since" \
+        f" {holder.get('since')})" if holder else ""  # fmt: skip
+    return BevbuildError(
+        f"workspace is in use by {who}{what}; wait for it to finish, or remove"
+        f" {path} if no such process runs",
+        root,
+    )
+
+
+def _lock_file(path: Path, root: Path) -> int:
+    """A descriptor of `path` holding its exclusive flock; refused when another holds it. A
+    file its holder removed on release, after this process opened it, is opened again."""
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise BevbuildError(f"the workspace is not writable ({exc.strerror})", root) from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise _in_use(path, root) from None
+        except OSError:
+            os.close(fd)
+            break
+        with contextlib.suppress(FileNotFoundError):
+            here, there = os.fstat(fd), os.stat(path)
+            if (here.st_dev, here.st_ino) == (there.st_dev, there.st_ino):
+                return fd
+        os.close(fd)
+    raise BevbuildError(f"could not take the workspace lock {path}", root)
+
+
 def acquire(root: str | Path) -> Path:
     """Take the lock of the workspace at `root` (creating the folder); a BevbuildError when
     another live process holds it or the workspace cannot be written."""
     root = Path(root).absolute()
     path = root / LOCK_NAME
     if path in _held:
-        _held[path] += 1
+        _held[path][1] += 1
         return path
     created = _check_root(root)
     if created is not None:
         _created[path] = created
+    fd = _lock_file(path, root)
     me = {
         "pid": os.getpid(),
         "host": socket.gethostname(),
-        "started_ticks": _start_time(os.getpid()),
         "command": " ".join(["bevbuild", *sys.argv[1:]])[:200],
         "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
-    for _ in range(3):  # a stale lock is removed, then the lock is taken again
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            holder, age, seen = _read(path)
-            if age < 0:  # released meanwhile
-                continue
-            if not _is_stale(holder, age):
-                who = f"PID {holder.get('pid')}" if holder else "another process"
-                what = f" on {holder.get('host')} (`{holder.get('command')}`, since" \
-                    f" {holder.get('since')})" if holder else ""  # fmt: skip
-                raise BevbuildError(
-                    f"workspace is in use by {who}{what}; wait for it to finish, or remove"
-                    f" {path} if no such process runs",
-                    root,
-                ) from None
-            _take_stale(path, seen)
-            continue
-        except OSError as exc:
-            raise BevbuildError(f"the workspace is not writable ({exc.strerror})", root) from None
-        try:
-            with os.fdopen(fd, "w") as f:
-                f.write(json.dumps(me) + "\n")
-        except OSError as exc:  # a full disk: no empty lock is left behind
-            with contextlib.suppress(OSError):
-                path.unlink()
-            raise BevbuildError(
-                f"cannot write the workspace lock ({exc.strerror}); free some space", path
-            ) from None
-        _held[path] = 1
-        return path
-    raise BevbuildError(f"could not take the workspace lock {path}", root)
+    try:
+        os.ftruncate(fd, 0)
+        data = (json.dumps(me) + "\n").encode()
+        while data:
+            data = data[os.write(fd, data) :]
+    except OSError as exc:  # a full disk: no empty lock is left behind
+        with contextlib.suppress(OSError):
+            path.unlink()
+        os.close(fd)
+        raise BevbuildError(
+            f"cannot write the workspace lock ({exc.strerror}); free some space", path
+        ) from None
+    _held[path] = [fd, 1]
+    return path
 
 
 def release(path: Path) -> None:
     """Give back a lock `acquire` returned (the file goes when the last holder releases)."""
-    count = _held.get(path, 0)
+    fd, count = _held.get(path, (None, 0))
     if count > 1:
-        _held[path] = count - 1
+        _held[path][1] = count - 1
         return
     _held.pop(path, None)
-    holder, _, _ = _read(path)
-    if holder is not None and holder.get("pid") == os.getpid():
+    if fd is not None:
         with contextlib.suppress(FileNotFoundError):
-            path.unlink()
+            path.unlink()  # while still held, so no other writer's file is removed
+        os.close(fd)
     top = _created.pop(path, None)
     if top is not None:
         _remove_if_empty(path.parent, top)

@@ -66,7 +66,7 @@ def test_a_second_writer_is_refused_and_readers_are_not(ws, recipe, capsys):
     finally:
         holder.kill()
         holder.wait()
-    # SIGKILL left the lock file behind: its process is gone, so the lock is stale.
+    # SIGKILL left the lock file behind; its flock died with its process.
     held = json.loads((ws.root / lock.LOCK_NAME).read_text())
     assert held["pid"] == holder.pid
     assert main(["-w", str(ws.root), "-p", recipe, "fit-thresholds"]) == 0
@@ -75,6 +75,9 @@ def test_a_second_writer_is_refused_and_readers_are_not(ws, recipe, capsys):
 
 
 def test_the_stale_lock_rule(tmp_path):
+    """Only a held flock counts: a lock file left behind is taken, whatever it names; a held
+    one is refused naming its writer, or `another process` while that writer writes it."""
+    import fcntl
     import socket
 
     root = tmp_path / "ws"
@@ -83,25 +86,27 @@ def test_the_stale_lock_rule(tmp_path):
     me = socket.gethostname()
     parent = os.getppid()  # a live process that holds no lock
 
-    def held_by(**holder):
-        path.write_text(json.dumps({"host": me, "command": "bevbuild run", **holder}))
+    def held_by(text: str) -> int:
+        path.write_text(text)
+        fd = os.open(path, os.O_RDWR)
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return fd
 
-    held_by(pid=parent, started_ticks=lock._start_time(parent))
-    with pytest.raises(BevbuildError, match=f"in use by PID {parent}"):
-        lock.acquire(root)
-    held_by(pid=parent, started_ticks="1")  # that PID now belongs to a later process
-    taken = lock.acquire(root)
+    path.write_text(json.dumps({"pid": parent, "host": me, "command": "bevbuild run"}))
+    taken = lock.acquire(root)  # left behind: its writer's flock is gone
     assert json.loads(path.read_text())["pid"] == os.getpid()
     lock.release(taken)
     assert not path.exists()
-    held_by(pid=parent, host="another-host")  # cannot be checked from here: in use
-    with pytest.raises(BevbuildError, match="on another-host"):
+    fd = held_by(json.dumps({"pid": parent, "host": "another-host", "command": "bevbuild run"}))
+    with pytest.raises(BevbuildError, match=f"in use by PID {parent} on another-host"):
         lock.acquire(root)
-    path.write_text("{")  # half-written by a writer that is just starting: in use
+    os.close(fd)
+    fd = held_by("{")  # half-written by a writer that is just starting: in use
     with pytest.raises(BevbuildError, match="in use by another process"):
         lock.acquire(root)
-    os.utime(path, (0, 0))  # ... or left long ago by a crash: stale
+    os.close(fd)  # ... until that writer is gone
     lock.release(lock.acquire(root))
+    assert not path.exists()
 
 
 def test_two_concurrent_writers_one_wins(tmp_path):

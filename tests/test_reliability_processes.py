@@ -104,8 +104,8 @@ def test_stale_temporary_folders_are_swept_and_a_live_writers_kept(tmp_path):
 
 @pytest.mark.parametrize("pid", [0, -1, 10**20, 1e20, "4242", True])
 def test_a_lock_of_a_pid_no_process_can_have_is_stale(tmp_path, pid):
-    """pids 0 and -1 counted as held forever (kill(0) and kill(-1) signal process groups and
-    succeed), 10**20 raised OverflowError: each is a lock no process holds, taken over."""
+    """A lock file left behind holds no flock, whatever pid it names (0 and -1, which
+    kill(0) and kill(-1) would find alive, 10**20, which overflows): it is taken over."""
     import json
     import socket
 
@@ -121,17 +121,23 @@ def test_a_lock_of_a_pid_no_process_can_have_is_stale(tmp_path, pid):
     assert not path.exists()
 
 
-def test_an_empty_lock_is_held_while_young_and_stale_when_old(tmp_path):
+def test_an_empty_lock_is_held_only_while_its_writer_holds_it(tmp_path):
+    """A 0-byte lock is held while a writer holds its flock (between taking it and writing
+    its name); one left behind by a crash is taken at once."""
+    import fcntl
+
     from bevbuild import lock
     from bevbuild.errors import BevbuildError
 
     root = tmp_path / "ws"
     root.mkdir()
     path = root / lock.LOCK_NAME
-    path.write_bytes(b"")  # a writer between its O_EXCL create and its write
+    path.write_bytes(b"")
+    fd = os.open(path, os.O_RDWR)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # a writer before its write
     with pytest.raises(BevbuildError, match="in use by another process"):
         lock.acquire(root)
-    os.utime(path, (0, 0))  # ... or one a crash left long ago
+    os.close(fd)  # ... or one a crash left behind
     lock.release(lock.acquire(root))
     assert not path.exists()
 
@@ -157,8 +163,8 @@ def _on_a_full_disk(folder: Path, args: list[str]) -> subprocess.CompletedProces
 
 
 def test_a_full_disk_on_the_lock_write_is_one_line_and_leaves_no_lock(tmp_path):
-    """The lock's O_EXCL create succeeds on a full disk and its write fails: a traceback
-    and a 0-byte lock were left (held for 5 s, then stale)."""
+    """The lock file's create succeeds on a full disk and its write fails: one line, and
+    no 0-byte lock is left behind."""
     disk = tmp_path / "disk"
     disk.mkdir()
     recipe = tmp_path / "r.toml"
