@@ -61,29 +61,40 @@ GOOD_HEAD = "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty
 @pytest.mark.parametrize(
     ("content", "message"),
     [
-        (b"plx\nformat ascii 1.0\nend_header\n", "does not start with 'ply'"),
-        (GOOD_HEAD.encode() + b"1 2\n3 4\n", "no 'end_header'"),
-        (b"ply\nelement vertex 1\nproperty float x\nend_header\n1\n", "no format line"),
-        (b"ply\nformat binary_middle_endian 1.0\nend_header\n", "unsupported format"),
+        (b"plx\nformat ascii 1.0\nend_header\n", "bad PLY header: line 1: expected 'ply'"),
+        (GOOD_HEAD.encode() + b"1 2\n3 4\n", "bad PLY header: line 6: expected one of"),
+        (b"ply\nelement vertex 1\nproperty float x\nend_header\n1\n", "line 2: expected one of"),
+        (b"ply\nformat binary_middle_endian 1.0\nend_header\n", "don't understand format"),
         (
             b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float128 x\nend_header\n1\n",
-            "unknown",
+            "field type 'float128' not in",
         ),
         (b"ply\nformat ascii 1.0\nelement face 0\nend_header\n", "no 'vertex' element"),
-        (b"ply\nformat ascii 1.0\nelement vertex x\nend_header\n", "header line 3"),
+        (b"ply\nformat ascii 1.0\nelement vertex x\nend_header\n", "line 3: expected integer"),
         (
-            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar int idx\nend_header\n",
-            "list properties",
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty list uchar int idx\nend_header\n"
+            b"1 5\n",
+            "list properties in 'vertex' are not supported",
         ),
-        (GOOD_HEAD.encode() + b"end_header\n1 2\n3\n", "3 values for 2 vertices"),
-        (GOOD_HEAD.encode() + b"end_header\n1 2\n3 4 5\n", "5 values for 2 vertices"),
-        (GOOD_HEAD.encode() + b"end_header\n1 2\n3 x\n", "ascii PLY body"),
-        (GOOD_HEAD.encode() + b"end_header\n1 2\n3 4.5\n", "ObjTag value 4.5"),
+        (b"ply\nformat ascii 1.0\nelement vertex 1\nend_header\n\n", "'vertex' has no properties"),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float x\n"
+            b"end_header\n1 2\n",
+            "two properties with same name",
+        ),
+        (
+            GOOD_HEAD.encode() + b"end_header\n1 2\n3\n",
+            "row 1: property 'ObjTag': early end-of-line",
+        ),
+        (GOOD_HEAD.encode() + b"end_header\n1 2\n3 4 5\n", "row 1: expected end-of-line"),
+        (GOOD_HEAD.encode() + b"end_header\n1 2\n3 x\n", "row 1: property 'ObjTag': malformed"),
+        (GOOD_HEAD.encode() + b"end_header\n1 2\n3 4.5\n", "row 1: property 'ObjTag': malformed"),
+        (GOOD_HEAD.encode().replace(b"uint", b"uchar") + b"end_header\n1 2\n3 300\n", "300"),
         (
             GOOD_HEAD.replace("ascii", "binary_little_endian").encode()
             + b"end_header\n"
             + bytes(9),
-            "truncated PLY: 2 vertices need 16 bytes, the file has 9",
+            "bad PLY: element 'vertex': row 1: early end-of-file",
         ),
     ],
 )
