@@ -2,9 +2,9 @@
 facade every stage uses.
 
 `bar(enabled)` is a rich `Progress` when enabled on a terminal, progress lines
-(`LogLines`) when enabled and the output is a log or a pipe, and otherwise a quiet stand-in,
-all with the same methods (`add_task`, `advance`, `update`, `start`, `stop`, a context
-manager), so callers never branch on whether or how progress is shown.
+(`LogLines`) when enabled and the output is a log or a pipe, and otherwise rich's disabled
+`Progress` (`quiet()`), all with the same methods (`add_task`, `advance`, `update`, `start`,
+`stop`, a context manager), so callers never branch on whether or how progress is shown.
 """
 
 from __future__ import annotations
@@ -19,6 +19,11 @@ from rich.progress import (
 )
 
 
+def quiet() -> Progress:
+    """A progress bar that shows nothing: rich's own, disabled."""
+    return Progress(disable=True)
+
+
 def progress(transient: bool = False) -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -28,31 +33,6 @@ def progress(transient: bool = False) -> Progress:
         TimeRemainingColumn(),
         transient=transient,
     )
-
-
-class Quiet:
-    """A progress bar that shows nothing."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc) -> None:
-        return None
-
-    def add_task(self, *args, **kwargs) -> int:
-        return 0
-
-    def advance(self, *args, **kwargs) -> None:
-        pass
-
-    def update(self, *args, **kwargs) -> None:
-        pass
-
-    def start(self) -> None:
-        pass
-
-    def stop(self) -> None:
-        pass
 
 
 class LogLines:
@@ -181,13 +161,13 @@ _LAST_LINE = [0.0]  # when any LogLines last printed (time.monotonic)
 _ACTIVE = [0]  # bars (LogLines without a label) started and not stopped
 
 
-def heartbeat(label: str, enabled: bool = True) -> Quiet | LogLines:
+def heartbeat(label: str, enabled: bool = True) -> Progress | LogLines:
     """Around a whole stage where the output is not a terminal: `[elapsed] LABEL: working`
     whenever no progress line was printed for LOG_INTERVAL_S (between a stage's bars, or in
     work that has none), so a log never goes quiet for longer; on a terminal, nothing."""
     import sys
 
-    return LogLines(label=label) if enabled and not sys.stdout.isatty() else Quiet()
+    return LogLines(label=label) if enabled and not sys.stdout.isatty() else quiet()
 
 
 def _clock(seconds: float) -> str:
@@ -195,13 +175,13 @@ def _clock(seconds: float) -> str:
     return f"{m // 60}:{m % 60:02d}:{s:02d}"
 
 
-def bar(enabled: bool = True, transient: bool = False) -> Progress | Quiet | LogLines:
+def bar(enabled: bool = True, transient: bool = False) -> Progress | LogLines:
     """A progress bar when `enabled` (lines every LOG_INTERVAL_S when the output is not a
     terminal), else one that shows nothing."""
     import sys
 
     if not enabled:
-        return Quiet()
+        return quiet()
     if not sys.stdout.isatty():
         return LogLines()
     return progress(transient=transient)

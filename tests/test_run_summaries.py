@@ -99,7 +99,7 @@ def test_log_lines_report_unfinished_tasks_at_every_interval(capsys):
 
 def test_progress_in_a_log_is_lines(monkeypatch, capsys):
     assert isinstance(progress.bar(True), progress.LogLines)  # capsys: not a terminal
-    assert isinstance(progress.bar(False), progress.Quiet)
+    assert progress.bar(False).disable  # rich's own disabled Progress
     with progress.LogLines(interval=60) as lines:
         task = lines.add_task("thresholds on train", total=4)
         for _ in range(4):
@@ -110,7 +110,7 @@ def test_progress_in_a_log_is_lines(monkeypatch, capsys):
 
 def test_a_stage_heartbeat_speaks_only_when_its_bars_are_quiet(capsys):
     assert isinstance(progress.heartbeat("benchmark"), progress.LogLines)  # not a terminal
-    assert isinstance(progress.heartbeat("benchmark", enabled=False), progress.Quiet)
+    assert progress.heartbeat("benchmark", enabled=False).disable
     beat = progress.LogLines(interval=0.05, label="benchmark")
     bar = progress.LogLines(interval=60)
     task = bar.add_task("scoring", total=1)
