@@ -175,7 +175,7 @@ INTERRUPTED_MESSAGE = "interrupted; rerun to resume"
 
 def validation_line(exc: ValidationError) -> str:
     """A pydantic error as one line of ours: the key and the reason, no pydantic prefixes."""
-    from .recipe import pydantic_message
+    from .errors import pydantic_message
 
     errors = exc.errors()
     first = errors[0]

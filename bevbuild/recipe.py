@@ -23,7 +23,7 @@ from pydantic import (
     model_validator,
 )
 
-from .errors import BevbuildError
+from .errors import BevbuildError, validation_error
 from .executor import Executor
 from .hashing import short_hash
 from .resources import pipelines_dir
@@ -382,35 +382,12 @@ def _keys_at(loc: tuple) -> list[str]:
     return [f.alias or name for name, f in model.model_fields.items()]
 
 
-# What pydantic puts before the message of an error a validator raised.
-PYDANTIC_PREFIXES = ("Value error, ", "Assertion failed, ")
-
-
-def pydantic_message(msg: str) -> str:
-    """A pydantic error message as a clause of ours: no `Value error, `, lower-case first."""
-    for prefix in PYDANTIC_PREFIXES:
-        msg = msg.removeprefix(prefix)
-    return msg[:1].lower() + msg[1:]
-
-
-def _describe(err: dict) -> str:
-    key = ".".join(str(p) for p in err["loc"]) or "<top>"
-    if err["type"] == "extra_forbidden":
-        return f"unknown key '{key}'" + did_you_mean(str(err["loc"][-1]), _keys_at(err["loc"]))
-    if err["type"] == "missing":
-        return f"key '{key}' is required"
-    got = err.get("input")
-    got_s = f" (got {got!r})" if not isinstance(got, dict | list) else ""
-    return f"key '{key}': {pydantic_message(err['msg'])}{got_s}"
-
-
 def parse_recipe(data: dict, source: str) -> Recipe:
     try:
         recipe = Recipe.model_validate(data)
     except ValidationError as exc:
-        errors = exc.errors()
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        raise BevbuildError(_describe(errors[0]) + more, source) from None
+        suggest = lambda loc: did_you_mean(str(loc[-1]), _keys_at(loc))  # noqa: E731
+        raise validation_error(exc, source, suggest=suggest) from None
     recipe._source = source
     return recipe
 

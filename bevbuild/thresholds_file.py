@@ -14,7 +14,7 @@ from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import BevbuildError
+from .errors import BevbuildError, validation_error
 from .hashing import short_hash
 
 Tau = Annotated[float, Field(strict=True, ge=-1.0, le=1.0, allow_inf_nan=False)]
@@ -42,17 +42,6 @@ class Thresholds(BaseModel):
         return None
 
 
-def _describe(err: dict) -> str:
-    key = ".".join(str(p) for p in err["loc"])
-    if not key:
-        return "not a JSON object of thresholds; rerun `bevbuild fit-thresholds`"
-    if err["type"] == "missing":
-        return f"key '{key}' is missing; rerun `bevbuild fit-thresholds`"
-    got = err.get("input")
-    got_s = f" (got {got!r})" if not isinstance(got, dict | list) else ""
-    return f"key '{key}': {err['msg'].lower()}{got_s}; rerun `bevbuild fit-thresholds`"
-
-
 def read_thresholds(path: str | Path) -> Thresholds:
     """The thresholds at `path`, checked; BevbuildError (one line) when missing or invalid."""
     path = Path(path)
@@ -68,9 +57,13 @@ def read_thresholds(path: str | Path) -> Thresholds:
     try:
         return Thresholds.model_validate(data)
     except ValidationError as exc:
-        errors = exc.errors()
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        raise BevbuildError(_describe(errors[0]) + more, path) from None
+        raise validation_error(
+            exc,
+            path,
+            missing="is missing",
+            document="not a JSON object of thresholds",
+            hint="; rerun `bevbuild fit-thresholds`",
+        ) from None
 
 
 def thresholds_hash(path: str | Path) -> str:
