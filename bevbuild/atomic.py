@@ -15,11 +15,15 @@ from pathlib import Path
 from typing import Any
 
 
-def _tmp_sibling(path: Path) -> Path:
+def tmp_sibling(path: Path) -> Path:
+    """A fresh hidden temporary sibling of `path` (`.<name>.tmp-<pid>-<random>`): where a
+    writer stages `path` before renaming it into place; `sweep_stale` and `clean_stale`
+    recognise it by that name."""
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
 
 
-def _pid_runs(pid: int) -> bool:
+def pid_runs(pid: int) -> bool:
+    """Whether process `pid` may still run: a temporary file named after it is left alone."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -40,7 +44,7 @@ def sweep_stale(path: Path, keep: Path | None = None) -> None:
         pid = p.name[len(path.name) + 6 :].split("-", 1)[0]
         if keep is not None and p == Path(keep):
             continue
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_runs(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_runs(int(pid)):
             with contextlib.suppress(OSError):
                 remove(p)
 
@@ -88,7 +92,7 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sweep_stale(path)
-    tmp = _tmp_sibling(path)
+    tmp = tmp_sibling(path)
     tmp.mkdir()
     try:
         yield tmp
@@ -137,12 +141,12 @@ def replace_dir(src: str | Path, path: str | Path) -> None:
     if src.name.startswith(f".{path.name}.tmp-"):
         aside = src  # after the swap, src holds the old one under a name sweep_stale knows
     else:
-        aside = _tmp_sibling(path)
+        aside = tmp_sibling(path)
         src.rename(aside)
     if _exchange(aside, path):
         remove(aside)
         return
-    old = _tmp_sibling(path)
+    old = tmp_sibling(path)
     path.rename(old)
     aside.rename(path)
     remove(old)
@@ -153,7 +157,7 @@ def atomic_file(path: str | Path, mode: str = "w") -> Iterator[Any]:
     """Open a temporary file that replaces `path` only if the block completes."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _tmp_sibling(path)
+    tmp = tmp_sibling(path)
     try:
         with open(tmp, mode) as f:
             yield f

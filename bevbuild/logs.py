@@ -24,7 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import __version__, log_checks
-from .atomic import Publishing, _tmp_sibling, remove
+from .atomic import Publishing, remove, tmp_sibling
 from .errors import BevbuildError
 from .log_sources import SOURCES
 
@@ -133,7 +133,7 @@ class LogWriter(Publishing):
             raise ValueError(f"source must be one of {SOURCES}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = _tmp_sibling(self.path)
+        self._tmp = tmp_sibling(self.path)
         self._tmp.mkdir()
         self.embedding_dim = embedding_dim
         self.meta = {

@@ -126,11 +126,11 @@ def sweep_shared_files(folder: str) -> None:
     no longer runs."""
     import glob
 
-    from ..atomic import _pid_runs
+    from ..atomic import pid_runs
 
     for path in glob.glob(os.path.join(glob.escape(folder), f"{SHARED_PREFIX}*-*")):
         pid = os.path.basename(path)[len(SHARED_PREFIX) :].split("-", 1)[0]
-        if pid.isdigit() and int(pid) != os.getpid() and not _pid_runs(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and not pid_runs(int(pid)):
             with contextlib.suppress(OSError):
                 os.unlink(path)
 

@@ -152,7 +152,7 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
     workers and Ray address), filling in their `results` as they complete; a long sequence
     is cut into parts where parts.py's plan says so. A bar per sequence, moved every 5 frames
     and at the end: the frames its jobs have done."""
-    from ..atomic import _tmp_sibling
+    from ..atomic import tmp_sibling
     from ..executor import Task, TaskQueue, in_process
     from ..progress import bar
     from . import parts as parts_plan
@@ -185,7 +185,7 @@ def _generate(ws, specs, sensor, todo, results, run: dict, progress: bool) -> No
     for k, (i, plan) in enumerate(zip(todo, plans, strict=True)):
         spec, path = specs[i], ws.log(specs[i].name).absolute()
         name = f"sequence {spec.name!r}"
-        staging = _tmp_sibling(path.with_name(f"{spec.name}.parts"))
+        staging = tmp_sibling(path.with_name(f"{spec.name}.parts"))
         staged = tuple(staging / f"part-{a:06d}" for a, _ in plan.parts)
         for (a, b), cost in zip(plan.parts, plan.part_costs(), strict=True):
             job = PartJob(spec, sensor, staging / f"part-{a:06d}", a, b, ahead)

@@ -36,13 +36,13 @@ class PartWriter(Publishing):
     context manager (an exception inside the block removes the partial folder)."""
 
     def __init__(self, path: str | Path, first: int, stop: int, rate_hz: float):
-        from ..atomic import _tmp_sibling
+        from ..atomic import tmp_sibling
         from ..logs import points_schema
         from ..taxonomy import Taxonomy
 
         self.path, self.first, self.stop, self.rate_hz = Path(path), first, stop, rate_hz
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = _tmp_sibling(self.path)
+        self._tmp = tmp_sibling(self.path)
         self._tmp.mkdir()
         self.schema = points_schema()
         self._sink = pa.OSFile(str(self._tmp / POINTS), "wb")
