@@ -165,16 +165,16 @@ class MapWriter:
     """
 
     def __init__(self, path: str | Path):
-        import json
-
         import zarr
+
+        from .store_reads import zarr_metadata
 
         self.path = Path(path)
         group = zarr.open_group(str(path), mode="r+")
         self._names = map_names(group.attrs["mode"])
         self._arrays = [group[n] for n in self._names]
         self._direct = None
-        meta = json.loads((self.path / self._names[0] / "zarr.json").read_text())
+        meta = zarr_metadata(self.path / self._names[0])
         codecs = [(c["name"], c.get("configuration", {})) for c in meta["codecs"]]
         key = meta["chunk_key_encoding"]
         if (

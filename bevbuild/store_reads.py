@@ -7,13 +7,16 @@ within bounds, so that no store can make a reader grow without limit or block:
   could take compressed (a chunk symlinked to /dev/zero, a FIFO or a folder is refused, and a
   symlink loop is named), and, where a store must hold every chunk, to be there.
 
-Every refusal is a `BevbuildError` of one line naming the store and the array.
+Every refusal is a `BevbuildError` of one line naming the store and the array. What a
+store's zarr.json says (its format and recorded attributes) is read here too, without
+opening the store, so a damaged store can still be named.
 """
 
 from __future__ import annotations
 
 import errno
 import itertools
+import json
 import math
 import os
 import stat
@@ -30,6 +33,20 @@ def _at(where: str) -> str:
 def one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split()) or type(exc).__name__
     return f"{type(exc).__name__}: {text[:200]}"
+
+
+def zarr_metadata(folder: str | Path) -> dict:
+    """The zarr.json of the group or array in `folder` ({} where it holds no JSON object);
+    OSError or ValueError when it cannot be read or parsed."""
+    meta = json.loads((Path(folder) / "zarr.json").read_text())
+    return meta if isinstance(meta, dict) else {}
+
+
+def zarr_attributes(folder: str | Path) -> dict:
+    """The attributes in `folder`'s zarr.json ({} when none, or not an object); OSError or
+    ValueError when zarr.json cannot be read or parsed."""
+    attrs = zarr_metadata(folder).get("attributes")
+    return attrs if isinstance(attrs, dict) else {}
 
 
 def open_array(group, name: str, folder: Path, where: str, path: Path):

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
+
+from .store_reads import zarr_attributes
 
 ZARR_FORMATS = ("bevbuild-bev/1", "bevbuild-pred/1", "bevbuild-inputs/1")
 
@@ -11,11 +12,9 @@ ZARR_FORMATS = ("bevbuild-bev/1", "bevbuild-pred/1", "bevbuild-inputs/1")
 def zarr_format(path: Path) -> tuple[str | None, str | None]:
     """(the format attribute of the zarr group at `path`, why zarr.json cannot be read)."""
     try:
-        meta = json.loads((path / "zarr.json").read_text())
+        value = zarr_attributes(path).get("format")
     except (OSError, ValueError) as exc:
         return None, f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
-    attrs = meta.get("attributes") if isinstance(meta, dict) else None
-    value = attrs.get("format") if isinstance(attrs, dict) else None
     return (value if isinstance(value, str) else None), None
 
 

@@ -21,7 +21,14 @@ import numpy as np
 import torch
 
 from ..errors import BevbuildError
-from ..store_reads import check_chunk_files, check_read, one_line, open_array, whole
+from ..store_reads import (
+    check_chunk_files,
+    check_read,
+    one_line,
+    open_array,
+    whole,
+    zarr_attributes,
+)
 from .split import SplitReader, evaluation_splits, scored_indices
 
 INPUTS_FORMAT = "bevbuild-inputs/1"
@@ -29,14 +36,10 @@ PRED_FORMAT = "bevbuild-pred/1"
 
 
 def _attrs_format(path: Path) -> str | None:
-    import json
-
     try:
-        meta = json.loads((path / "zarr.json").read_text())
+        return zarr_attributes(path).get("format")
     except (OSError, ValueError):
         return None
-    attrs = meta.get("attributes") if isinstance(meta, dict) else None
-    return attrs.get("format") if isinstance(attrs, dict) else None
 
 
 def is_predictions(path: Path) -> bool:
