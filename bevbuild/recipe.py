@@ -32,6 +32,21 @@ from .resources import pipelines_dir
 # Ray is up to date for `bevbuild run` where the same one built locally is.
 RUN_ONLY = {"world": ("executor", "ray_address"), "accumulate": ("executor", "ray_address")}
 
+# The recipe sections each stage's output depends on, given its inputs (which `bevbuild run`
+# follows by content): the one declaration a stage's stamp, a split's key and the `recipe_hash`
+# an output records are taken from. results.json's `recipe_hash` is the whole recipe.
+SHARED_SECTIONS = ("seed", "taxonomy", "embeddings")
+STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
+    "world": ("world", *SHARED_SECTIONS),
+    "accumulate": ("accumulate", "splits", *SHARED_SECTIONS),
+    "thresholds": ("thresholds", *SHARED_SECTIONS),
+    "train": ("model", "train", *SHARED_SECTIONS),
+    "benchmark": ("benchmark", "model", *SHARED_SECTIONS),
+}
+# A dataset's `recipe_hash` records how its logs were made too ([world], [import]); its stamp
+# follows the logs' content instead, so the same logs regenerated rebuild no dataset.
+DATASET_SECTIONS = (*SHARED_SECTIONS, "splits", "world", "import", "accumulate")
+
 SEQUENCE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"  # a folder name: no path, nothing hidden
 MAX_GRID = 1 << 15  # cells per side; what fits in memory is checked before accumulating
 

@@ -34,7 +34,7 @@ from .content import ContentHashes
 from .errors import BevbuildError
 from .hashing import short_hash
 from .progress import heartbeat
-from .thresholds import HASHED_SECTIONS as THRESHOLDS_SECTIONS
+from .recipe import STAGE_SECTIONS
 
 STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
 
@@ -95,7 +95,7 @@ def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
     names = recipe.splits[split]
     blob = {
         "dataset_version": DATASET_VERSION,  # other code, other bytes: rebuilt
-        "sections": recipe.section_hash("accumulate", *SHARED),
+        "sections": recipe.section_hash(*SPLIT_SECTIONS),
         "max_per_class": recipe.thresholds.max_per_class,  # the dynamic filter's fit
         "split": split,
         "sequences": names,
@@ -106,11 +106,12 @@ def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
 
 def recorded_key(path: Path) -> str | None:
     """The `inputs_key` a dataset was built with (None: none recorded, or unreadable)."""
+    from .store_reads import zarr_attributes
+
     try:
-        meta = json.loads((Path(path) / "zarr.json").read_text())
+        key = zarr_attributes(path).get(KEY_ATTR)
     except (OSError, ValueError):
         return None
-    key = (meta.get("attributes") or {}).get(KEY_ATTR) if isinstance(meta, dict) else None
     return key if isinstance(key, str) else None
 
 
@@ -184,27 +185,15 @@ def _eval_datasets(ws, recipe) -> list[Path]:
     return [ws.dataset(s) for s in recipe.benchmark_splits()]
 
 
-# The recipe sections each stage's stamp hashes (`Stage.sections`): what changes the stage's
-# outputs given its inputs, which the stamp tracks by content. They are not the lists a stage
-# hashes into its own outputs as provenance (`recipe_hash`), and differ where those record
-# more than the stamp needs:
-# - accumulate: a dataset's recipe_hash (bevbuild.accumulate.HASHED_SECTIONS) also covers
-#   [world] and [import], how its logs were made; the stamp has the logs' content instead,
-#   so regenerating the same logs rebuilds no dataset.
-# - benchmark: results.json's recipe_hash is the whole recipe; the stamp needs only
-#   [benchmark] and [model] beside the thresholds, model and datasets it reads by content.
-# - world and train hash no recipe section into their outputs.
-# - thresholds: the stage's own list (bevbuild.thresholds.HASHED_SECTIONS, thresholds.json's
-#   recipe_hash).
-# `split_key` hashes a third list, per split: [accumulate] and SHARED (see its doc).
-SHARED = ("seed", "taxonomy", "embeddings")
+# A split's key hashes accumulate's sections but [splits]: it has its own name and sequences.
+SPLIT_SECTIONS = tuple(s for s in STAGE_SECTIONS["accumulate"] if s != "splits")
 KEY_ATTR = "inputs_key"  # the dataset attribute holding its split_key
 
 STAGES: list[Stage] = [
     Stage(
         "world",
         "generate-world",
-        ("world", *SHARED),
+        STAGE_SECTIONS["world"],
         lambda ws, r: [],
         _world_outputs,
         _world,
@@ -214,7 +203,7 @@ STAGES: list[Stage] = [
     Stage(
         "accumulate",
         "accumulate",
-        ("accumulate", "splits", *SHARED),
+        STAGE_SECTIONS["accumulate"],
         _split_logs,
         lambda ws, r: [*(ws.dataset(s) for s in r.splits), ws.odometry],
         _accumulate,
@@ -223,7 +212,7 @@ STAGES: list[Stage] = [
     Stage(
         "thresholds",
         "fit-thresholds",
-        THRESHOLDS_SECTIONS,
+        STAGE_SECTIONS["thresholds"],
         lambda ws, r: [ws.dataset(r.thresholds.split)],
         lambda ws, r: [ws.thresholds],
         _thresholds,
@@ -231,7 +220,7 @@ STAGES: list[Stage] = [
     Stage(
         "train",
         "train",
-        ("model", "train", *SHARED),
+        STAGE_SECTIONS["train"],
         lambda ws, r: [ws.dataset("train")],
         lambda ws, r: [ws.model(r.model.name)],
         _train,
@@ -239,7 +228,7 @@ STAGES: list[Stage] = [
     Stage(
         "benchmark",
         "benchmark",
-        ("benchmark", "model", *SHARED),
+        STAGE_SECTIONS["benchmark"],
         lambda ws, r: [ws.thresholds, ws.model(r.model.name), *_eval_datasets(ws, r)],
         lambda ws, r: [report_folder(ws, r)],
         _benchmark,

@@ -114,6 +114,19 @@ def test_stages_are_the_pipeline_in_order_and_bad_names_are_errors(ws, capsys):
     assert "no stage 'nosuch'" in capsys.readouterr().err
 
 
+def test_each_stage_s_recipe_sections_are_declared_once():
+    """The stamps, the split keys and the `recipe_hash` of thresholds.json and of a dataset
+    take their sections from recipe.py's one declaration."""
+    from bevbuild.accumulate import HASHED_SECTIONS as DATASET_HASHED
+    from bevbuild.recipe import DATASET_SECTIONS, STAGE_SECTIONS
+    from bevbuild.thresholds import HASHED_SECTIONS as THRESHOLDS_HASHED
+
+    assert {s.name: s.sections for s in runner.STAGES} == STAGE_SECTIONS
+    assert set(runner.SPLIT_SECTIONS) == set(STAGE_SECTIONS["accumulate"]) - {"splits"}
+    assert THRESHOLDS_HASHED == STAGE_SECTIONS["thresholds"]
+    assert DATASET_HASHED == DATASET_SECTIONS
+
+
 # ---- thresholds, train and benchmark together -------------------------------------------------
 
 LATER = ["thresholds", "train", "benchmark"]

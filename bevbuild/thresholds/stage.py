@@ -7,14 +7,14 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import BevbuildError
+from ..recipe import STAGE_SECTIONS
 from .fit import fit_queries
 from .histograms import write_histograms
 from .inputs import read_inputs
 from .result import thresholds_result
 from .statistics import collect_statistics
 
-# The recipe sections thresholds.json depends on (its `recipe_hash`).
-HASHED_SECTIONS = ("thresholds", "seed", "taxonomy", "embeddings")
+HASHED_SECTIONS = STAGE_SECTIONS["thresholds"]  # thresholds.json's `recipe_hash`
 
 
 def fit_thresholds(
