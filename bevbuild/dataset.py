@@ -160,8 +160,8 @@ class MapWriter:
 
     The store's layout is fixed by `create_store` (one sample per chunk, codecs bytes
     little-endian + zstd, chunk keys `c.<i>.0.0.0`), so a chunk is written as the file zarr
-    itself would write, zstd of its little-endian bytes: a quarter of the time of zarr's
-    generic write path. Other layouts go through zarr.
+    itself would write, zstd of its little-endian bytes, without zarr's generic write path
+    (benchmarks/README.md). Other layouts go through zarr.
     """
 
     def __init__(self, path: str | Path):

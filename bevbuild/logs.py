@@ -150,12 +150,10 @@ class LogWriter(Publishing):
             **(extra or {}),
         }
         self._schema = points_schema(embedding_dim)
-        # Dictionary pages only where values repeat: on float coordinates pyarrow tries a
-        # dictionary, gives up, and the attempt costs 5x the time of the write itself. The
-        # coordinates are split by byte (BYTE_STREAM_SPLIT) and every column is LZ4: on a
-        # 64-beam town sweep 575 kB and 2.7 ms CPU a frame, against 690 kB and 4.0 ms with
-        # zstd on plain floats. Statistics on `frame` only: the reader finds a frame's row group
-        # by them (`_row_groups_by_frame`); the other columns' cost 0.4 ms a frame.
+        # Dictionary pages only where values repeat (on float coordinates the attempt costs
+        # more than the write); coordinates split by byte and every column LZ4, smaller and
+        # faster than zstd on plain floats (benchmarks/README.md). Statistics on `frame`
+        # only: the reader finds a frame's row group by them (`_row_groups_by_frame`).
         self._points = pq.ParquetWriter(
             self._tmp / "points.parquet",
             self._schema,

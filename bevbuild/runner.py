@@ -1,25 +1,16 @@
 """`bevbuild run`: every stage in order, skipping those with nothing new to do.
 
-A stage is skipped when its last complete run left a stamp (`WORKSPACE/.stamps/<stage>.json`,
-written only after the stage finished) that still matches: the same version of the code's
-output (the world's WORLD_VERSION, accumulate's DATASET_VERSION), the same hash of the recipe
-sections the stage reads, the same content hashes of its inputs, and its outputs as it left
-them (bevbuild/content.py: hashes of the bytes, cached by size and mtime so a rerun does not
-read them again; a copy or a `touch` changes nothing). So a rerun after an interruption
-resumes at the stage that did not finish; changing a recipe section reruns its stage, and
-the stages after it rerun only where that changed their inputs' content. An interrupted
-`train` continues from its last checkpoint when the recipe and the training data are
-unchanged.
+A stage is skipped while the stamp of its last complete run (`WORKSPACE/.stamps/<stage>.json`,
+written once it finished) still matches: its output version (WORLD_VERSION, DATASET_VERSION),
+the hash of its recipe sections (`recipe.STAGE_SECTIONS`), and the content hashes of its
+inputs and of its outputs as it left them (bevbuild/content.py: a copy or a `touch` changes
+nothing). A changed section reruns its stage, and the later stages only where their inputs'
+content changed; an interrupted run resumes at the stage that did not finish (`train` at its
+last checkpoint, for the same recipe and data).
 
-Accumulate is keyed per split: each dataset records in its attributes (`inputs_key`) the
-hash of what it was built from (the stage's DATASET_VERSION, the accumulate, seed, taxonomy
-and embeddings sections, the split's name and sequence list, and the content hashes of those
-sequences' logs), and a run rebuilds only the splits whose key differs. Adding an evaluation
-split therefore builds that split's dataset and reruns the benchmark; thresholds and the
-model, whose inputs did not change, are kept. Within a stage that reruns, work is kept per
-sequence: generate-world keeps each complete log of the same spec and sensor, and accumulate
-the finished sequences of an interrupted run (`bev/.partial/`); `--force` reruns every stage,
-every split, and regenerates the logs.
+Accumulate is keyed per split (`split_key`, recorded as the dataset attribute `inputs_key`):
+only the splits whose key differs are rebuilt, so adding an evaluation split builds its dataset
+and reruns the benchmark alone. `--force` reruns every stage and split and regenerates the logs.
 """
 
 from __future__ import annotations
@@ -36,7 +27,7 @@ from .hashing import short_hash
 from .progress import heartbeat
 from .recipe import STAGE_SECTIONS
 
-STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
+STAMP_FORMAT = "bevbuild-stamp/2"  # inputs and outputs by content hash (bevbuild/content.py)
 
 
 @dataclass(frozen=True)
@@ -89,7 +80,9 @@ def _version(module: str, name: str) -> int:
 
 
 def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
-    """The hash of everything the dataset of `split` is built from (see the module doc)."""
+    """The hash of everything the dataset of `split` is built from: the output version, its
+    recipe sections (SPLIT_SECTIONS) and the dynamic filter's fit, the split's name and
+    sequences, and those sequences' logs by content."""
     from .accumulate.attributes import DATASET_VERSION
 
     names = recipe.splits[split]

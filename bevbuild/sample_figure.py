@@ -16,7 +16,7 @@ import numpy as np
 
 from .plotting import UNOBSERVED, grid_extent
 
-# The binary query panel: members and observed non-members (viridis' ends, as before).
+# The binary query panel: members and observed non-members (viridis' two ends).
 MEMBER = (0.993, 0.906, 0.144)
 NON_MEMBER = (0.267, 0.005, 0.329)
 

@@ -94,8 +94,8 @@ def register(app: typer.Typer) -> None:
             out.print(f"report: {report.parent}/", markup=False)
 
 
-# `make demo` (the quickstart from an empty workspace) on 2 CPU cores: 16.6 minutes, most of
-# it the 1,200 training steps (README.md, "Quickstart result").
+# What `make demo` (the quickstart from an empty workspace) takes on 2 CPU cores, most of it
+# training: the first-run note quotes it (README.md, "Quickstart result").
 QUICKSTART_MINUTES = 17
 
 
