@@ -397,12 +397,16 @@ def _keys_at(loc: tuple) -> list[str]:
     return [f.alias or name for name, f in model.model_fields.items()]
 
 
+def _did_you_mean_key(loc: tuple) -> str:
+    """` (did you mean 'K'?)` for an unknown key at `loc`, K a key allowed there."""
+    return did_you_mean(str(loc[-1]), _keys_at(loc))
+
+
 def parse_recipe(data: dict, source: str) -> Recipe:
     try:
         recipe = Recipe.model_validate(data)
     except ValidationError as exc:
-        suggest = lambda loc: did_you_mean(str(loc[-1]), _keys_at(loc))  # noqa: E731
-        raise validation_error(exc, source, suggest=suggest) from None
+        raise validation_error(exc, source, suggest=_did_you_mean_key) from None
     recipe._source = source
     return recipe
 
