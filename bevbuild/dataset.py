@@ -160,21 +160,21 @@ class MapWriter:
 
     The store's layout is fixed by `create_store` (one sample per chunk, codecs bytes
     little-endian + zstd, chunk keys `c.<i>.0.0.0`), so a chunk is written as the file zarr
-    itself would write, zstd of its little-endian bytes: a quarter of the time of zarr's
-    generic write path. Other layouts go through zarr.
+    itself would write, zstd of its little-endian bytes, without zarr's generic write path
+    (benchmarks/README.md). Other layouts go through zarr.
     """
 
     def __init__(self, path: str | Path):
-        import json
-
         import zarr
+
+        from .store_reads import zarr_metadata
 
         self.path = Path(path)
         group = zarr.open_group(str(path), mode="r+")
         self._names = map_names(group.attrs["mode"])
         self._arrays = [group[n] for n in self._names]
         self._direct = None
-        meta = json.loads((self.path / self._names[0] / "zarr.json").read_text())
+        meta = zarr_metadata(self.path / self._names[0])
         codecs = [(c["name"], c.get("configuration", {})) for c in meta["codecs"]]
         key = meta["chunk_key_encoding"]
         if (

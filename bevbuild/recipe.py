@@ -23,7 +23,7 @@ from pydantic import (
     model_validator,
 )
 
-from .errors import BevbuildError
+from .errors import BevbuildError, validation_error
 from .executor import Executor
 from .hashing import short_hash
 from .resources import pipelines_dir
@@ -31,6 +31,21 @@ from .resources import pipelines_dir
 # How a stage runs, not what it makes: left out of the section hashes, so a dataset built on
 # Ray is up to date for `bevbuild run` where the same one built locally is.
 RUN_ONLY = {"world": ("executor", "ray_address"), "accumulate": ("executor", "ray_address")}
+
+# The recipe sections each stage's output depends on, given its inputs (which `bevbuild run`
+# follows by content): the one declaration a stage's stamp, a split's key and the `recipe_hash`
+# an output records are taken from. results.json's `recipe_hash` is the whole recipe.
+SHARED_SECTIONS = ("seed", "taxonomy", "embeddings")
+STAGE_SECTIONS: dict[str, tuple[str, ...]] = {
+    "world": ("world", *SHARED_SECTIONS),
+    "accumulate": ("accumulate", "splits", *SHARED_SECTIONS),
+    "thresholds": ("thresholds", *SHARED_SECTIONS),
+    "train": ("model", "train", *SHARED_SECTIONS),
+    "benchmark": ("benchmark", "model", *SHARED_SECTIONS),
+}
+# A dataset's `recipe_hash` records how its logs were made too ([world], [import]); its stamp
+# follows the logs' content instead, so the same logs regenerated rebuild no dataset.
+DATASET_SECTIONS = (*SHARED_SECTIONS, "splits", "world", "import", "accumulate")
 
 SEQUENCE_NAME = r"^[A-Za-z0-9][A-Za-z0-9._-]*$"  # a folder name: no path, nothing hidden
 MAX_GRID = 1 << 15  # cells per side; what fits in memory is checked before accumulating
@@ -382,35 +397,16 @@ def _keys_at(loc: tuple) -> list[str]:
     return [f.alias or name for name, f in model.model_fields.items()]
 
 
-# What pydantic puts before the message of an error a validator raised.
-PYDANTIC_PREFIXES = ("Value error, ", "Assertion failed, ")
-
-
-def pydantic_message(msg: str) -> str:
-    """A pydantic error message as a clause of ours: no `Value error, `, lower-case first."""
-    for prefix in PYDANTIC_PREFIXES:
-        msg = msg.removeprefix(prefix)
-    return msg[:1].lower() + msg[1:]
-
-
-def _describe(err: dict) -> str:
-    key = ".".join(str(p) for p in err["loc"]) or "<top>"
-    if err["type"] == "extra_forbidden":
-        return f"unknown key '{key}'" + did_you_mean(str(err["loc"][-1]), _keys_at(err["loc"]))
-    if err["type"] == "missing":
-        return f"key '{key}' is required"
-    got = err.get("input")
-    got_s = f" (got {got!r})" if not isinstance(got, dict | list) else ""
-    return f"key '{key}': {pydantic_message(err['msg'])}{got_s}"
+def _did_you_mean_key(loc: tuple) -> str:
+    """` (did you mean 'K'?)` for an unknown key at `loc`, K a key allowed there."""
+    return did_you_mean(str(loc[-1]), _keys_at(loc))
 
 
 def parse_recipe(data: dict, source: str) -> Recipe:
     try:
         recipe = Recipe.model_validate(data)
     except ValidationError as exc:
-        errors = exc.errors()
-        more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-        raise BevbuildError(_describe(errors[0]) + more, source) from None
+        raise validation_error(exc, source, suggest=_did_you_mean_key) from None
     recipe._source = source
     return recipe
 

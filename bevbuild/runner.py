@@ -1,25 +1,16 @@
 """`bevbuild run`: every stage in order, skipping those with nothing new to do.
 
-A stage is skipped when its last complete run left a stamp (`WORKSPACE/.stamps/<stage>.json`,
-written only after the stage finished) that still matches: the same version of the code's
-output (the world's WORLD_VERSION, accumulate's DATASET_VERSION), the same hash of the recipe
-sections the stage reads, the same content hashes of its inputs, and its outputs as it left
-them (bevbuild/content.py: hashes of the bytes, cached by size and mtime so a rerun does not
-read them again; a copy or a `touch` changes nothing). So a rerun after an interruption
-resumes at the stage that did not finish; changing a recipe section reruns its stage, and
-the stages after it rerun only where that changed their inputs' content. An interrupted
-`train` continues from its last checkpoint when the recipe and the training data are
-unchanged.
+A stage is skipped while the stamp of its last complete run (`WORKSPACE/.stamps/<stage>.json`,
+written once it finished) still matches: its output version (WORLD_VERSION, DATASET_VERSION),
+the hash of its recipe sections (`recipe.STAGE_SECTIONS`), and the content hashes of its
+inputs and of its outputs as it left them (bevbuild/content.py: a copy or a `touch` changes
+nothing). A changed section reruns its stage, and the later stages only where their inputs'
+content changed; an interrupted run resumes at the stage that did not finish (`train` at its
+last checkpoint, for the same recipe and data).
 
-Accumulate is keyed per split: each dataset records in its attributes (`inputs_key`) the
-hash of what it was built from (the stage's DATASET_VERSION, the accumulate, seed, taxonomy
-and embeddings sections, the split's name and sequence list, and the content hashes of those
-sequences' logs), and a run rebuilds only the splits whose key differs. Adding an evaluation
-split therefore builds that split's dataset and reruns the benchmark; thresholds and the
-model, whose inputs did not change, are kept. Within a stage that reruns, work is kept per
-sequence: generate-world keeps each complete log of the same spec and sensor, and accumulate
-the finished sequences of an interrupted run (`bev/.partial/`); `--force` reruns every stage,
-every split, and regenerates the logs.
+Accumulate is keyed per split (`split_key`, recorded as the dataset attribute `inputs_key`):
+only the splits whose key differs are rebuilt, so adding an evaluation split builds its dataset
+and reruns the benchmark alone. `--force` reruns every stage and split and regenerates the logs.
 """
 
 from __future__ import annotations
@@ -34,9 +25,9 @@ from .content import ContentHashes
 from .errors import BevbuildError
 from .hashing import short_hash
 from .progress import heartbeat
-from .thresholds import HASHED_SECTIONS as THRESHOLDS_SECTIONS
+from .recipe import STAGE_SECTIONS
 
-STAMP_FORMAT = "bevbuild-stamp/2"  # /2: content hashes (/1 held mtime fingerprints)
+STAMP_FORMAT = "bevbuild-stamp/2"  # inputs and outputs by content hash (bevbuild/content.py)
 
 
 @dataclass(frozen=True)
@@ -89,13 +80,15 @@ def _version(module: str, name: str) -> int:
 
 
 def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
-    """The hash of everything the dataset of `split` is built from (see the module doc)."""
+    """The hash of everything the dataset of `split` is built from: the output version, its
+    recipe sections (SPLIT_SECTIONS) and the dynamic filter's fit, the split's name and
+    sequences, and those sequences' logs by content."""
     from .accumulate.attributes import DATASET_VERSION
 
     names = recipe.splits[split]
     blob = {
         "dataset_version": DATASET_VERSION,  # other code, other bytes: rebuilt
-        "sections": recipe.section_hash("accumulate", *SHARED),
+        "sections": recipe.section_hash(*SPLIT_SECTIONS),
         "max_per_class": recipe.thresholds.max_per_class,  # the dynamic filter's fit
         "split": split,
         "sequences": names,
@@ -106,11 +99,12 @@ def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
 
 def recorded_key(path: Path) -> str | None:
     """The `inputs_key` a dataset was built with (None: none recorded, or unreadable)."""
+    from .store_reads import zarr_attributes
+
     try:
-        meta = json.loads((Path(path) / "zarr.json").read_text())
+        key = zarr_attributes(path).get(KEY_ATTR)
     except (OSError, ValueError):
         return None
-    key = (meta.get("attributes") or {}).get(KEY_ATTR) if isinstance(meta, dict) else None
     return key if isinstance(key, str) else None
 
 
@@ -184,27 +178,15 @@ def _eval_datasets(ws, recipe) -> list[Path]:
     return [ws.dataset(s) for s in recipe.benchmark_splits()]
 
 
-# The recipe sections each stage's stamp hashes (`Stage.sections`): what changes the stage's
-# outputs given its inputs, which the stamp tracks by content. They are not the lists a stage
-# hashes into its own outputs as provenance (`recipe_hash`), and differ where those record
-# more than the stamp needs:
-# - accumulate: a dataset's recipe_hash (bevbuild.accumulate.HASHED_SECTIONS) also covers
-#   [world] and [import], how its logs were made; the stamp has the logs' content instead,
-#   so regenerating the same logs rebuilds no dataset.
-# - benchmark: results.json's recipe_hash is the whole recipe; the stamp needs only
-#   [benchmark] and [model] beside the thresholds, model and datasets it reads by content.
-# - world and train hash no recipe section into their outputs.
-# - thresholds: the stage's own list (bevbuild.thresholds.HASHED_SECTIONS, thresholds.json's
-#   recipe_hash).
-# `split_key` hashes a third list, per split: [accumulate] and SHARED (see its doc).
-SHARED = ("seed", "taxonomy", "embeddings")
+# A split's key hashes accumulate's sections but [splits]: it has its own name and sequences.
+SPLIT_SECTIONS = tuple(s for s in STAGE_SECTIONS["accumulate"] if s != "splits")
 KEY_ATTR = "inputs_key"  # the dataset attribute holding its split_key
 
 STAGES: list[Stage] = [
     Stage(
         "world",
         "generate-world",
-        ("world", *SHARED),
+        STAGE_SECTIONS["world"],
         lambda ws, r: [],
         _world_outputs,
         _world,
@@ -214,7 +196,7 @@ STAGES: list[Stage] = [
     Stage(
         "accumulate",
         "accumulate",
-        ("accumulate", "splits", *SHARED),
+        STAGE_SECTIONS["accumulate"],
         _split_logs,
         lambda ws, r: [*(ws.dataset(s) for s in r.splits), ws.odometry],
         _accumulate,
@@ -223,7 +205,7 @@ STAGES: list[Stage] = [
     Stage(
         "thresholds",
         "fit-thresholds",
-        THRESHOLDS_SECTIONS,
+        STAGE_SECTIONS["thresholds"],
         lambda ws, r: [ws.dataset(r.thresholds.split)],
         lambda ws, r: [ws.thresholds],
         _thresholds,
@@ -231,7 +213,7 @@ STAGES: list[Stage] = [
     Stage(
         "train",
         "train",
-        ("model", "train", *SHARED),
+        STAGE_SECTIONS["train"],
         lambda ws, r: [ws.dataset("train")],
         lambda ws, r: [ws.model(r.model.name)],
         _train,
@@ -239,7 +221,7 @@ STAGES: list[Stage] = [
     Stage(
         "benchmark",
         "benchmark",
-        ("benchmark", "model", *SHARED),
+        STAGE_SECTIONS["benchmark"],
         lambda ws, r: [ws.thresholds, ws.model(r.model.name), *_eval_datasets(ws, r)],
         lambda ws, r: [report_folder(ws, r)],
         _benchmark,
