@@ -21,10 +21,9 @@ import time
 import torch
 
 from bevbuild.benchmark import predictors
-from bevbuild.benchmark.inputs import read_inputs
-from bevbuild.benchmark.latency import split_latency
-from bevbuild.benchmark.scoring import Method, predictor_method, score_split
-from bevbuild.benchmark.split import SplitReader, evenly_spaced
+from bevbuild.benchmark.inputs import SplitReader, evenly_spaced, read_inputs
+from bevbuild.benchmark.predictors import predictor_method
+from bevbuild.benchmark.scoring import Method, score_split, split_latency
 from bevbuild.model import load_predictor
 from bevbuild.model.predictor import HVAEPredictor
 from bevbuild.recipe import load_recipe

@@ -124,7 +124,7 @@ class Results:
 
     def table(self) -> str:
         """The markdown table `bevbuild benchmark` writes as table.md."""
-        from .benchmark.tables import markdown_table
+        from .benchmark.report import markdown_table
 
         return markdown_table(self._results)
 

@@ -1,6 +1,7 @@
-"""The benchmark's metrics under protocol `bevbuild-benchmark/2`, defined once (docs/metrics.md),
+"""The benchmark's metrics (protocol `bevbuild-benchmark/3`), defined once (docs/metrics.md),
 torchmetrics style: the math as functions, and a small class with `update` and `compute` that
-keeps only per-sample counts.
+keeps only per-sample counts. Best-of-n IoU and the mean cosine, below; the set of draws
+(`SampleSet`) in its own section.
 
 - Membership maps: b = cos(·, e_q) > τ_q for x* (ground truth) and for each draw x̂*.
 - Per sample, draw and query, over a mask M: intersection |b ∩ b̂ ∩ M| and union

@@ -193,7 +193,7 @@ def record_report(rec, report: Path, ws) -> int:
     scores, not its draws: a sampling model draws anew). Returns the samples logged."""
     import json
 
-    from .benchmark.split import SplitReader, scored_indices
+    from .benchmark.inputs import SplitReader, scored_indices
     from .dataset import open_dataset
     from .recipe import load_recipe
     from .sample_figure import dataset_taxonomy

@@ -14,7 +14,7 @@ from fixtures.bench import bench_scene_counts, bench_write_dataset
 
 from bevbuild.accumulate.augment import IDENTITY, augmented_cells, sample_augmentations
 from bevbuild.benchmark import figures as report_figures
-from bevbuild.benchmark.scoring import Queries
+from bevbuild.benchmark.inputs import Queries
 from bevbuild.dataset import open_dataset
 from bevbuild.pca_colours import class_key, pca_basis, pca_fit, pca_rgb
 from bevbuild.plotting import UNOBSERVED, grid_extent, pyplot

@@ -39,7 +39,7 @@ def outside_ws(tmp_path_factory):
 def _store(path, ws, draws=None, chunks=(1, 1, G, G, D)):
     """A bevbuild-pred/1 store of the urban split: one chunk per sample and draw, every chunk
     written; draws default to x itself for both draws (finite unit vectors)."""
-    from bevbuild.benchmark.split import SplitReader
+    from bevbuild.benchmark.inputs import SplitReader
 
     reader = SplitReader(ws.dataset("urban"))
     if draws is None:

@@ -74,7 +74,8 @@ def test_a_dense_dataset_opens_in_xarray(tmp_path):
 
 
 def test_inputs_and_predictions_stores_open_in_xarray(tmp_path, monkeypatch):
-    from bevbuild.benchmark.predictions import export_inputs, validate_predictions
+    from bevbuild.benchmark.predictors import validate_predictions
+    from bevbuild.benchmark.stores import export_inputs
     from bevbuild.thresholds import fit_thresholds
 
     ws = bench_make_workspace(tmp_path / "ws", train=6, evaluation=3, grid=8)

@@ -1,18 +1,17 @@
 """`bevbuild benchmark`: protocol `bevbuild-benchmark/3` (docs/metrics.md) for any predictor.
 
-- `predictors`: the predictor protocol and how a spec names one (module:attr, entry points).
-- `inputs`: the thresholds, query embeddings and evaluation datasets, checked.
-- `scored`: the predictor under test (a store, a spec or the workspace's model) as a Method.
-- `split`: an evaluation split as scored (x, x*, pooled x, sample set, content hash).
-- `scoring`: draws to per-sample counts, at the dataset's resolution.
-- `evaluation`: one split scored, the baselines beside; `latency`: sampling time.
-- `predictions`: the `bevbuild-inputs/1` and `bevbuild-pred/1` stores for models outside Python.
-- `results`: results.json; `tables` (torch-free) and `figures`; `report`: the report folder.
-- `stage`: the stage itself.
+- `stage`: the stage itself, each evaluation split scored beside the baselines.
+- `inputs`: the thresholds, query embeddings and evaluation splits, checked; a split's
+  samples as scored (x, x*, pooled x, content hash).
+- `predictors`: the predictor protocol, how a spec names one (module:attr, entry points) and
+  the predictor under test (a store, a spec, an object or the workspace's model).
+- `scoring`: draws to per-sample counts at the dataset's resolution; the sampling time.
+- `stores`: the `bevbuild-inputs/1` and `bevbuild-pred/1` stores for models outside Python.
+- `report`: results.json, its tables (table.md, the terminal's) and the report folder;
+  `figures`: the report's figures.
 """
 
-from .results import PROTOCOL
+from .report import PROTOCOL, markdown_table, rich_tables
 from .stage import benchmark
-from .tables import markdown_table, rich_tables
 
 __all__ = ["PROTOCOL", "benchmark", "markdown_table", "rich_tables"]

@@ -1,5 +1,6 @@
 """Scoring the draws of methods on one evaluation split, protocol `bevbuild-benchmark/3`
-(docs/metrics.md; the math is `bevbuild.metrics`).
+(docs/metrics.md; the math is `bevbuild.metrics`), and the sampling time of the predictor
+under test.
 
 Per sample: x, x* at the dataset's resolution; the masks All (observed in x*) and Unobs.
 (observed in x*, not in x); the ground-truth membership b(x*) per query. Each method is given
@@ -8,11 +9,15 @@ dataset's: for nearest upsampling, cos(upsampled x̂, e_q) is the upsampled cosi
 coarse similarity maps are thresholded and then upsampled, which is exact; the cosine to x*
 over a mask M is Σ_c x̂_c · (Σ of x* over the cells of c in M). A draw is reduced to its
 (Q, H, W) membership maps and two sums at once, so memory stays at a few maps.
+
+The sampling time is a measurement of the machine, not a metric: results.json and table.md
+report it, behaviour comparisons leave it out.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -31,15 +36,10 @@ from ..metrics import (
     range_bands,
     truth_counts,
 )
+from .inputs import Queries
 
 MAP_BUDGET_BYTES = 256 * 2**20  # drawn maps held at once (float32)
-
-
-@dataclass
-class Queries:
-    names: list[str]
-    tau: torch.Tensor  # (Q,)
-    embeddings: torch.Tensor  # (Q, D) unit
+LATENCY_MAPS = 2  # samples whose sampling is timed per split
 
 
 @dataclass
@@ -139,31 +139,6 @@ class Method:
     draw_batch: Callable | None = None
 
 
-def predictor_method(name: str, predictor) -> Method:
-    """A protocol predictor (benchmark.predictors) as a Method."""
-    from .predictors import downsample_of, is_deterministic
-
-    head = getattr(predictor, "sample_head", None)
-
-    def draw_batch(x, _start, k):
-        try:
-            return HeadDraws(*head(x, k)) if callable(head) else predictor.sample(x, k)
-        except BevbuildError:
-            raise
-        except Exception as exc:  # a third party's model: any failure is theirs, said in a line
-            call = "sample_head" if callable(head) else "sample"
-            raise BevbuildError(
-                f"predictor {name!r}: {call}(x, {k}) failed ({type(exc).__name__}: {exc})"
-            ) from None
-
-    def draw(_index, x, start, k):
-        return draw_batch(x, start, k)
-
-    return Method(
-        name, draw, downsample_of(predictor), is_deterministic(predictor), draw_batch=draw_batch
-    )
-
-
 def chunk_size(total: int, xin: torch.Tensor, maps: int = 1) -> int:
     """Draws a call so that `maps` maps' draws of x's size fit MAP_BUDGET_BYTES (float32)."""
     per_map = max(1, int(xin[0].numel()) * 4) * maps
@@ -178,24 +153,23 @@ def _split_draws(draws, b: int):
 
 
 def batch_counts(
-    method: Method, xins: list[torch.Tensor], total: int, truths: list, q_emb, tau, examples
+    method: Method, xins: list[torch.Tensor], total: int, truths: list, queries: Queries, examples
 ) -> list[DrawCounts]:
     """`total` draws of each of B maps (their x in `xins`) drawn together, B maps a call, in
     chunks that fit MAP_BUDGET_BYTES for the B maps; each map's share of a chunk is reduced
     as `draw_counts` reduces one map's, so memory stays at one chunk."""
     x = torch.cat(xins)
     chunk = chunk_size(total, xins[0], len(xins))
-    counts = [DrawCounts() for _ in xins]
-    caches: list[dict] = [{} for _ in xins]
+    counts = [DrawCounts(method, truth, queries) for truth in truths]
     for start in range(0, total, chunk):
         k = min(chunk, total - start)
         draws = method.draw_batch(x, start, k)
         _check_draws(method.name, draws, (len(xins), k, *x.shape[1:]))
-        for b, truth in enumerate(truths):
-            example = examples[b] if start == 0 else None
-            _add_chunk(counts[b], method, _split_draws(draws, b), truth, q_emb, tau, example,
-                       caches[b])  # fmt: skip
+        for b in range(len(truths)):
+            counts[b].add(_split_draws(draws, b), examples[b] if start == 0 else None)
         del draws
+    for c in counts:
+        c.cache.clear()  # every draw is in
     return counts
 
 
@@ -280,9 +254,10 @@ class SampleTruth:
     sums: dict[int, torch.Tensor]  # {f: (M, D, H/f, W/f)} x* over each mask, sum-pooled by f
 
 
-def sample_truth(x, xs, q_emb, tau, factors) -> SampleTruth:
+def sample_truth(x, xs, queries: Queries, factors) -> SampleTruth:
     """The masks All and Unobs., b(x*) per query and the sums the cosine needs, of x, x*
     (1, D, H, W)."""
+    q_emb, tau = queries.embeddings, queries.tau
     seen = (xs != 0).any(dim=1)  # (1, H, W)
     masks = {"all": seen, "unobs": seen & ~(x != 0).any(dim=1)}
     target = torch.einsum("bdhw,qd->bqhw", xs, q_emb) > tau[None, :, None, None]
@@ -295,48 +270,50 @@ def sample_truth(x, xs, q_emb, tau, factors) -> SampleTruth:
 
 @dataclass
 class DrawCounts:
-    """A method's draws of one sample, reduced chunk by chunk: {mask: [(1, k, Q)]}
-    intersections and unions, [(1, k, M)] cosine sums and [(1, k, Q, H, W)] membership maps
-    at the dataset's resolution (what protocol 3 needs of the set of draws)."""
+    """A method's draws of one sample against its truth, reduced chunk by chunk (`add`):
+    {mask: [(1, k, Q)]} intersections and unions, [(1, k, M)] cosine sums and
+    [(1, k, Q, H, W)] membership maps at the dataset's resolution (what protocol 3 needs of
+    the set of draws)."""
 
+    method: Method
+    truth: SampleTruth
+    queries: Queries  # on the scoring device
     inters: dict = field(default_factory=lambda: {m: [] for m in MASKS})
     unions: dict = field(default_factory=lambda: {m: [] for m in MASKS})
     dots: list = field(default_factory=list)
     members: list = field(default_factory=list)
+    cache: dict = field(default_factory=dict)  # what the chunks of one sample's draws share
 
-
-def _add_chunk(counts: DrawCounts, method, draws, truth: SampleTruth, q_emb, tau, example,
-               cache: dict) -> None:  # fmt: skip
-    """One chunk of one map's draws reduced into `counts`; its first draw into `example`."""
-    f = method.downsample
-    sim, dot = _scores(draws, q_emb, truth.sums[f], cache)  # (1, k, Q, h, w), (1, k, 2)
-    pred = upsample(sim > tau[None, None, :, None, None], f)
-    for m in MASKS:
-        inter, union = intersection_union(pred, truth.target, truth.masks[m])
-        counts.inters[m].append(inter)
-        counts.unions[m].append(union)
-    counts.dots.append(dot)
-    counts.members.append(pred)
-    if example is not None:
-        example[method.name] = first_map(draws, f)
+    def add(self, draws, example: dict | None = None) -> None:
+        """One chunk of the draws reduced; its first draw into `example` (when given)."""
+        f, truth = self.method.downsample, self.truth
+        sim, dot = _scores(draws, self.queries.embeddings, truth.sums[f], self.cache)
+        pred = upsample(sim > self.queries.tau[None, None, :, None, None], f)  # (1, k, Q, H, W)
+        for m in MASKS:
+            inter, union = intersection_union(pred, truth.target, truth.masks[m])
+            self.inters[m].append(inter)
+            self.unions[m].append(union)
+        self.dots.append(dot)  # (1, k, M)
+        self.members.append(pred)
+        if example is not None:
+            example[self.method.name] = first_map(draws, f)
 
 
 def draw_counts(
-    method: Method, index: int, xin, total: int, truth: SampleTruth, q_emb, tau, example=None
+    method: Method, index: int, xin, total: int, truth: SampleTruth, queries: Queries, example=None
 ) -> DrawCounts:
     """`total` draws of `method` from x (pooled by its downsample), in chunks that fit
     MAP_BUDGET_BYTES, reduced to `DrawCounts`; the first draw goes into `example` (when
     given)."""
     chunk = chunk_size(total, xin)
-    counts = DrawCounts()
-    cache: dict = {}
+    counts = DrawCounts(method, truth, queries)
     for start in range(0, total, chunk):
         k = min(chunk, total - start)
         draws = method.draw(index, xin, start, k)
         _check_draws(method.name, draws, (1, k, *xin.shape[1:]))
-        _add_chunk(counts, method, draws, truth, q_emb, tau, example if start == 0 else None,
-                   cache)  # fmt: skip
+        counts.add(draws, example if start == 0 else None)
         del draws
+    counts.cache.clear()  # every draw is in
     return counts
 
 
@@ -360,8 +337,7 @@ def score_split(
     at the dataset's resolution, for figures. With `batch_size` B > 1 a method that can
     (`draw_batch`: a predictor) draws B maps in one call; the scoring is the same."""
     n_values = best_of_n_values(samples)
-    tau = queries.tau.to(device)
-    q_emb = queries.embeddings.to(device)
+    on_device = Queries(queries.names, queries.tau.to(device), queries.embeddings.to(device))
     bands = range_bands(split.grid_size, float(split.attrs.get("resolution_m", 1.0)))
     scores = {m.name: _MethodScore(n_values, queries.names, bands) for m in methods}
     factors = sorted({m.downsample for m in methods})
@@ -371,7 +347,7 @@ def score_split(
     for first in range(0, len(indices), step):
         batch = indices[first : first + step]
         read = [split.sample(i, factors, device) for i in batch]
-        truths = [sample_truth(x, xs, q_emb, tau, factors) for x, xs, _ in read]
+        truths = [sample_truth(x, xs, on_device, factors) for x, xs, _ in read]
         shown = [
             {"present": x[0].cpu(), "future": xs[0].cpu()} if order < keep else None
             for order, (x, xs, _) in enumerate(read, first)
@@ -380,7 +356,7 @@ def score_split(
         # change what the next method (or a figure) is given.
         drawn = {
             m.name: batch_counts(m, [r[2][m.downsample].clone() for r in read],
-                                 1 if m.deterministic else samples, truths, q_emb, tau, shown)
+                                 1 if m.deterministic else samples, truths, on_device, shown)
             for m in methods
             if m.draw_batch is not None and len(batch) > 1
         }  # fmt: skip
@@ -391,7 +367,7 @@ def score_split(
                     counts = drawn[method.name][b]
                 else:
                     xin = pooled[method.downsample].clone()
-                    counts = draw_counts(method, i, xin, total, truths[b], q_emb, tau, shown[b])
+                    counts = draw_counts(method, i, xin, total, truths[b], on_device, shown[b])
                 scores[method.name].update(counts, truths[b])
             if shown[b] is not None:
                 examples.append(shown[b])
@@ -416,3 +392,28 @@ def first_map(draws, f: int) -> torch.Tensor:
     """The first draw as a (D, H, W) unit map at the dataset's resolution (CPU)."""
     m = draws.maps(1)[0, 0] if isinstance(draws, HeadDraws) else draws[0, 0].float()
     return upsample(torch.nn.functional.normalize(m, dim=0), f).cpu()
+
+
+def sampling_latency(predictor, xs: list[torch.Tensor], n: int, device) -> dict | None:
+    """Seconds per map of `predictor.sample` (whole D-channel maps, as a user draws them):
+    one map alone (n = 1) and n draws of a map in one batched call; None without maps."""
+    if not xs:
+        return None
+    cuda = torch.device(device).type == "cuda"
+
+    def timed(x, k):
+        t0 = time.perf_counter()
+        predictor.sample(x, k)
+        if cuda:
+            torch.cuda.synchronize()
+        return time.perf_counter() - t0
+
+    one = sum(timed(x, 1) for x in xs) / len(xs)
+    batched = sum(timed(x, n) for x in xs) / (len(xs) * n)
+    return {"one_map": round(one, 6), "batched_per_map": round(batched, 6), "n": n}
+
+
+def split_latency(predictor, reader, indices, f: int, n: int, device) -> dict | None:
+    """`sampling_latency` on x (pooled by f) of the first LATENCY_MAPS scored samples."""
+    xs = [reader.sample(i, [f], device)[2][f] for i in indices[:LATENCY_MAPS]]
+    return sampling_latency(predictor, xs, n, device)

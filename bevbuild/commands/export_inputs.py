@@ -42,7 +42,7 @@ def register(app: typer.Typer) -> None:
 
           bevbuild export-inputs --split urban urban-inputs.zarr
         """
-        from ..benchmark.predictions import export_inputs
+        from ..benchmark.stores import export_inputs
         from ..lock import hold
 
         ws, recipe = resolve(ctx, workspace, pipeline)

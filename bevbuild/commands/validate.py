@@ -35,12 +35,8 @@ def register(app: typer.Typer) -> None:
 
         if not path.exists():
             raise BevbuildError("no such file or directory", path)
-        from ..benchmark.predictions import (
-            is_inputs,
-            is_predictions,
-            validate_inputs,
-            validate_predictions,
-        )
+        from ..benchmark.predictors import validate_predictions
+        from ..benchmark.stores import is_inputs, is_predictions, validate_inputs
 
         if is_predictions(path):  # checked against the workspace's datasets (-w, -p)
             kind, problems = (

@@ -23,7 +23,7 @@ from torchmetrics.classification import BinaryJaccardIndex
 
 from bevbuild import benchmark as bm
 from bevbuild.baselines import Jitter, nearest
-from bevbuild.benchmark.split import evenly_spaced
+from bevbuild.benchmark.inputs import evenly_spaced
 from bevbuild.cli import main
 from bevbuild.content import ContentHashes
 from bevbuild.thresholds import fit_thresholds
@@ -199,7 +199,7 @@ def test_baselines_score_as_an_independent_protocol_2_computation(scored_ws, tmp
 def test_a_predictor_drawing_present_scores_exactly_the_present_baseline(scored_ws, tmp_path):
     ws = _ws_copy(scored_ws, tmp_path)
     recipe = bench_recipe(benchmark={"samples": 8, "figures": 0})
-    reader = bm.split.SplitReader(ws.dataset("urban"))
+    reader = bm.inputs.SplitReader(ws.dataset("urban"))
     inputs = bm.inputs.read_inputs(ws, recipe, QUERIES)
 
     def copies(_i, x, _start, k):  # n identical draws, not declared deterministic
@@ -207,7 +207,7 @@ def test_a_predictor_drawing_present_scores_exactly_the_present_baseline(scored_
 
     methods = [
         bm.scoring.Method("copies", copies),
-        bm.scoring.predictor_method("present", bm.predictors.baseline("present")),
+        bm.predictors.predictor_method("present", bm.predictors.baseline("present")),
     ]
     summary, _, _ = bm.scoring.score_split(reader, methods, inputs.queries, 8, list(range(5)))
     got, want = summary["copies"], summary["present"]
@@ -787,7 +787,7 @@ def test_run_expects_the_report_of_the_predictor_it_scores(scored_ws, tmp_path, 
 def test_train_samples_scores_random_originals_of_the_training_split(bench_trained, tmp_path):
     """[benchmark] train_samples adds split `train`: that many of its copy-0 samples, drawn
     by the documented generator, and the evaluation splits are scored as without it."""
-    from bevbuild.benchmark.split import SplitReader, scored_indices
+    from bevbuild.benchmark.inputs import SplitReader, scored_indices
 
     ws, _, _ = bench_trained
     ws = bench_copy_workspace(ws, tmp_path / "ws")

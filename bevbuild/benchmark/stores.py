@@ -1,6 +1,6 @@
-"""Stores for models outside Python (docs/formats.md): the inputs `bevbuild export-inputs`
+"""The stores of models outside Python (docs/formats.md): the inputs `bevbuild export-inputs`
 writes (`bevbuild-inputs/1`) and the predictions `bevbuild benchmark --predictions` scores
-(`bevbuild-pred/1`), with the checks `bevbuild validate` runs on a predictions store.
+(`bevbuild-pred/1`), with the checks `bevbuild validate` runs on each.
 
 bevbuild-inputs/1 (zarr v3 group): attrs format, split, dataset_fingerprint, grid_size,
 resolution_m, dim; arrays `present` (S, H, W, D) float16 (x: unit vectors, zero where
@@ -22,7 +22,8 @@ import torch
 
 from ..errors import BevbuildError
 from ..store_reads import check_chunk_files, check_read, one_line, open_array, whole
-from .split import SplitReader, evaluation_splits, scored_indices
+from .inputs import SplitReader, evaluation_splits, scored_indices
+from .scoring import Method
 
 INPUTS_FORMAT = "bevbuild-inputs/1"
 PRED_FORMAT = "bevbuild-pred/1"
@@ -173,13 +174,12 @@ class StoredPredictions:
     are not finite are an error, never scored.
     """
 
-    def __init__(self, path: str | Path, reserved: tuple[str, ...] = ()):
-        """`reserved`: names besides the baselines' a store may not take (the workspace's
-        model: its report would be replaced)."""
+    def __init__(self, path: str | Path, reserved: dict[str, str] | None = None):
+        """`reserved`: the names a store may not take, each with whose it is (a baseline's,
+        the workspace model's: its column and its report would be replaced)."""
         import zarr
 
-        from .predictors import BASELINES
-
+        reserved = reserved or {}
         self.path = Path(path)
         if not is_predictions(self.path):
             raise BevbuildError(f"not a {PRED_FORMAT} store (zarr.json format attribute)", path)
@@ -189,11 +189,10 @@ class StoredPredictions:
             raise BevbuildError(f"cannot open zarr group: {one_line(exc)}", self.path) from None
         self.attrs = dict(self.root.attrs)
         self.name = str(self.attrs.get("name") or self.path.stem)
-        if self.name in BASELINES or self.name in reserved:
-            whose = "a baseline's" if self.name in BASELINES else "the workspace model's"
+        if self.name in reserved:
             raise BevbuildError(
-                f"the store's name {self.name!r} is {whose} (its column in results.json and its"
-                " report); give the store another `name` attribute",
+                f"the store's name {self.name!r} is {reserved[self.name]} (its column in"
+                " results.json and its report); give the store another `name` attribute",
                 self.path,
             )
 
@@ -339,8 +338,6 @@ class StoredPredictions:
         """The split's draws as a `scoring.Method` of the store's name; draws coarser than
         the dataset's `grid_size` are scored as a predictor's with that `downsample`. Call
         after `problems` found none: it checks what is read here."""
-        from .scoring import Method
-
         draws, ids = self._arrays(split)
         row = {int(i): r for r, i in enumerate(self._sample_ids(split, ids).tolist())}
         n = int(draws.shape[1])
@@ -357,28 +354,3 @@ class StoredPredictions:
 
         f = grid_size // int(draws.shape[2])
         return Method(self.name, draw, downsample=f, deterministic=n == 1)
-
-
-def validate_predictions(path: Path, ws, recipe) -> list[str]:
-    """Problems of a predictions store against the workspace's datasets (`bevbuild
-    validate`), every draw read."""
-    try:
-        store = StoredPredictions(path, reserved=(recipe.model.name,))
-        splits = store.splits()
-    except BevbuildError as exc:
-        return [str(exc)]
-    if not splits:
-        return [f"{path}: no split group"]
-    out = []
-    names = evaluation_splits(recipe)
-    for split in splits:
-        if split not in names:
-            out.append(f"{path}: split {split!r}: not an evaluation split ({', '.join(names)})")
-            continue
-        dataset = ws.dataset(split)
-        if not dataset.exists():
-            out.append(f"{path}: split {split!r}: no dataset {dataset} in the workspace")
-            continue
-        reader = SplitReader(dataset)
-        out += store.problems(split, reader, scored_indices(split, reader, recipe), True)
-    return out
