@@ -27,7 +27,7 @@ def test_a_wide_table_reaches_a_log_whole(capsys):
 def test_the_stage_tables_reach_a_log_whole(capsys):
     """generate-world's and accumulate's own closing tables print through the same console:
     a label histogram or an odometry row is not wrapped at 80 columns in a log."""
-    from bevbuild.world.summary import print_summary
+    from bevbuild.world.generate import print_summary
 
     labels = {name: 200 for name in ("road", "guard rail", "terrain", "vegetation", "fence")}
     print_summary(

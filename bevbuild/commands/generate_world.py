@@ -79,7 +79,7 @@ def register(app: typer.Typer) -> None:
         from ..lock import hold
         from ..recipe import SCENARIOS, SequenceSpec
         from ..world import generate_world as run
-        from ..world.sequences import default_sequences
+        from ..world.generate import default_sequences
 
         ws, recipe = resolve(ctx, workspace, pipeline)
         if scenario is not None and scenario not in SCENARIOS:

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..carla_tags import BUS, CAR, PEDESTRIAN, TRUCK
-from .primitives import boxes
+from .mesh import boxes
 
 VEHICLE_SIZE = {CAR: (4.5, 1.85, 1.5), TRUCK: (8.5, 2.5, 3.5), BUS: (12.0, 2.55, 3.2)}
 PEDESTRIAN_HEIGHT = 1.75

@@ -9,12 +9,11 @@ from __future__ import annotations
 import numpy as np
 
 from ..carla_tags import BUILDING, FENCE, GUARD_RAIL, POLE, TRAFFIC_SIGN, VEGETATION, WALL
-from .builder import WorldBuilder
+from .builder import WorldBuilder, rect_points, runs
 from .lane_strips import wall_slab
 from .lanes import lane_points
 from .layout import Edge
-from .occupancy import rect_points, runs
-from .primitives import blobs, boxes, prisms
+from .mesh import blobs, boxes, prisms
 
 # thickness of runs along roads (m): a fence's mesh panels, a wall, a guard rail's W-beam
 RUN_THICKNESS = {FENCE: 0.05, WALL: 0.25, GUARD_RAIL: 0.1}

@@ -11,6 +11,7 @@ sequence -> the closing table (summary.py).
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -18,10 +19,7 @@ from pathlib import Path
 
 from ..errors import BevbuildError
 from ..recipe import Recipe, SensorConfig, SequenceSpec
-from .kept_logs import check_writable, complete_log
-from .sequence import generate_part, generate_sequence
-from .sequences import resolve_sequences
-from .summary import print_summary
+from .sequence import FIGURE_NAME, generate_part, generate_sequence, generator_config
 
 __all__ = [
     "PartJob",
@@ -246,3 +244,108 @@ def _remove_staging(path: str) -> None:
     log = Path(path)
     for folder in log.parent.glob(f".{log.name}.parts.tmp-*"):
         remove(folder)
+
+
+# ---- which sequences, and the logs already complete ----
+
+
+def default_sequences(recipe: Recipe) -> list[SequenceSpec]:
+    return list(recipe.world.sequences) or [SequenceSpec(name="town-000", seed=recipe.seed)]
+
+
+def resolve_sequences(
+    recipe: Recipe, sequences: Sequence[SequenceSpec | str] | None
+) -> list[SequenceSpec]:
+    """The specs to build: the recipe's, the named ones of them, or the given specs."""
+    known = {s.name: s for s in default_sequences(recipe)}
+    if sequences is None:
+        specs = list(known.values())
+    else:
+        specs = []
+        for s in sequences:
+            if isinstance(s, SequenceSpec):
+                specs.append(s)
+            elif s in known:
+                specs.append(known[s])
+            else:
+                raise BevbuildError(
+                    f"no sequence {s!r} in the recipe (it has: {', '.join(known) or 'none'})",
+                    recipe.source,
+                )
+    names = [s.name for s in specs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise BevbuildError(f"sequence names must be unique: {', '.join(dup)}", recipe.source)
+    return specs
+
+
+def check_writable(directory: Path) -> None:
+    """Create the logs folder if need be and write a probe file: a one-line error if not."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise BevbuildError(f"cannot write here: {exc.strerror or exc}", directory) from None
+
+
+def complete_log(path: Path, spec: SequenceSpec, sensor: SensorConfig) -> dict | None:
+    """The summary of the log at `path` if it is complete and what `spec` and `sensor` would
+    generate (its generator config is theirs), else None."""
+    import json
+
+    if not all((path / f).is_file() for f in ("meta.json", "frames.parquet", "points.parquet")):
+        return None
+    if not (path / FIGURE_NAME).is_file():  # written after the log: its absence is a cut-off
+        return None
+    try:
+        meta = json.loads((path / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    want = json.loads(json.dumps(generator_config(spec, sensor)))
+    world = meta.get("world") or {}
+    if meta.get("sequence") != spec.name or meta.get("generator") != want:
+        return None
+    return {
+        "sequence": spec.name,
+        "scenario": spec.scenario,
+        "seed": spec.seed,
+        "frames": int(meta.get("n_frames", spec.frames)),
+        "points": int(meta.get("n_points", 0)),
+        "distance_m": float(world.get("distance_m", 0.0)),
+        "labels": dict(world.get("label_points", {})),
+        "seconds": 0.0,
+        "path": str(path),
+        "kept": True,
+    }
+
+
+# ---- the closing table ----
+
+
+def print_summary(results: list[dict]) -> None:
+    """The closing table: frames, points, distance, label histogram and seconds per sequence
+    ("kept": a complete log from an earlier run)."""
+    from rich.table import Table
+
+    from ..progress import console
+
+    table = Table(title="generate-world", title_justify="left")
+    table.add_column("sequence")
+    table.add_column("scenario")
+    for col in ("frames", "points", "metres"):
+        table.add_column(col, justify="right")
+    table.add_column("labels, % of points", ratio=1)
+    table.add_column("s", justify="right")
+    for r in results:
+        total = max(1, r["points"])
+        top = sorted(r["labels"].items(), key=lambda kv: -kv[1])
+        hist = " ".join(f"{k} {100 * v / total:.0f}" for k, v in top[:6])
+        if len(top) > 6:
+            hist += f" +{len(top) - 6}"
+        table.add_row(
+            r["sequence"], r["scenario"], str(r["frames"]), f"{r['points']:,}",
+            f"{r['distance_m']:.0f}", hist, "kept" if r.get("kept") else f"{r['seconds']:.1f}",
+        )  # fmt: skip
+    console().print(table)

@@ -10,12 +10,11 @@ import math
 import numpy as np
 
 from ..carla_tags import BRIDGE, GUARD_RAIL, POLE, SIDEWALK, TRAFFIC_SIGN, WALL
-from .builder import WorldBuilder
-from .embankments import MAX_HEIGHT_M, VERGE_M, Embankments
+from .builder import WorldBuilder, rect_points
 from .furniture import bushes, poles, scatter_trees, signs, street_lights, trees, vertical_run
+from .ground import MAX_HEIGHT_M, VERGE_M, Embankments
 from .layout import Edge
-from .occupancy import rect_points
-from .primitives import boxes
+from .mesh import boxes
 from .surfaces import TERRAIN_DROP
 from .verges import verge
 

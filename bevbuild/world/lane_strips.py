@@ -11,7 +11,7 @@ import numpy as np
 
 from .ground import Ground
 from .lanes import lane_points, lane_radius
-from .primitives import strip_triangles
+from .mesh import strip_triangles
 
 
 def surface_strip(ground: Ground, lane, s, lat0, lat1, lift=0.0):

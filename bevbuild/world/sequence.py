@@ -17,6 +17,8 @@ through the same LogWriter, so the log is byte for byte the one generated whole.
 from __future__ import annotations
 
 import contextlib
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -54,12 +56,40 @@ def build_world(spec: SequenceSpec, sensor: SensorConfig) -> tuple[RoadLayout, G
     static labelled mesh of a sequence: the world its sweeps see."""
     from .ground import Ground
     from .roads import build_layout
-    from .scene import build_static_world
 
     duration = spec.frames / sensor.rate_hz
     layout = build_layout(spec.scenario, spec.seed, duration, sensor.max_range_m + 40.0)
     ground = Ground(spec.seed)
     return layout, ground, build_static_world(layout, ground, spec.seed)
+
+
+def build_static_world(layout: RoadLayout, ground: Ground, seed: int) -> Mesh:
+    """The labelled static mesh of a layout (deterministic for a seed): roads and markings
+    first (surfaces.py), then the dressing of the layout's style, a town (town_dressing.py),
+    a highway (highway_dressing.py) or open land (verges.py). Objects (furniture.py) are
+    placed along the road edges the layout names, and never on a road: the builder's
+    occupancy raster of the roads and of everything placed so far is checked before each
+    one. Terrain comes last, where the sensor can see it."""
+    from .builder import WorldBuilder
+    from .highway_dressing import dress_highway
+    from .surfaces import markings, road_surfaces, terrain
+    from .town_dressing import dress_town
+    from .verges import dress_open_land, verge_edges
+
+    wb = WorldBuilder(layout, ground, seed)
+    road_surfaces(wb)
+    markings(wb)
+    if not layout.edges and layout.style != "town":
+        layout.edges = verge_edges(wb)
+    wb.road_grid = wb.occ.grid.copy()  # the roads alone, before any object
+    if layout.style == "town":
+        dress_town(wb)
+    elif layout.style == "highway":
+        dress_highway(wb)
+    else:
+        dress_open_land(wb)
+    terrain(wb)
+    return wb.mb.build()
 
 
 @dataclass
@@ -119,6 +149,42 @@ def _sweeps(
             yield f, pose0, lidar.finish(mesh, pose0, rays, t_hit, prim, objects, rng)
 
 
+class BackgroundWriter:
+    """Hands frames to the LogWriter in a second thread, at most one frame ahead, so the
+    parquet compression (which releases the GIL) overlaps the next sweep. Frames stay in
+    order; an error in the writer comes back on the next frame or at the end."""
+
+    def __init__(self, writer):
+        self.writer = writer
+        self.queue: queue.Queue = queue.Queue(maxsize=1)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="log-writer", daemon=True)
+
+    def _run(self) -> None:
+        while (item := self.queue.get()) is not None:
+            if self.error is None:
+                try:
+                    frame, ts, pose, xyz, t, instance, label = item
+                    self.writer.write_frame(frame, ts, pose, xyz, t, instance, label=label)
+                except BaseException as exc:  # re-raised in the main thread
+                    self.error = exc
+
+    def write_frame(self, *item) -> None:
+        if self.error is not None:
+            raise self.error
+        self.queue.put(item)
+
+    def __enter__(self) -> BackgroundWriter:
+        self.thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.queue.put(None)
+        self.thread.join()
+        if exc_type is None and self.error is not None:
+            raise self.error
+
+
 def _cast_ahead(cast_ahead: bool | None) -> bool:
     from .casting import spare_cores
 
@@ -149,7 +215,6 @@ def generate_sequence(
     `taxonomy = "carla"`, and the later stages map from there."""
     from ..logs import LogWriter
     from ..taxonomy import Taxonomy
-    from .background_writer import BackgroundWriter
     from .figure import write_topdown
     from .staging import N_LABELS, StagedPart
 

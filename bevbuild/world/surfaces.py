@@ -13,7 +13,7 @@ from ..carla_tags import ROAD, ROAD_MARKING, TERRAIN
 from .builder import WorldBuilder
 from .lane_strips import lane_step, surface_strip
 from .lanes import LineType
-from .primitives import grid_triangles
+from .mesh import grid_triangles
 
 TERRAIN_DROP = 0.05  # terrain below the road surface
 MARKING_LIFT = 0.01

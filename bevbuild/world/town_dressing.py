@@ -21,7 +21,7 @@ from ..carla_tags import (
     WALL,
 )
 from .bodies import VEHICLE_SIZE, vehicle_template
-from .builder import WorldBuilder
+from .builder import WorldBuilder, rect_points
 from .furniture import (
     buildings_along,
     place_box,
@@ -35,8 +35,7 @@ from .furniture import (
 from .lane_strips import surface_strip, wall_strip
 from .lanes import lane_points
 from .layout import DIRS, OPPOSITE, Edge
-from .occupancy import rect_points
-from .primitives import boxes, strip_triangles
+from .mesh import boxes, strip_triangles
 from .surfaces import CURB_HEIGHT, MARKING_LIFT, TERRAIN_DROP, patch
 
 # street furniture: (label, length, width, height, distance from the curb or None for

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..carla_tags import BUILDING, FENCE, WALL
-from .builder import WorldBuilder
+from .builder import WorldBuilder, runs
 from .furniture import (
     buildings_along,
     bushes,
@@ -20,7 +20,6 @@ from .furniture import (
 )
 from .lanes import lane_points
 from .layout import Edge
-from .occupancy import runs
 
 
 def verge(wb: WorldBuilder, e: Edge, rng, start: float, base: float = 0.0) -> None:

@@ -18,12 +18,11 @@ from bevbuild.carla_tags import (
 )
 from bevbuild.open3d_loader import open3d
 from bevbuild.world.builder import WorldBuilder
-from bevbuild.world.embankments import KNEE_M, MAX_HEIGHT_M, SLOPE_RUN, VERGE_M, Embankments
-from bevbuild.world.ground import Ground
+from bevbuild.world.ground import KNEE_M, MAX_HEIGHT_M, SLOPE_RUN, VERGE_M, Embankments, Ground
 from bevbuild.world.highway_dressing import KERB_HEIGHT, KERB_WIDTH, dress_highway
 from bevbuild.world.lanes import lane_points
 from bevbuild.world.roads import build_layout
-from bevbuild.world.scene import build_static_world
+from bevbuild.world.sequence import build_static_world
 from bevbuild.world.surfaces import TERRAIN_DROP, markings, road_surfaces, terrain
 
 

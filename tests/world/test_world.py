@@ -102,7 +102,7 @@ def test_points_lie_on_the_world_with_the_label_of_the_surface_they_hit(town_log
     from bevbuild.open3d_loader import open3d
     from bevbuild.world.ground import Ground
     from bevbuild.world.roads import build_layout
-    from bevbuild.world.scene import build_static_world
+    from bevbuild.world.sequence import build_static_world
 
     o3d = open3d()
     log = LogReader(town_log)
@@ -237,7 +237,7 @@ def test_moving_objects_hit_exactly_where_they_are_when_each_ray_fires():
     from bevbuild.world.ground import Ground
     from bevbuild.world.lidar import Lidar, StaticScene
     from bevbuild.world.roads import build_layout
-    from bevbuild.world.scene import build_static_world
+    from bevbuild.world.sequence import build_static_world
     from bevbuild.world.traffic import Traffic
 
     o3d = open3d()
@@ -621,7 +621,7 @@ def test_highways_carry_structure_and_runs_have_thickness():
     from bevbuild.world.furniture import RUN_THICKNESS
     from bevbuild.world.ground import Ground
     from bevbuild.world.roads import build_layout
-    from bevbuild.world.scene import build_static_world
+    from bevbuild.world.sequence import build_static_world
 
     for seed in (5, 102):
         layout = build_layout("highway", seed, 60.0, 120.0)
