@@ -199,9 +199,9 @@ def _descendants(pid: int) -> set[int]:
     return found
 
 
-def test_parts_workers_die_with_a_killed_generate_world(tmp_path):
-    """SIGKILL of generate-world while a long sequence is generated in parts: its spawn
-    workers (and the progress manager) ran on under PID 1, published the log without the
+def test_pool_workers_die_with_a_killed_generate_world(tmp_path):
+    """SIGKILL of generate-world while two long sequences are generated on a pool: its spawn
+    workers (and the progress manager) ran on under PID 1, published the logs without the
     lock and never exited; now they end with it."""
     import time
 
@@ -209,10 +209,10 @@ def test_parts_workers_die_with_a_killed_generate_world(tmp_path):
 
     recipe = tmp_path / "r.toml"
     recipe.write_text(tomli_w.dumps({
-        "name": "orphans", "splits": {"train": ["w-a"]},
+        "name": "orphans", "splits": {"train": ["w-a", "w-b"]},
         "world": {"sensor": {"channels": 16, "azimuth_steps": 256}, "workers": 2,
-                  "sequences": [{"name": "w-a", "scenario": "town", "seed": 1,
-                                 "frames": 20000}]},
+                  "sequences": [{"name": f"w-{k}", "scenario": "town", "seed": seed,
+                                 "frames": 20000} for k, seed in (("a", 1), ("b", 2))]},
     }))  # fmt: skip
     ws = tmp_path / "ws"
     cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(ws), "-p", str(recipe)]
@@ -222,9 +222,9 @@ def test_parts_workers_die_with_a_killed_generate_world(tmp_path):
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
-            staged = list((ws / "logs").glob(".w-a.parts.tmp-*/*")) if ws.exists() else []
+            writing = list((ws / "logs").glob(".w-?.tmp-*/*")) if ws.exists() else []
             workers = _descendants(proc.pid)
-            if staged and len(workers) >= 3:  # two workers and the manager, parts started
+            if writing and len(workers) >= 3:  # two workers and the manager, a log started
                 break
             time.sleep(0.2)
         assert proc.poll() is None and len(workers) >= 3, (workers, proc.poll())
@@ -235,7 +235,7 @@ def test_parts_workers_die_with_a_killed_generate_world(tmp_path):
             time.sleep(0.2)
         left = workers & set(_children())
         assert not left, [Path(f"/proc/{p}/cmdline").read_bytes()[:120] for p in left]
-        assert not (ws / "logs" / "w-a").exists()
+        assert not (ws / "logs" / "w-a").exists() and not (ws / "logs" / "w-b").exists()
     finally:
         for pid in workers & set(_children()):
             os.kill(pid, signal.SIGKILL)

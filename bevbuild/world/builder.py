@@ -18,7 +18,7 @@ from .mesh import MeshBuilder
 
 
 class WorldBuilder:
-    """The static mesh of a layout while it is built (`scene.build_static_world`)."""
+    """The static mesh of a layout while it is built (`sequence.build_static_world`)."""
 
     def __init__(self, layout: RoadLayout, ground: Ground, seed: int):
         self.layout = layout

@@ -1,4 +1,4 @@
-"""A highway's dressing: the embankments beside it (embankments.py), kerbs along the shoulders,
+"""A highway's dressing: the embankments beside it (`ground.Embankments`), kerbs along the shoulders,
 median barrier or rails, guard rails along the shoulders, delineators, marker signs, lights,
 sign gantries and overpasses, and the verges.
 """

@@ -187,8 +187,8 @@ class Lidar:
         r = t_hit.take(idx)
         if sensor.range_noise_m > 0:
             r += np.float32(sensor.range_noise_m) * rng.standard_normal(len(idx), np.float32)
-        # coordinates as (3, n) rows: numpy is slow on many short (n, 3) rows (the rays are
-        # gathered as whole rows first: a gather from (6, N) columns is 8x slower)
+        # coordinates as (3, n) rows, numpy being slow on many short (n, 3) rows; the rays
+        # are gathered as whole rows first, which is faster than gathering (6, N) columns
         if sensor.motion_compensated:
             kept = rays.take(idx, axis=0).T  # (6, n)
             world = np.multiply(kept[3:], r, out=np.empty((3, len(idx)), np.float32))

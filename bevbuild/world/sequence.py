@@ -1,17 +1,10 @@
 """One sequence of the procedural world (`generate_sequence`), as a bevbuild-log/1 log.
 
-Road layout (roads.py) -> static labelled mesh (scene.py) -> traffic stepped at the sensor
-rate (traffic.py) -> one LiDAR sweep per step (lidar.py) -> LogWriter, frame by frame (in a
-second thread, background_writer.py), so memory does not grow with the number of frames. A
-top-down PNG goes beside the log (figure.py). Everything depends only on the sequence spec and
-the sensor: same seed, same bytes.
-
-A long sequence can be generated in parts (parts.py plans them): `generate_part` makes the
-sweeps of frames [first, stop) into a staging file (staging.py), after stepping the traffic
-through the frames before without casting them (the traffic is the only state one sweep
-hands the next; each sweep's own randomness is seeded by its frame number); then
-`generate_sequence(..., stop=, staged=)` makes frames [0, stop) and appends the staged ones
-through the same LogWriter, so the log is byte for byte the one generated whole.
+Road layout (roads.py) -> static labelled mesh (`build_static_world`) -> traffic stepped at
+the sensor rate (traffic.py) -> one LiDAR sweep per step (lidar.py) -> LogWriter, frame by
+frame (in a second thread, `BackgroundWriter`), so memory does not grow with the number of
+frames. A top-down PNG goes beside the log (figure.py). Everything depends only on the
+sequence spec and the sensor: same seed, same bytes.
 """
 
 from __future__ import annotations
@@ -20,7 +13,7 @@ import contextlib
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -37,6 +30,7 @@ if TYPE_CHECKING:
 
 WORLD_VERSION = 4  # bump when the same spec would give other bytes
 FIGURE_NAME = "topdown.png"
+N_LABELS = 256  # label counts are kept for ids 0..255 (and at least the taxonomy's)
 
 
 def generator_config(spec: SequenceSpec, sensor: SensorConfig) -> dict:
@@ -110,19 +104,17 @@ class _World:
 
 
 def _sweeps(
-    spec: SequenceSpec, sensor: SensorConfig, world: _World, first: int, stop: int, ahead: bool
+    spec: SequenceSpec, sensor: SensorConfig, world: _World, ahead: bool
 ) -> Iterator[tuple[int, np.ndarray, Sweep]]:
-    """(frame, pose, sweep) of frames [first, stop), in order. The traffic is stepped through
-    the frames before `first` without casting them: the state it hands a sweep is the one
-    generating every frame gives (a step depends only on the steps before)."""
+    """(frame, pose, sweep) of every frame, in order; each sweep's own randomness is seeded
+    by its frame number."""
     from .casting import caster
     from .traffic import Traffic
 
     lidar, mesh = world.lidar, world.mesh
+    frames = spec.frames
     traffic = Traffic(world.layout, world.ground, spec.seed, sensor.rate_hz, sensor.max_range_m)
-    for _ in range(first):
-        traffic.step()
-    with caster(mesh, lidar.n_rays, ahead and stop - first > 1) as cast:
+    with caster(mesh, lidar.n_rays, ahead and frames > 1) as cast:
         last_end, pose1 = None, None
 
         def submit(f: int):
@@ -139,10 +131,10 @@ def _sweeps(
             return pose0, rays, traffic.objects_between(start, end)
 
         # sweep f + 1 is cast (with CastAhead, in the other process) while f is finished here
-        pending = submit(first)
-        for f in range(first, stop):
+        pending = submit(0)
+        for f in range(frames):
             pose0, rays, objects = pending
-            if f + 1 < stop:
+            if f + 1 < frames:
                 pending = submit(f + 1)
             t_hit, prim = cast.result(f)
             rng = np.random.default_rng([spec.seed, 0x5EED, f])
@@ -198,29 +190,21 @@ def generate_sequence(
     *,
     on_frame: Callable[[int], None] | None = None,
     cast_ahead: bool | None = None,
-    stop: int | None = None,
-    staged: Sequence[str | Path] = (),
 ) -> dict:
     """Generate one sequence into `path` (written to a temporary folder, renamed when done).
 
     `cast_ahead`: cast each sweep in a second process one sweep ahead (casting.py); the default
-    does where this process has a spare core. The log is the same either way.
-
-    `stop` and `staged`: only frames [0, stop) are generated here; the others are the staged
-    parts `generate_part` wrote (in frame order, from frame `stop` to the last), appended to
-    the log as they are (waiting for each until it is complete). `on_frame(n)` counts the
-    frames generated here.
+    does where this process has a spare core. The log is the same either way. `on_frame(n)`:
+    n frames are done.
 
     The world is labelled with CARLA's tags, whatever taxonomy a recipe names: the log says
     `taxonomy = "carla"`, and the later stages map from there."""
     from ..logs import LogWriter
     from ..taxonomy import Taxonomy
     from .figure import write_topdown
-    from .staging import N_LABELS, StagedPart
 
     started = time.perf_counter()
     path = Path(path)
-    stop = spec.frames if stop is None else stop
     tax = Taxonomy.load("carla")
     world = _World.build(spec, sensor)
     layout, mesh = world.layout, world.mesh
@@ -243,7 +227,7 @@ def generate_sequence(
         generator=generator_config(spec, sensor),
         extra={"world": info},
     ) as writer:
-        sweeps = _sweeps(spec, sensor, world, 0, stop, _cast_ahead(cast_ahead))
+        sweeps = _sweeps(spec, sensor, world, _cast_ahead(cast_ahead))
         with BackgroundWriter(writer) as background, contextlib.closing(sweeps):
             for f, pose0, sweep in sweeps:
                 background.write_frame(
@@ -254,17 +238,6 @@ def generate_sequence(
                 path_xy[f] = pose0[:2, 3]
                 if on_frame is not None:
                     on_frame(f + 1)
-        done = stop
-        for staged_path in staged:  # the later frames, as their parts generated them
-            part = StagedPart.when_complete(staged_path)
-            if part.first != done:
-                raise ValueError(f"staged part {part.path} starts at {part.first}, not {done}")
-            done = part.append_to(writer)
-            counts[: len(part.counts)] += part.counts
-            n_points += part.n_points
-            path_xy[part.first : done] = part.path_xy
-        if done != spec.frames:
-            raise ValueError(f"frames {done} to {spec.frames} were not generated")
         steps = np.linalg.norm(np.diff(path_xy, axis=0), axis=1)
         names = [c.name for c in tax.classes]
         labels = {names[i]: int(counts[i]) for i in np.flatnonzero(counts) if i < len(names)}
@@ -290,31 +263,3 @@ def generate_sequence(
         "seconds": time.perf_counter() - started,
         "path": str(path),
     }
-
-
-def generate_part(
-    spec: SequenceSpec,
-    sensor: SensorConfig,
-    path: str | Path,
-    first: int,
-    stop: int,
-    *,
-    on_frame: Callable[[int], None] | None = None,
-    cast_ahead: bool | None = None,
-) -> dict:
-    """Generate frames [first, stop) of a sequence into the staging file `path` (written to a
-    temporary file, renamed when complete), for `generate_sequence(..., staged=)` to append.
-    `on_frame(n)` counts the frames done here (n of stop - first)."""
-    from .staging import PartWriter
-
-    if not 0 < first < stop <= spec.frames:
-        raise ValueError(f"a part is frames [first, stop) within 1..{spec.frames}")
-    started = time.perf_counter()
-    world = _World.build(spec, sensor)
-    sweeps = _sweeps(spec, sensor, world, first, stop, _cast_ahead(cast_ahead))
-    with PartWriter(path, first, stop, sensor.rate_hz) as part, contextlib.closing(sweeps):
-        for f, pose0, sweep in sweeps:
-            part.write_frame(f, pose0, sweep)
-            if on_frame is not None:
-                on_frame(f + 1 - first)
-    return {"first": first, "stop": stop, "seconds": time.perf_counter() - started}

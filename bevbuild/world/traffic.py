@@ -5,8 +5,8 @@ the vehicle ahead, and slows for curves and turns: its target speed is capped so
 reaches each curve at min(sqrt(a_lat · radius), yaw_rate · radius), a_lat = 3 m/s² and
 yaw_rate = 0.5 rad/s, braking at 2 m/s²; on a road of several lanes it moves to the lane that
 leads into its next road). Every vehicle steers within what a car can do: its yaw rate is at
-most min(0.7 rad/s, 4 m/s² / speed) (highway-env's controller alone turned the ego by 140°/s
-at a junction and changed lanes with 30 m/s² of lateral acceleration). Traffic is
+most min(0.7 rad/s, 4 m/s² / speed) (highway-env's controller alone asks for turns and lane
+changes no car makes, which odometry does not follow). Traffic is
 IDM/MOBIL vehicles (cars, trucks, buses) that pick a random road at every junction; a fixed
 number of them is kept around the ego: vehicles far behind are removed and new ones appear
 beyond the sensor range.
