@@ -15,7 +15,8 @@ divides by the mean of the two bare rates. `*_cpu_ms` are CPU seconds of the who
 frame (all threads: the casts' TBB workers, the log writer), which the load moves far less,
 plus the casting process's. `generate` runs as the stage runs a sequence alone on this
 machine: with a spare core, casting one sweep ahead in a second process (world/casting.py);
-`inline` (unless --no-inline) is the same sequence cast in this process, as before.
+`inline` (unless --no-inline) is the same sequence cast in this process (the path where no
+core is spare).
 
 memory: peak RSS of a whole run at --short and at --long frames, each in a fresh process.
 
@@ -114,7 +115,7 @@ def speed(frames: int, rounds: int, compare_inline: bool = True) -> dict:
             out = Path(tmp) / f"bench-{r}"
             before = _bare_rate(previous)[0] if previous is not None else None
             build, fps, summary, generate_cpu = _generate(frames, out)
-            if compare_inline:  # the same sequence cast in this process, as before casting.py
+            if compare_inline:  # the same sequence cast in this process
                 inline = Path(tmp) / f"inline-{r}"
                 _, inline_fps, _, inline_cpu = _generate(frames, inline, cast_ahead=False)
                 shutil.rmtree(inline)
