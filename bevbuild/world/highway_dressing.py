@@ -1,6 +1,6 @@
-"""A highway's dressing: the embankments beside it (`ground.Embankments`), kerbs along the shoulders,
-median barrier or rails, guard rails along the shoulders, delineators, marker signs, lights,
-sign gantries and overpasses, and the verges.
+"""A highway's dressing: the embankments beside it (`ground.Embankments`), kerbs along the
+shoulders, median barrier or rails, guard rails along the shoulders, delineators, marker signs,
+lights, sign gantries and overpasses, and the verges.
 """
 
 from __future__ import annotations

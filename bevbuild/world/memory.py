@@ -4,9 +4,9 @@ anything is built, and the bounds of the sensor and the sequences.
 A job holds one sweep's rays and what each becomes (the rays, hits, kept points and their
 temporaries: about `RAY_BYTES` a ray) and the static world along the ego's route, which grows
 with the sequence's frames (`FRAME_BYTES` a frame, the highway's the widest), over the
-interpreter and the libraries (`BASE_BYTES`). Every job running at once holds its own (a
-part builds its sequence's whole world). A recipe that cannot fit is refused with one line
-naming the key and the numbers, like accumulate's grid (`accumulate/memory.py`).
+interpreter and the libraries (`BASE_BYTES`). Every job running at once holds its own. A
+recipe that cannot fit is refused with one line naming the key and the numbers, like
+accumulate's grid (`accumulate/memory.py`).
 """
 
 from __future__ import annotations
@@ -42,15 +42,15 @@ def check_bounds(sensor, specs, source: str) -> None:
 
 
 def job_bytes(sensor, frames: int, scenario: str) -> int:
-    """Peak bytes of one job generating (a part of) a sequence of `frames` frames."""
+    """Peak bytes of one job generating a sequence of `frames` frames."""
     rays = sensor.channels * sensor.azimuth_steps
     return BASE_BYTES + RAY_BYTES * rays + FRAME_BYTES.get(scenario, OTHER_FRAME_BYTES) * frames
 
 
 def check_fits(sensor, specs, workers: int, source: str, available: int | None = None) -> int:
-    """The estimate for `workers` jobs at once, each as large as the largest (parts of one
-    sequence each build its whole world); BevbuildError naming the sensor (or the frames,
-    where they weigh more) when it exceeds the available memory."""
+    """The estimate for `workers` jobs at once, each as large as the largest; BevbuildError
+    naming the sensor (or the frames, where they weigh more) when it exceeds the available
+    memory."""
     if not specs:
         return 0
     largest = max(specs, key=lambda s: job_bytes(sensor, s.frames, s.scenario))
