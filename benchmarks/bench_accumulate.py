@@ -58,17 +58,17 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
     histogram and the dynamic filter's fit too) once, alone."""
     from kiss_icp.kiss_icp import KissICP
 
-    import bevbuild.accumulate.initial_motion as initial_motion
+    import bevbuild.accumulate.odometry as initial_motion
     from bevbuild.accumulate.ground_removal import registration_mask
-    from bevbuild.accumulate.jobs import OdometryJob
+    from bevbuild.accumulate.inputs import SweepReader  # the stage's reader
     from bevbuild.accumulate.odometry import (
+        OdometryJob,
         estimate_poses,
         kiss_icp_config,
         relative_to_first,
         trajectory_errors,
     )
-    from bevbuild.accumulate.reading import SweepReader  # the stage's reader
-    from bevbuild.accumulate.tasks import odometry_task
+    from bevbuild.accumulate.work import odometry_task
     from bevbuild.logs import LogReader
     from bevbuild.taxonomy import Taxonomy
 
@@ -110,7 +110,7 @@ def bench_odometry(work: Path, rounds: int = 2) -> dict:
 
         load = os.getloadavg()[0]
         t0, c0 = time.perf_counter(), time.process_time()
-        initial_motion.first_motion = timed_first_motion  # (KissOdometry imports it at its call)
+        initial_motion.first_motion = timed_first_motion  # (KissOdometry looks it up at its call)
         try:
             est = estimate_poses(
                 SweepReader(path, times=False),  # as odometry_task reads a log it does not deskew
@@ -229,11 +229,11 @@ def bench_binning(work: Path, every: int = 2, repeats: int = 3) -> dict:
     (alternately, the best of `repeats` each);
     also a bare np.bincount of the window's points themselves (each entry's points, at its
     cell); and the CPU time of each part of the accumulation phase."""
-    import bevbuild.accumulate.tasks as tasks
+    import bevbuild.accumulate.work as tasks
     from bevbuild.accumulate import accumulate
     from bevbuild.accumulate import augment as aug
     from bevbuild.accumulate.bev import FineMap, cell_index_xy, key_labels, world_to_ego_xy
-    from bevbuild.accumulate.reading import SweepReader
+    from bevbuild.accumulate.inputs import SweepReader
     from bevbuild.dataset import MapWriter
     from bevbuild.recipe import parse_recipe
     from bevbuild.workspace import Workspace

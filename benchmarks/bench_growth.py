@@ -88,10 +88,10 @@ def window_maps(log_dir: Path):
     """(A, B, present pose, classes): the fine maps of the middle sample window of a log, built
     as the accumulate stage builds them (points filtered by height and label)."""
     from bevbuild.accumulate.bev import FineMap
-    from bevbuild.accumulate.jobs import SweepFilter
-    from bevbuild.accumulate.samples import select_windows, travelled
-    from bevbuild.accumulate.sensor_meta import mount_height
-    from bevbuild.accumulate.sweeps import sweep_map
+    from bevbuild.accumulate.inputs import mount_height
+    from bevbuild.accumulate.odometry import travelled
+    from bevbuild.accumulate.samples import select_windows
+    from bevbuild.accumulate.sweeps import SweepFilter, sweep_map
     from bevbuild.logs import LogReader
     from bevbuild.recipe import AccumulateConfig
     from bevbuild.taxonomy import Taxonomy

@@ -224,8 +224,8 @@ def record_report(rec, report: Path, ws) -> int:
 def estimated_poses(log_path: Path, method: str, tax) -> np.ndarray:
     """The poses the accumulate stage's odometry (`method`: kiss-icp or open3d) estimates for
     a log, in the log's world (the first frame at its ground-truth pose)."""
-    from .accumulate.jobs import OdometryJob
-    from .accumulate.tasks import odometry_task
+    from .accumulate.odometry import OdometryJob
+    from .accumulate.work import odometry_task
 
     job = OdometryJob(
         name=log_path.name,

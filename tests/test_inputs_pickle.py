@@ -47,9 +47,9 @@ def test_partial_odometry_is_kept_as_plain_arrays_and_resumed(inputs_log, tmp_pa
     # an interrupted run's phase-1 result comes back equal, type for type, and is used
     from dataclasses import replace
 
-    from bevbuild.accumulate.jobs import OdometryJob
+    from bevbuild.accumulate.odometry import OdometryJob
     from bevbuild.accumulate.resume import Partial, digest
-    from bevbuild.accumulate.tasks import odometry_task
+    from bevbuild.accumulate.work import odometry_task
     from bevbuild.taxonomy import Taxonomy
 
     ws, log, _ = inputs_workspace(tmp_path, inputs_log)

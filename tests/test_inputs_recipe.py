@@ -8,7 +8,7 @@ import pytest
 from fixtures.accumulate import acc_recipe_dict, acc_write_recipe
 from fixtures.inputs import inputs_workspace
 
-from bevbuild.accumulate.memory import check_fits, task_bytes
+from bevbuild.accumulate.inputs import check_fits, task_bytes
 from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
 from bevbuild.recipe import load_recipe

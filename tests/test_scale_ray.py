@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import tomli_w
 
-from bevbuild.accumulate import accumulate, accumulate_hash, tasks
+from bevbuild.accumulate import accumulate, accumulate_hash, work
 from bevbuild.cli import main
 from bevbuild.dataset import open_dataset
 from bevbuild.recipe import parse_recipe
@@ -222,7 +222,7 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
     ws.root.mkdir()
     ws.logs.symlink_to(reference / "logs")
     partial = ws.bev / ".partial"
-    real_odometry, real_accumulate = tasks.odometry_task, tasks.accumulate_task
+    real_odometry, real_accumulate = work.odometry_task, work.accumulate_task
     calls: dict[str, list[str]] = {"odometry": [], "accumulate": []}
 
     def odometry(job, report=None):
@@ -237,8 +237,8 @@ def test_an_interrupted_accumulate_keeps_what_it_finished(reference, tmp_path, m
             raise KeyboardInterrupt  # Ctrl-C in the middle of the run
         return real_accumulate(job, report)
 
-    monkeypatch.setattr(tasks, "odometry_task", odometry)
-    monkeypatch.setattr(tasks, "accumulate_task", accumulate_one)
+    monkeypatch.setattr(work, "odometry_task", odometry)
+    monkeypatch.setattr(work, "accumulate_task", accumulate_one)
 
     # 1. the odometry of one sequence fails (odometry runs longest first): the others' is
     # kept, the split that does not wait for it is accumulated meanwhile, none is published
@@ -290,13 +290,13 @@ def test_sequences_cut_into_parts_give_the_same_datasets_and_resume_by_part(
 ):
     """A sequence accumulated as runs of its samples writes the rows of one uncut job; an
     interrupt keeps the parts that were written, and the rerun does the rest only."""
-    from bevbuild.accumulate import sample_phase
+    from bevbuild.accumulate import samples
 
-    monkeypatch.setattr(sample_phase, "PART_FRAMES", 6)  # 16-24 frames: 2-4 parts each
+    monkeypatch.setattr(samples, "PART_FRAMES", 6)  # 16-24 frames: 2-4 parts each
     ws = Workspace(tmp_path / "ws")
     ws.root.mkdir()
     ws.logs.symlink_to(reference / "logs")
-    real_accumulate = tasks.accumulate_task
+    real_accumulate = work.accumulate_task
     parts: list[tuple[str, int]] = []
 
     def accumulate_one(job, report=None):
@@ -305,7 +305,7 @@ def test_sequences_cut_into_parts_give_the_same_datasets_and_resume_by_part(
             raise KeyboardInterrupt
         return real_accumulate(job, report)
 
-    monkeypatch.setattr(tasks, "accumulate_task", accumulate_one)
+    monkeypatch.setattr(work, "accumulate_task", accumulate_one)
     stop_at = 4
     with pytest.raises(KeyboardInterrupt):
         accumulate(ws, recipe(), progress=False)

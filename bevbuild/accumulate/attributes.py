@@ -6,15 +6,15 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from .bev import fine_cell
-from .odometry_phase import odometry_fallback
+from .odometry import odometry_fallback
 
 if TYPE_CHECKING:
     from ..recipe import Recipe
 
 # Bump when the same recipe and logs would give other bytes (as the world's WORLD_VERSION): it is
 # in each dataset's attributes, in the key `bevbuild run` compares (runner.split_key) and in the
-# keys of an interrupted run's work (resume.log_identity), so an upgrade rebuilds, not keeps.
-# 2: KISS-ICP's map at 10 points a voxel (other poses).
+# keys of an interrupted run's work (resume.log_identity), so an upgrade rebuilds, not keeps
+# (docs/formats.md says what each version changed).
 DATASET_VERSION = 2
 
 # the recipe sections a dataset depends on

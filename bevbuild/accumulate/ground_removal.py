@@ -7,10 +7,9 @@ concentric polar grid around the sensor, so it follows slopes and kerbs, where t
 z = -mount_height of `non_ground` lets a rising road through. It runs on points in
 the sensor frame with the sensor's height above the ground; each sweep is handled on its own.
 
-Alone it left a fifth of a flat synthetic street's ground in some sweeps (patches that come
-and go from sweep to sweep), and KISS-ICP on them drifted by 65 %; so a point must also clear
-the sensor's ground plane by `GROUND_CLEARANCE_M` (2.1 % with both tests; 2.0 % with
-the plane alone, which lets a rising road through on sloping worlds).
+Alone it can leave patches of a flat street's ground that come and go from sweep to sweep,
+which KISS-ICP drifts on; so a point must also clear the sensor's ground plane by
+`GROUND_CLEARANCE_M` (the plane alone lets a rising road through on sloping worlds).
 """
 
 from __future__ import annotations
@@ -30,7 +29,7 @@ GROUND_CLEARANCE_M = 0.3  # points this much above the ground plane are "non-gro
 GROUND_VOXEL_M = 2.0
 # ... and only from this sweep on: until the map holds ground seen from several places, the
 # ring pattern of the first sweep matches the next one best at zero motion (a car that starts
-# at 25 m/s was held there for good).
+# at speed would be held there for good).
 GROUND_AFTER_SWEEPS = 10
 # ... and only where the sweep's ground is not an exact plane: a plane fit to it leaves more
 # than this RMS (any real sensor's range noise does; a noise-free synthetic plane does not,
@@ -103,7 +102,7 @@ def ground_subsample(xyz: np.ndarray, voxel: float = GROUND_VOXEL_M) -> np.ndarr
         key += axes[1] - lo[1]
         key *= span[2]
         key += axes[2] - lo[2]
-        # each cube's smallest index by a scatter (no sort of the points): 0.6x the time
+        # each cube's smallest index by a scatter (no sort of the points)
         first = np.full(cubes, len(xyz), np.intp)
         np.minimum.at(first, key.astype(np.intp), np.arange(len(xyz)))
         first = first[first < len(xyz)]
@@ -117,8 +116,8 @@ def ground_subsample(xyz: np.ndarray, voxel: float = GROUND_VOXEL_M) -> np.ndarr
 def plane_rms(xyz: np.ndarray) -> float:
     """RMS height residual of the least-squares plane z = ax + by + c through `xyz`, by the
     normal equations of the centred points (the plane of a least-squares solve of the N x 3
-    system, to 1e-15, in a fifth of its time), and the residual from them too: zz - a xz - b yz
-    at the solution (to 1e-15 of a pass over the residuals, 0.7x the time)."""
+    system, to rounding), and the residual from them too: zz - a xz - b yz at the solution
+    (to rounding of a pass over the residuals)."""
     if len(xyz) < 4:
         return 0.0
     x, y, z = (xyz[:, k].astype(np.float64) for k in range(3))
@@ -177,7 +176,7 @@ def registration_mask(tax, lookup: np.ndarray | None):
         sweeps += 1
         if sweeps > GROUND_AFTER_SWEEPS:
             ground_points = np.flatnonzero(~keep)
-            xyz = frame.xyz.take(ground_points, axis=0)  # (a third of the time of xyz[...])
+            xyz = frame.xyz.take(ground_points, axis=0)  # (by index: faster than xyz[...])
             if plane_rms_above(xyz, GROUND_MIN_RMS_M):
                 keep[ground_points[ground_subsample(xyz)]] = True
         return keep

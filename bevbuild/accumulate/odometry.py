@@ -1,19 +1,26 @@
-"""Odometry (KISS-ICP, Open3D ICP, or the log's ground truth) and trajectory errors.
+"""Phase 1, odometry: each sequence's poses (KISS-ICP, Open3D ICP or the log's ground truth),
+their errors against ground truth, and the poses its samples are accumulated with.
 
-Estimated poses are sensor->world 4x4 matrices in the frame of the first sweep; where the log
-has ground truth they are anchored at its first pose, so both live in the same world frame.
+- `OdometryJob`, `odometry_jobs`: one job a sequence, run by `work.odometry_task`.
+- `KissOdometry`, `Open3dOdometry`, `estimate_poses`: sensor->world poses in the frame of the
+  first sweep, streaming over the sweeps; `first_motion`: KISS-ICP's motion guess for the
+  second sweep, from a small search instead of no motion.
+- `travelled`, `trajectory_errors`: distance along a trajectory; ATE and KITTI relative errors.
+- `Odometry`, `odometry_entry`, `odometry_fallback`, `write_odometry_report`: each sequence's
+  `bev/odometry.json` entry and the poses it is accumulated with (the estimate; ground truth
+  where the estimate is flagged and the recipe says so; or none: left out).
 
-Ground is mostly left out of registration: planar ground defeats scan matching (the ring
-pattern moves with the sensor). Ground is semantic where the log has it: the classes that are
-members of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*);
-of it, one point per 2 m cube is registered from the 11th sweep on where the sweep's ground
-is not an exact plane, which pins pitch and height (`ground_removal.registration_mask`). Where
-labels do not say (an import without labels: every point `unlabeled`, so the semantic test
-keeps every point of a sweep; or a taxonomy without ground classes), Patchwork++ finds the
-ground geometrically, and a point must also clear the plane below (`ground_removal.py`).
-Both follow slopes and keep the base of every wall; on a sloping generated town the plane
-test z = -mount_height (`non_ground`) alone let the rising road through and KISS-ICP drifted
-(21 % against 0.6 %).
+Where the log has ground truth, estimated poses are anchored at its first pose, so both live in
+the same world frame.
+
+Ground is mostly left out of registration, since planar ground defeats scan matching (its ring
+pattern moves with the sensor). It is semantic where the log has it: the classes that are
+members of `ground` or `drivable` (for an open-vocabulary point, its most similar class h*), of
+which a sparse subsample is registered once the map holds some, to pin pitch and height
+(`ground_removal.registration_mask`). Where labels do not say (an import without labels, or a
+taxonomy without ground classes), Patchwork++ finds the ground geometrically and a point must
+also clear the plane below (`ground_removal`): both follow slopes and keep the base of every
+wall, where the plane test z = -mount_height (`non_ground`) alone lets a rising road through.
 
 Errors against ground truth:
 - ATE: root mean square of the translation differences after the rigid (rotation and
@@ -22,13 +29,65 @@ Errors against ground truth:
   segment length of 100, 200, ..., 800 m of ground-truth travel (10, 20, ..., 80 m for a
   sequence shorter than 100 m), the error of the estimated relative pose over the segment;
   translation in percent of the length, rotation in degrees per 100 m, averaged.
+  `kiss_icp.metrics` computes these too, in float32 with pi as 3.14 and without the short
+  segments, so its numbers are close to these, not equal (tests/accumulate/test_odometry.py).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
+
+# ---- the jobs -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class OdometryJob:
+    """Phase 1 of one sequence: its poses, their errors and its label histogram."""
+
+    name: str  # the sequence
+    log: str  # the log's folder
+    method: str  # one of recipe.ODOMETRY_METHODS
+    num_classes: int  # the taxonomy's classes (the histogram's length)
+    taxonomy: str  # the recipe's taxonomy (a name, for Taxonomy.load)
+    filter_dynamic: bool  # whether to fit the `dynamic` filter's τ
+    max_per_class: int  # points per side of that fit (the recipe's [thresholds])
+    seed: int  # the recipe's seed (that fit's draw)
+    threads: int = 1  # registration threads (one: deterministic poses)
+    deskew: bool | None = None  # the recipe's `deskew`; None: whether the log says it is raw
+    embeddings: str | None = None  # the recipe's embeddings file, or None
+
+
+def odometry_jobs(recipe, names: list[str], logs: Path, method: str, num_classes: int):
+    """The phase's jobs, one per sequence of `names`, whose logs are in `logs` (absolute)."""
+    cfg = recipe.accumulate
+    # one registration thread: KISS-ICP's multi-threaded reductions add up in a varying order,
+    # so its poses differ from run to run; the workers run sequences in parallel instead (and
+    # a Ray task holds one CPU)
+    threads = 1
+    return [
+        OdometryJob(
+            name=name,
+            log=str(logs / name),
+            method=method,
+            threads=threads,
+            deskew=cfg.deskew,
+            num_classes=num_classes,
+            taxonomy=recipe.taxonomy,
+            embeddings=recipe.embeddings,
+            filter_dynamic=cfg.filter_dynamic,
+            max_per_class=recipe.thresholds.max_per_class,
+            seed=recipe.seed,
+        )
+        for name in names
+    ]
+
+
+# ---- poses --------------------------------------------------------------------------------
 
 
 def deskew_points(xyz: np.ndarray, t: np.ndarray, delta: np.ndarray, period: float) -> np.ndarray:
@@ -46,6 +105,8 @@ def deskew_points(xyz: np.ndarray, t: np.ndarray, delta: np.ndarray, period: flo
 
 
 def kiss_icp_config(max_range: float, threads: int = 1, deskew: bool = False):
+    """KISS-ICP's configuration for a sensor of `max_range` (m): its defaults, but every point
+    within range, a voxel of a hundredth of the range, and half its map density."""
     from kiss_icp.config import load_config
 
     config = load_config(None)
@@ -53,10 +114,8 @@ def kiss_icp_config(max_range: float, threads: int = 1, deskew: bool = False):
     config.data.min_range = 0.0
     config.data.deskew = bool(deskew)
     config.mapping.voxel_size = float(max_range) / 100.0
-    # half KISS-ICP's default map density (20 points a voxel): its nearest-neighbour search, 61 %
-    # of phase 1, scans half the points (8-18 % less CPU a sweep of 32 and 64 beams), and the
-    # relative translation error was lower on all 30 logs measured (the 5 paper logs, the 8
-    # quickstart sequences, 12 scenario logs, 16-beam and raw sweeps; docs/world.md)
+    # half KISS-ICP's default map density (20 points a voxel): its nearest-neighbour search, most
+    # of phase 1, scans half the points, and the relative error is no worse (docs/world.md)
     config.mapping.max_points_per_voxel = 10
     config.registration.max_num_threads = int(threads)
     return config
@@ -79,9 +138,9 @@ _NO_TIMES = np.zeros(0)  # KISS-ICP's timestamps where it does not deskew
 class KissOdometry:
     """KISS-ICP, one sweep (its non-ground points) at a time.
 
-    The second sweep is registered from the best of a small search of motions
-    (`initial_motion.first_motion`), not from KISS-ICP's first guess of none: a highway ego
-    already at speed locked onto standing still from it (86-100 % on highway seeds 1, 2, merge 1).
+    The second sweep is registered from the best of a small search of motions (`first_motion`),
+    not from KISS-ICP's first guess of none, from which an ego already at highway speed locks
+    onto standing still.
 
     With `deskew` (raw sweeps), KISS-ICP's own motion compensation by point time: it registers
     each sweep in the sensor frame of mid-sweep, so the pose returned is moved back by half the
@@ -108,8 +167,6 @@ class KissOdometry:
             self.icp.last_pose = self.icp.last_pose @ self.icp.last_delta
         else:
             if self.search and not self.icp.local_map.empty():
-                from .initial_motion import first_motion
-
                 self.icp.last_delta = first_motion(self.icp, points, times)
                 self.search = False
             self.icp.register_frame(points, times)
@@ -124,9 +181,9 @@ class Open3dOdometry:
 
     Each sweep (voxel-downsampled, normals from its own points) is registered against the
     union of the last MAP_SWEEPS registered sweeps, downsampled again, starting from the
-    constant-velocity prediction, with a Tukey kernel against the moving traffic. Frame to
-    frame, as the paper did, it drifted 2.2-3.0 % on the quickstart towns: each sweep's
-    ring pattern on curved and sloping surfaces biased each step a little, in the same way.
+    constant-velocity prediction, with a Tukey kernel against the moving traffic. A local map,
+    not the paper's frame-to-frame matching: each sweep's ring pattern on curved and sloping
+    surfaces biases a single step, the same way every step.
     """
 
     MAP_SWEEPS = 10
@@ -185,6 +242,7 @@ class Open3dOdometry:
 def make_odometry(
     method: str, max_range: float, threads: int = 1, deskew_period: float | None = None
 ):
+    """The registration of `method` ("kiss-icp" | "open3d"), one sweep at a time."""
     if method == "kiss-icp":
         return KissOdometry(max_range, threads, deskew=bool(deskew_period))
     if method == "open3d":  # raw sweeps are registered as they are
@@ -212,10 +270,10 @@ def estimate_poses(
     its local map). `on_frame(frame)` is called for each, after registration. `threads`:
     KISS-ICP's registration threads; 1 (the default) gives the same poses to the last bit on
     every run, 0 (all cores) does not: its multi-threaded reductions add up in a varying
-    order (poses differ by up to ~1e-14)."""
+    order."""
     from threadpoolctl import threadpool_limits
 
-    # one BLAS thread (the ground's plane fit): two on a busy 2-core machine only wait
+    # one BLAS thread (the ground's plane fit): the workers run sequences in parallel instead
     with threadpool_limits(limits=1, user_api="blas"):
         return _estimate_poses(
             frames,
@@ -238,7 +296,7 @@ def _estimate_poses(frames, odo, mount_height, max_range, select, on_frame) -> n
 
                 geometric = PatchworkGround(mount_height, max_range)
             keep = geometric.mask(frame.xyz)
-        # by index, not by mask: a fifth of the time of xyz[keep] (and of t[keep])
+        # by index, not by mask: the same points, faster than xyz[keep] (and t[keep])
         idx = np.flatnonzero(keep)
         t = None if frame.t is None else frame.t.take(idx)
         poses.append(odo.register(frame.xyz.take(idx, axis=0), t))
@@ -247,10 +305,89 @@ def _estimate_poses(frames, odo, mount_height, max_range, select, on_frame) -> n
     return np.stack(poses) if poses else np.zeros((0, 4, 4))
 
 
+# ---- KISS-ICP's first motion --------------------------------------------------------------
+# KISS-ICP predicts each sweep's motion by the last one, and its first prediction is no motion.
+# An ego already at speed, on a road whose posts alias the step and among traffic that agrees
+# with standing still, can settle there and carry the wrong speed on. So the second sweep is
+# registered coarsely from several guesses (none, and horizontal steps in 8 directions: a sensor
+# need not face forward), and the pose that leaves the largest share of the sweep within half
+# a voxel of the map is KISS-ICP's first motion guess, which its own registration then refines.
+# Where the guess of no motion reaches that pose too, KISS-ICP keeps its own first guess. No
+# ground truth, and the same result on every run (one thread, a fixed list of guesses).
+
+SEARCH_MAX_STEP_M = 6.0  # per sweep: 60 m/s at 10 Hz
+SEARCH_STEP_M = 1.0  # between guesses in a direction: well within one registration's reach
+SEARCH_DIRECTIONS = 8
+SEARCH_ITERATIONS = 10  # a coarse registration from each guess; KISS-ICP refines the best one
+SEARCH_SAME_M = 0.1  # of a voxel: the best guess's pose is the no-motion guess's
+
+
+def first_motion_guesses(
+    max_step: float = SEARCH_MAX_STEP_M,
+    step: float = SEARCH_STEP_M,
+    directions: int = SEARCH_DIRECTIONS,
+) -> np.ndarray:
+    """(K, 4, 4) sensor motions to register the second sweep from: none first, then
+    horizontal steps of `step`, 2 `step`, ... `max_step` in each direction, nearest first."""
+    out = [np.eye(4)]
+    angles = 2 * np.pi * np.arange(directions) / directions
+    for length in np.arange(step, max_step + 1e-9, step):
+        for angle in angles:
+            guess = np.eye(4)
+            guess[:2, 3] = length * np.cos(angle), length * np.sin(angle)
+            out.append(guess)
+    return np.stack(out)
+
+
+def map_fitness(source: np.ndarray, pose: np.ndarray, tree, threshold: float) -> float:
+    """The share of `source` (sensor frame) within `threshold` of the map (`tree`) at `pose`."""
+    dist, _ = tree.query(source @ pose[:3, :3].T + pose[:3, 3], distance_upper_bound=threshold)
+    return float(np.mean(dist < threshold))
+
+
+def first_motion(icp, points: np.ndarray, timestamps: np.ndarray) -> np.ndarray:
+    """The motion from the sweep `icp` (a `kiss_icp.kiss_icp.KissICP`) has registered to the
+    sweep of `points` (float64, the points to register) that fits its map best, from each of
+    `first_motion_guesses()`: to set as `icp.last_delta` before
+    `icp.register_frame(points, timestamps)`."""
+    from kiss_icp.registration import Registration
+    from scipy.spatial import cKDTree
+
+    coarse = Registration(SEARCH_ITERATIONS, icp.config.registration.convergence_criterion, 1)
+    frame = icp.preprocessor.preprocess(points, timestamps, np.eye(4))
+    source, _ = icp.voxelize(frame)  # the points KISS-ICP registers
+    voxel = icp.config.mapping.voxel_size
+    tree = cKDTree(icp.local_map.point_cloud())
+    poses, fits = [], []
+    for guess in first_motion_guesses():
+        pose = coarse.align_points_to_map(
+            points=source,
+            voxel_map=icp.local_map,
+            initial_guess=icp.last_pose @ guess,
+            max_correspondance_distance=3 * voxel,
+            kernel=voxel,
+        )
+        poses.append(pose)
+        fits.append(map_fitness(source, pose, tree, 0.5 * voxel))
+    best = poses[int(np.argmax(fits))]  # a tie keeps the nearer guess
+    if np.linalg.norm(best[:3, 3] - poses[0][:3, 3]) < SEARCH_SAME_M * voxel:
+        return np.eye(4)  # where no motion leads there too, KISS-ICP starts as it always did
+    return np.linalg.inv(icp.last_pose) @ best
+
+
 # ---- trajectory errors ---------------------------------------------------------------------
 
 
+def travelled(poses: np.ndarray) -> np.ndarray:
+    """(N,) cumulative distance (m) along the sensor positions, 0 at the first frame."""
+    if len(poses) == 0:
+        return np.zeros(0)
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
 def relative_to_first(poses: np.ndarray) -> np.ndarray:
+    """`poses` moved so that the first is the identity."""
     return np.linalg.inv(poses[0]) @ poses
 
 
@@ -317,3 +454,82 @@ def trajectory_errors(gt: np.ndarray, est: np.ndarray) -> dict:
         "rel_translation_pct": t_pct,
         "rel_rotation_deg_per_100m": r_deg,
     }
+
+
+# ---- what the stage does with them --------------------------------------------------------
+
+
+@dataclass
+class Odometry:
+    """The phase's outcome: every sequence's task result and odometry.json entry, the
+    poses to accumulate with, those left out, those an earlier run had done, its seconds."""
+
+    results: dict[str, dict]
+    entries: dict[str, dict] = field(default_factory=dict)
+    poses: dict[str, np.ndarray] = field(default_factory=dict)
+    excluded: list[str] = field(default_factory=list)
+    resumed: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def decide(self, name: str, method: str, cfg) -> None:
+        """The poses of a sequence whose odometry is in, or that it is left out."""
+        entry, used = odometry_entry(self.results[name], method, cfg)
+        self.entries[name] = entry
+        if used is None:
+            self.excluded.append(name)
+        else:
+            self.poses[name] = used
+
+
+def _finite(value):
+    return None if value is None or not math.isfinite(value) else float(value)
+
+
+def odometry_entry(r: dict, method: str, cfg) -> tuple[dict, np.ndarray | None]:
+    """The odometry.json entry of one sequence and the poses to accumulate with (None: left
+    out)."""
+    errors = r["errors"] or {}
+    entry = {
+        "ate_rmse_m": _finite(errors.get("ate_rmse_m")),
+        "rel_translation_pct": _finite(errors.get("rel_translation_pct")),
+        "rel_rotation_deg_per_100m": _finite(errors.get("rel_rotation_deg_per_100m")),
+        "method": method,
+        "frames": int(r["frames"]),
+        "frames_per_s": r["frames"] / r["seconds"] if method != "gt" and r["seconds"] else None,
+        "flagged": False,
+        "used": method,
+    }
+    poses = r["gt"] if method == "gt" else r["estimate"]
+    rel = entry["rel_translation_pct"]
+    if method != "gt" and rel is not None and rel > cfg.max_rel_translation_pct:
+        entry["flagged"] = True
+        if cfg.on_bad_odometry == "gt":
+            entry["used"], poses = "gt", r["gt"]
+        else:
+            entry["used"], poses = "excluded", None
+    entry["path_length_m"] = (
+        float(travelled(poses)[-1]) if poses is not None and len(poses) else None
+    )
+    return entry, poses
+
+
+def odometry_fallback(entries: dict[str, dict]) -> list[str]:
+    """Sorted names of the sequences whose estimated poses were flagged and replaced by the
+    log's ground truth (`on_bad_odometry = "gt"`)."""
+    return sorted(n for n, e in entries.items() if e["method"] != "gt" and e["used"] == "gt")
+
+
+def write_odometry_report(path: Path, entries: dict[str, dict]) -> None:
+    """Merge `entries` into `bev/odometry.json` (the entries of other sequences stay)."""
+    import json
+
+    from ..atomic import write_json
+
+    merged = {}
+    if path.is_file():
+        try:
+            merged = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            merged = {}
+    merged.update(entries)
+    write_json(path, merged)

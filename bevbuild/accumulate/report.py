@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 
-from .odometry_phase import odometry_fallback
+from .odometry import odometry_fallback
 
 
 class Bars:
@@ -64,6 +64,8 @@ def warn_fallback(entries: dict[str, dict]) -> None:
 
 
 def print_tables(result: dict) -> None:
+    """The odometry table, the datasets table and what was kept from a cut-off run, from
+    `accumulate()`'s result."""
     from rich.table import Table
 
     from ..progress import console as results_console

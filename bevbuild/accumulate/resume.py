@@ -12,7 +12,8 @@ from typing import Any
 import numpy as np
 
 from ..hashing import short
-from .jobs import AccumulateJob, OdometryJob
+from .odometry import OdometryJob
+from .samples import AccumulateJob
 
 Job = OdometryJob | AccumulateJob
 

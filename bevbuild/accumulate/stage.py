@@ -1,6 +1,6 @@
 """The accumulate stage, as a table of contents: check what a run reads, run phase 1
-(odometry) and phase 2 (the samples, split stores and accumulation) on one queue, publish,
-report."""
+(odometry) and phase 2 (the samples, split stores and accumulation) on one queue, assemble
+and publish the splits, report."""
 
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ def accumulate(
     """Build `ws.dataset(split)` for every split (or those named) and write `ws.odometry`.
 
     Odometry is one unit of work per sequence, accumulation one per run of a sequence's
-    samples, each split's started once its sequences' odometry is in (`running.run_stage`),
+    samples, each started once its sequence's odometry is in (`work.run_stage`),
     run by `executor` (default the recipe's: local, `workers` processes; or ray); the two
     phases' seconds overlap. What a cut-off run finished is kept under
     `WORKSPACE/bev/.partial/` (resume.Partial) until its splits are complete, and a rerun
@@ -39,41 +39,34 @@ def accumulate(
     {"odometry", "accumulate"}, "seconds"}.
     """
     from ..executor import resolve_settings, session
-    from ..taxonomy import Taxonomy
-    from . import odometry_phase as phase1
-    from . import sample_phase as phase2
-    from .inputs import check_request, read_logs
-    from .memory import check_fits
+    from .inputs import check_fits, context
+    from .odometry import write_odometry_report
     from .report import Bars, print_tables, warn_fallback
     from .resume import Partial
-    from .running import TaskPool, run_stage
+    from .samples import finish_splits
+    from .work import TaskPool, run_stage
 
     t_start = time.perf_counter()
-    cfg = recipe.accumulate
-    method = poses or cfg.poses
-    split_names = check_request(recipe, method, splits)
-    tax = Taxonomy.load(recipe.taxonomy, recipe.embeddings)
-    logs = read_logs(ws, recipe, split_names, method, tax)
+    ctx = context(ws, recipe, poses, splits)
+    cfg, tax = recipe.accumulate, ctx.tax
     bars = Bars(progress)
     pool = TaskPool(*resolve_settings(cfg, workers, executor, ray_address))
     check_fits(  # before any work: a grid that cannot fit leaves no bev/.partial behind
         cfg.grid_size,
-        len(tax) if logs.mode == "counts" else tax.dim,
-        1 + (cfg.augment.copies if "train" in split_names else 0),
-        logs.mode,
+        len(tax) if ctx.mode == "counts" else tax.dim,
+        1 + (cfg.augment.copies if "train" in ctx.splits else 0),
+        ctx.mode,
         1 if pool.executor == "ray" else pool.workers,
         recipe.source,
     )
     partial = Partial(ws.bev)
     with session(pool.executor, pool.workers, pool.ray_address), bars.showing():
-        run = run_stage(ws, recipe, tax, logs, method, split_names, partial, pool, bars)
+        run = run_stage(ctx, partial, pool, bars)
     odometry = run.odometry
-    summaries, per_sequence = phase2.finish_splits(
-        ws, recipe, tax, method, logs.mode, split_names, run.staged, odometry, run.dynamic, partial
-    )
-    phase1.write_odometry_report(ws.odometry, odometry.entries)
+    summaries, per_sequence = finish_splits(ctx, partial, run.staged, odometry, run.dynamic)
+    write_odometry_report(ws.odometry, odometry.entries)
     recipe.write_resolved(ws.bev)
-    partial.finish(logs.names)
+    partial.finish(ctx.logs.names)
     result = {
         "splits": summaries,
         "sequences": per_sequence,

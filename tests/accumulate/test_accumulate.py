@@ -20,7 +20,8 @@ from fixtures.accumulate import (
 )
 
 from bevbuild.accumulate import accumulate
-from bevbuild.accumulate.samples import TooShort, select_windows, travelled
+from bevbuild.accumulate.odometry import travelled
+from bevbuild.accumulate.samples import TooShort, select_windows
 from bevbuild.dataset import open_dataset, validate_dataset
 from bevbuild.errors import BevbuildError
 from bevbuild.model.data import BevDataset

@@ -1,5 +1,5 @@
-"""KISS-ICP's first motion from a small search (accumulate/initial_motion.py): a highway ego
-already at speed at the first sweep, which locked onto standing still from a zero guess,
+"""KISS-ICP's first motion from a small search (`accumulate.odometry.first_motion`): a highway
+ego already at speed at the first sweep, which locked onto standing still from a zero guess,
 tracks; against the log's ground-truth poses."""
 
 from __future__ import annotations
@@ -8,12 +8,11 @@ import numpy as np
 import pytest
 from fixtures.accumulate import acc_kiss_odometry
 
-from bevbuild.accumulate import initial_motion
-from bevbuild.accumulate.odometry import KissOdometry
+from bevbuild.accumulate.odometry import KissOdometry, first_motion_guesses
 
 
 def test_guesses_are_none_then_horizontal_steps_nearest_first():
-    guesses = initial_motion.guesses(max_step=3.0, step=1.0, directions=8)
+    guesses = first_motion_guesses(max_step=3.0, step=1.0, directions=8)
     assert len(guesses) == 1 + 3 * 8
     np.testing.assert_array_equal(guesses[0], np.eye(4))
     lengths = np.linalg.norm(guesses[:, :3, 3], axis=1)

@@ -241,7 +241,7 @@ def test_kiss_icp_gives_the_same_poses_to_the_last_bit_on_every_run(scene_log):
 def test_kiss_icp_without_point_times_gives_the_same_poses(scene_log):
     """Phase 1 reads no point times where it does not deskew (`SweepReader(times=False)`):
     the same points and labels, `t` None, and KISS-ICP's poses the same to the last bit."""
-    from bevbuild.accumulate.reading import SweepReader
+    from bevbuild.accumulate.inputs import SweepReader
 
     full, bare = SweepReader(scene_log.path), SweepReader(scene_log.path, times=False)
     for i in (0, len(full) - 1):
@@ -352,8 +352,8 @@ def test_an_import_without_labels_registers_without_its_ground(town_log, tmp_pat
     import warnings
 
     from bevbuild.accumulate.ground_removal import PatchworkGround
-    from bevbuild.accumulate.jobs import OdometryJob
-    from bevbuild.accumulate.tasks import odometry_task
+    from bevbuild.accumulate.odometry import OdometryJob
+    from bevbuild.accumulate.work import odometry_task
     from bevbuild.importers import import_logs
     from bevbuild.recipe import parse_recipe
     from bevbuild.taxonomy import Taxonomy

@@ -1,5 +1,6 @@
-"""Accumulate's two tasks, streaming over frames, run by `bevbuild.executor.TaskQueue`
-(in-process, a spawn process pool, or Ray tasks; `running.py`).
+"""The stage's work: the two per-sequence tasks a worker runs, streaming over frames, and the
+queue that runs both phases on one set of workers (`bevbuild.executor.TaskQueue`: in-process,
+a spawn process pool, or Ray tasks).
 
 `odometry_task` (phase 1) reads every sweep once, estimates poses and counts the labels the
 dynamic filter is fit on. `accumulate_task` (phase 2) reads every sweep once more and adds
@@ -8,12 +9,19 @@ and the future window after it (B), so x = bin(A) and x* = bin(A) + bin(B) (ever
 observed in x is observed in x*). Between two samples the frames that entered or left each
 window are added or subtracted, so memory is bounded by the window and the cost of a sample
 by the window's area.
+
+`run_stage` runs odometry first, longest sequence first: it cannot be cut, and the
+accumulation of a sequence waits for it. Accumulation is cut into runs of samples
+(`samples.parts`) that fill the workers while the last odometry runs and share the rest
+between them. What a run finished is kept in `resume.Partial` as it completes (a sequence's
+odometry, a part's rows), so a run cut off anywhere resumes with the rest.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -21,24 +29,30 @@ import numpy as np
 from ..taxonomy import rows_of
 from .bev import FineMap
 from .binning import CountsBinner, bin_sample_plain
-from .dynamic import fit_dynamic
 from .ground_removal import registration_mask
-from .jobs import AccumulateJob, OdometryJob
-from .odometry import estimate_poses, relative_to_first, trajectory_errors
-from .sensor_meta import max_range, mount_height, needs_deskew, sweep_period
-from .sweeps import sweep_map
+from .inputs import SweepReader, max_range, mount_height, needs_deskew, sweep_period
+from .odometry import (
+    Odometry,
+    OdometryJob,
+    estimate_poses,
+    odometry_jobs,
+    relative_to_first,
+    trajectory_errors,
+)
+from .samples import AccumulateJob, Staged, frame_span, part_key, sample_windows, stage_sequence
+from .sweeps import fit_dynamic, sweep_map
 
 Report = Callable[[int], None]
+ODOMETRY_FIRST = 1e12  # odometry's priority over any accumulation (plus its frames)
 
 
-# ---- phase 1: odometry ---------------------------------------------------------------------
+# ---- phase 1: odometry --------------------------------------------------------------------
 
 
 def odometry_task(job: OdometryJob, report: Report | None = None) -> dict[str, Any]:
     """Poses (estimated or ground truth), their errors, the label histogram and the dynamic
     filter of one log; `report(1)` per frame read."""
     from ..taxonomy import Taxonomy
-    from .reading import SweepReader
 
     reader = SweepReader(job.log)
     # the points' times only to deskew (the stage's registration uses them for nothing else)
@@ -146,14 +160,13 @@ def accumulate_task(job: AccumulateJob, report: Report | None = None) -> dict[st
     from threadpoolctl import threadpool_limits
 
     # one BLAS thread (a pool's workers have one already): the sweeps' (N, 3) @ (3, 3) world
-    # transform took 10-20x longer with two threads on a busy 2-core machine; same values
+    # transform gains nothing from more, and loses much when the cores are busy; same values
     with threadpool_limits(limits=1, user_api="blas"):
         return _accumulate(job, report)
 
 
 def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
     from ..dataset import MapWriter
-    from .reading import SweepReader
 
     t0, cpu0 = time.perf_counter(), time.process_time()
     # the point times too, deskewing or not: reading them checks them (a NaN time is the
@@ -239,3 +252,112 @@ def _accumulate(job: AccumulateJob, report: Report | None) -> dict[str, Any]:
         "seconds": time.perf_counter() - t0,
         "cpu_seconds": time.process_time() - cpu0,
     }
+
+
+# ---- the queue ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TaskPool:
+    """Where the jobs run: `workers`, `executor` ("local" | "ray"), `ray_address` (as
+    `bevbuild.executor.resolve_settings` gives them)."""
+
+    workers: int
+    executor: str
+    ray_address: str | None
+
+
+@dataclass
+class Run:
+    """What the stage ran: the odometry (`odometry.Odometry`), every sequence's rows of each
+    split (`samples.Staged` by (split, sequence)), the dynamic filters, the sequences whose
+    rows an earlier run had written, and each phase's seconds (they overlap)."""
+
+    odometry: Odometry
+    staged: dict[tuple[str, str], Staged]
+    dynamic: dict[str, dict]
+    resumed: list[str]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def run_stage(ctx, partial, pool: TaskPool, bars) -> Run:
+    """Odometry of every sequence of the run `ctx` (`inputs.Context`); each sequence's rows of
+    every split it is in, accumulated into their store in `partial` (`resume.Partial`) once its
+    poses are decided; `bars` (`report.Bars`) count the frames done."""
+    from ..atomic import clean_stale
+    from ..executor import Task, TaskQueue
+
+    logs = ctx.logs
+    t0 = time.perf_counter()
+    jobs = odometry_jobs(ctx.recipe, logs.names, ctx.logs_dir, ctx.method, len(ctx.tax))
+    results, todo = partial.odometry(jobs)
+    resumed = sorted(results)
+    clean_stale(ctx.ws.bev)
+    queue = TaskQueue(
+        executor=pool.executor,
+        workers=pool.workers,
+        ray_address=pool.ray_address,
+        on_progress=(lambda key, n: bars.advance(key[0], n)) if bars.enabled else None,
+        single_thread_blas=True,
+    )
+    frames = {}  # key -> the frames its bar counts (Ray: counted when the job completes)
+    staged: dict[tuple[str, str], Staged] = {}
+    dynamic: dict[str, dict] = {}
+    seconds = {"odometry": 0.0, "accumulate": 0.0}
+    t_acc: float | None = None
+
+    odometry = Odometry(results, resumed=resumed)
+
+    def ready(name: str) -> None:
+        """The sequence's poses are in: its rows of each split, and their parts to the queue."""
+        nonlocal t_acc
+        odometry.decide(name, ctx.method, ctx.cfg)
+        sampled = sample_windows(ctx, name, odometry)
+        if sampled is None:  # left out (its odometry was flagged)
+            return
+        windows, dynamic[name] = sampled
+        for split in ctx.splits:
+            if name not in ctx.recipe.splits[split]:
+                continue
+            rows = stage_sequence(ctx, partial, split, name, windows, dynamic[name], odometry)
+            staged[(split, name)] = rows
+            todo_parts = rows.todo
+            t_acc = time.perf_counter() if t_acc is None and todo_parts else t_acc
+            for part in todo_parts:
+                key = ("accumulate", part_key(part), split)
+                frames[key] = frame_span(part)
+                bars.add("accumulate", "accumulate", frames[key])
+                label = f"sequence {part.name!r} (rows {part.offset}-)"
+                queue.add(Task(accumulate_task, part, key, label, priority=frames[key]))
+
+    for job in sorted(todo, key=lambda j: -logs.metas[j.name]["frames"]):
+        key = ("odometry", job.name)
+        frames[key] = logs.metas[job.name]["frames"]
+        bars.add("odometry", f"odometry ({ctx.method})", frames[key])
+        label = f"sequence {job.name!r}"
+        queue.add(Task(odometry_task, job, key, label, ODOMETRY_FIRST + frames[key]))
+    jobs_by_name = {j.name: j for j in jobs}
+    for name in logs.names:
+        if name in results:
+            ready(name)
+    for key, result in queue.run():
+        if not queue.reports_progress:
+            bars.advance(key[0], frames[key])
+        if key[0] == "odometry":
+            name = key[1]
+            partial.save_odometry(jobs_by_name[name], result)  # kept until the splits are in
+            results[name] = result
+            seconds["odometry"] = time.perf_counter() - t0
+            ready(name)
+        else:
+            # the part has written every one of its rows: now they are in the sequence's store
+            rows = staged[(key[2], result["name"])]
+            rows.done[key[1]] = {k: v for k, v in result.items() if k != "name"}
+            partial.add_parts(rows.split, rows.job.name, rows.key, rows.done)
+            seconds["accumulate"] = time.perf_counter() - (t_acc or t0)
+    # in the order of the jobs (odometry.json, the tables), not the order they completed in
+    order = [j.name for j in jobs]
+    odometry.entries = {n: odometry.entries[n] for n in order if n in odometry.entries}
+    odometry.excluded = [n for n in order if n in odometry.excluded]
+    resumed_rows = sorted({n for (_, n), st in staged.items() if st.resumed})
+    return Run(odometry, staged, dynamic, resumed_rows, seconds)
