@@ -60,7 +60,7 @@ class Context:
 
     @property
     def mode(self) -> str:
-        """ "counts" (closed-set logs) or "dense" (open-vocabulary logs)."""
+        """The logs' mode: "counts" (closed-set logs) or "dense" (open-vocabulary logs)."""
         return self.logs.mode
 
     @property
