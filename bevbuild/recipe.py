@@ -106,7 +106,7 @@ Scenario = Literal["town", "highway", "merge", "intersection", "roundabout", "ra
 SCENARIOS: tuple[str, ...] = get_args(Scenario)
 
 # How accumulate gets the poses of a log's sweeps: the one list of odometry methods
-# (accumulate's METHODS and the CLI's --poses read it).
+# (accumulate and the CLI's --poses read it).
 OdometryMethod = Literal["kiss-icp", "open3d", "gt"]
 ODOMETRY_METHODS: tuple[str, ...] = get_args(OdometryMethod)
 

@@ -12,7 +12,7 @@ RESERVED_LOG_NAMES = {"recipe.toml": "the resolved recipe the stage writes"}
 
 
 # bytes of a sequence, split, model or report name: a file system takes 255 a folder name,
-# and the stages' hidden siblings add up to 40 (`.<name>.parts.tmp-<pid>-<8 hex>`)
+# and the stages' hidden siblings (`.<name>.tmp-<pid>-<8 hex>`) need up to 40 more
 MAX_NAME_BYTES = 200
 
 

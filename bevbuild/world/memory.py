@@ -6,7 +6,7 @@ temporaries: about `RAY_BYTES` a ray) and the static world along the ego's route
 with the sequence's frames (`FRAME_BYTES` a frame, the highway's the widest), over the
 interpreter and the libraries (`BASE_BYTES`). Every job running at once holds its own. A
 recipe that cannot fit is refused with one line naming the key and the numbers, like
-accumulate's grid (`accumulate/memory.py`).
+accumulate's grid (`accumulate/inputs.py`, `check_fits`).
 """
 
 from __future__ import annotations
