@@ -42,7 +42,6 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from bevbuild.model.config import get_config
 from bevbuild.model.ddp import Processes
-from bevbuild.model.ema import EMA
 from bevbuild.model.head import head_cosine_map
 from bevbuild.model.loss import cosine_similarity_map
 from bevbuild.model.vdvae import HVAE, FirstConv, count_parameters
@@ -212,7 +211,7 @@ class SmallStep:
     `_train_steps` runs them. `before`: NCHW and foreach AdamW (the code before #14)."""
 
     def __init__(self, batch: int | None = None, before: bool = False, compile: bool = False):
-        from bevbuild.model.trainer import _build, _Step
+        from bevbuild.model.trainer import EMA, Trainee, _build, _Step
 
         cfg = get_config("small")
         cfg = cfg.replace(batch_size=batch or cfg.batch_size)
@@ -230,8 +229,8 @@ class SmallStep:
                 model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay,
                 betas=cfg.adam_betas, foreach=True,
             )  # fmt: skip
-        saver = types.SimpleNamespace(cfg=cfg, procs=Processes(), dev=dev, model=model, opt=opt)
-        self.step, self.opt = _Step(saver, seed=0), opt
+        run = types.SimpleNamespace(cfg=cfg, procs=Processes(), dev=dev, seed=0)
+        self.step, self.opt = _Step(run, Trainee(model, ema, opt)), opt
         if compile:
             self.step.objective = torch.compile(self.step.objective)
         self.ema = EMA(ema, model, cfg.ema_rate)

@@ -129,7 +129,7 @@ def distributed_objective(procs: Processes, dev: torch.device, model: HVAE):
 def agree(procs: Processes, dev, terms, grad_norm: float, stop: int):
     """What every process must agree on after a step, in one collective: the loss terms of
     the whole batch (the mean of the processes' slice means), and rank 0's gradient norm and
-    stop decision (0 or a reason, `stopping.STOP_TIME` or `STOP_CTRL_C`; the norms are equal
+    stop decision (0 or a reason, `trainer.STOP_TIME` or `STOP_CTRL_C`; the norms are equal
     anyway: DDP all-reduced the gradients)."""
     if not procs.distributed:
         return terms.as_floats(), grad_norm, stop

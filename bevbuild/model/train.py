@@ -4,9 +4,9 @@ Output `WORKSPACE/models/<name>/`: `checkpoint.pt` (model, EMA, optimizer, step 
 state; written atomically), `model.json` (config, the dataset it was trained on, hashes),
 `recipe.toml`, `log.jsonl` (one line per step) and `curves.png` (the paper's Figure 4).
 
-The work is in modules of one purpose each: `data.py` (the training data), `trainer.py` (the
-loop), `checkpoint.py`, `ddp.py` (torchrun), `device.py`, `schedule.py`, `ema.py`, `rng.py`,
-`stopping.py` and `train_log.py`. The names callers import from here are re-exported.
+The stage resolves the recipe into a config, the data and `TrainOptions`, and hands them to
+`trainer.fit` (the loop, over `checkpoint.py`, `ddp.py` and `device.py`); `data.py` holds the
+training data.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .config import get_config
 from .data import check_dataset, dataset_source, open_training_dataset
-from .trainer import fit
+from .trainer import TrainOptions, fit
 
 __all__ = ["train"]
 
@@ -44,10 +44,7 @@ def train(
     check_dataset(cfg, dataset, path, downsample)
     if steps is None and minutes is None:
         steps, minutes = recipe.train.steps, recipe.train.minutes
-    return fit(
-        ws.model(recipe.model.name),
-        cfg,
-        dataset,
+    options = TrainOptions(
         seed=recipe.seed,
         steps=steps,
         minutes=minutes,
@@ -59,3 +56,4 @@ def train(
         dataset_info=dataset_source(path, downsample, dataset),
         recipe=recipe,
     )
+    return fit(ws.model(recipe.model.name), cfg, dataset, options)

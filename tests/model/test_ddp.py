@@ -23,8 +23,7 @@ from bevbuild.cli import main
 from bevbuild.errors import BevbuildError
 from bevbuild.model.config import TINY
 from bevbuild.model.data import StepBatches
-from bevbuild.model.rng import step_seed
-from bevbuild.model.trainer import fit
+from bevbuild.model.trainer import TrainOptions, fit, step_seed
 from bevbuild.model.vdvae import HVAE, BatchNoise
 
 pytestmark = pytest.mark.usefixtures("model_one_thread")
@@ -116,13 +115,14 @@ import torch.distributed as dist
 sys.path.insert(0, {tests!r})
 from fixtures.model import model_pairs
 from bevbuild.model.config import TINY
-from bevbuild.model.trainer import fit
+from bevbuild.model.trainer import TrainOptions, fit
 
 out, free_bits = Path(sys.argv[1]), float(sys.argv[2])
 dist.init_process_group("gloo")  # fit uses the caller's process group
 ds = model_pairs(6, 16, seed=1)
-fit(out / "free-bits", TINY.replace(free_bits=free_bits), ds, steps=3, seed=3, progress=False)
-fit(out / "timed", TINY, ds, minutes=0.01, seed=3, progress=False)
+cfg = TINY.replace(free_bits=free_bits)
+fit(out / "free-bits", cfg, ds, TrainOptions(steps=3, seed=3, progress=False))
+fit(out / "timed", TINY, ds, TrainOptions(minutes=0.01, seed=3, progress=False))
 print(f"rank {{dist.get_rank()}} done", flush=True)
 dist.destroy_process_group()
 """
@@ -159,7 +159,7 @@ def test_free_bits_act_on_the_whole_batch_and_time_budgets_stop_together(tmp_pat
     assert ranks == ["0", "1"], (run.stdout, run.stderr[-2000:])
 
     cfg = TINY.replace(free_bits=free_bits)
-    fit(tmp_path / "single", cfg, ds, steps=3, seed=3, progress=False)
+    fit(tmp_path / "single", cfg, ds, TrainOptions(steps=3, seed=3, progress=False))
     _assert_same_training(tmp_path / "single", tmp_path / "multi" / "free-bits", 3)
 
     timed = tmp_path / "multi" / "timed"
@@ -226,7 +226,7 @@ def test_batch_not_divisible_by_processes_is_one_line_error(
     monkeypatch.setenv("WORLD_SIZE", "2")
     monkeypatch.setenv("LOCAL_RANK", "0")
     with pytest.raises(BevbuildError, match="multiple of the 2 processes"):
-        fit(tmp_path / "m", TINY.replace(batch_size=3), model_pairs(4, 16), steps=1)
+        fit(tmp_path / "m", TINY.replace(batch_size=3), model_pairs(4, 16), TrainOptions(steps=1))
     import tomli_w
 
     recipe = tmp_path / "recipe.toml"
@@ -236,4 +236,4 @@ def test_batch_not_divisible_by_processes_is_one_line_error(
     assert rc == 2 and len(err.splitlines()) == 1 and "[train] batch_size" in err
     monkeypatch.setenv("WORLD_SIZE", "x")
     with pytest.raises(BevbuildError, match="bad torchrun environment"):
-        fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=1)
+        fit(tmp_path / "m", TINY, model_pairs(4, 16), TrainOptions(steps=1))

@@ -17,10 +17,14 @@ from bevbuild.errors import BevbuildError
 from bevbuild.model import load_predictor
 from bevbuild.model.checkpoint import staging_dir
 from bevbuild.model.config import TINY
-from bevbuild.model.ema import EMA
-from bevbuild.model.trainer import fit
+from bevbuild.model.trainer import EMA, TrainOptions, fit
 
 pytestmark = pytest.mark.usefixtures("model_one_thread")
+
+
+def _quiet(**options) -> TrainOptions:
+    """Training options without a progress bar."""
+    return TrainOptions(progress=False, **options)
 
 
 def _digest(model_dir):
@@ -48,11 +52,11 @@ class _TallerFutureAt(ModelPairs):
 
 
 def test_a_fresh_run_that_crashes_before_its_first_checkpoint_keeps_the_old_model(tmp_path):
-    out = fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=2, progress=False, seed=0)
+    out = fit(tmp_path / "m", TINY, model_pairs(4, 16), _quiet(steps=2, seed=0))
     before = _digest(out)
     crashing = _TallerFutureAt(bad=3)  # batch size 2: the second step reads sample 3 or not
     with pytest.raises(RuntimeError):
-        fit(out, TINY, crashing, steps=50, progress=False, seed=0, checkpoint_every=100)
+        fit(out, TINY, crashing, _quiet(steps=50, seed=0, checkpoint_every=100))
     assert _digest(out) == before  # the old model, byte for byte
     assert load_predictor(out, "cpu").step == 2
 
@@ -74,19 +78,19 @@ class _CtrlCAtRead(ModelPairs):
 
 def test_ctrl_c_in_a_fresh_run_leaves_the_old_model_and_the_rerun_resumes(tmp_path):
     ds = model_pairs(4, 16, seed=1)
-    out = fit(tmp_path / "m", TINY, ds, steps=2, progress=False, seed=0)
+    out = fit(tmp_path / "m", TINY, ds, _quiet(steps=2, seed=0))
     before = _digest(out)
     interrupted = _CtrlCAtRead(at=2 * TINY.batch_size + 1)  # in the third step's batch
     with pytest.raises(KeyboardInterrupt):
-        fit(out, TINY, interrupted, steps=6, progress=False, seed=5, checkpoint_every=100)
+        fit(out, TINY, interrupted, _quiet(steps=6, seed=5, checkpoint_every=100))
     assert _digest(out) == before  # the partial checkpoint did not overwrite the old model
     staged = staging_dir(out)
     assert json.loads((staged / "model.json").read_text())["step"] == 2
     # The rerun goes on from the interrupted run, not from the old model, and equals an
     # uninterrupted run of the same seed.
-    fit(out, TINY, ds, steps=6, progress=False, seed=5, checkpoint_every=100, resume=True)
+    fit(out, TINY, ds, _quiet(steps=6, seed=5, checkpoint_every=100, resume=True))
     assert not staged.exists()
-    whole = fit(tmp_path / "whole", TINY, ds, steps=6, progress=False, seed=5)
+    whole = fit(tmp_path / "whole", TINY, ds, _quiet(steps=6, seed=5))
     a = torch.load(out / "checkpoint.pt", weights_only=True)
     b = torch.load(whole / "checkpoint.pt", weights_only=True)
     assert a["step"] == 6 and a["model_hash"] == b["model_hash"]
@@ -96,7 +100,7 @@ def test_ctrl_c_in_a_fresh_run_leaves_the_old_model_and_the_rerun_resumes(tmp_pa
 
 
 def test_resume_without_a_checkpoint_says_so_and_starts_from_step_0(tmp_path, capsys):
-    out = fit(tmp_path / "m", TINY, model_pairs(4, 16), steps=2, progress=False, resume=True)
+    out = fit(tmp_path / "m", TINY, model_pairs(4, 16), _quiet(steps=2, resume=True))
     err = capsys.readouterr().err.strip()
     assert err == f"warning: {out}: no checkpoint to resume from; training from step 0"
     assert json.loads((out / "model.json").read_text())["step"] == 2
@@ -142,8 +146,7 @@ def test_cli_damaged_checkpoint_is_one_line_error(tmp_path, model_workspace, cap
         _damage(ckpt, lambda c: c.pop("config"))
         expected = "damaged checkpoint: no 'config'"
     else:
-        other = fit(tmp_path / "other", TINY.replace(width=8), model_pairs(4, 16), steps=1,
-                    progress=False)  # fmt: skip
+        other = fit(tmp_path / "other", TINY.replace(width=8), model_pairs(4, 16), _quiet(steps=1))
         theirs = torch.load(other / "checkpoint.pt", weights_only=True)
 
         def swap(c):
@@ -177,7 +180,7 @@ def test_ctrl_c_prints_how_to_go_on_and_exits_130(tmp_path, model_workspace, cap
 
 
 def _uninterrupted(tmp_path, ds, steps, seed):
-    out = fit(tmp_path / "whole", TINY, ds, steps=steps, progress=False, seed=seed)
+    out = fit(tmp_path / "whole", TINY, ds, _quiet(steps=steps, seed=seed))
     return torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
 
 
@@ -200,13 +203,13 @@ def test_a_real_sigint_mid_step_is_honoured_after_the_step_and_resumes_exactly(
     out = tmp_path / "m"
     before = signal.getsignal(signal.SIGINT)  # whatever earlier code in this process left
     with pytest.raises(KeyboardInterrupt):
-        fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=100)
+        fit(out, TINY, ds, _quiet(steps=6, seed=7, checkpoint_every=100))
     monkeypatch.undo()
     assert signal.getsignal(signal.SIGINT) is before  # restored
     staged = torch.load(staging_dir(out) / "checkpoint.pt", weights_only=True)
     assert staged["step"] == 3  # step 3 completed, then training stopped
     assert not out.exists()  # no finished model: nothing was published
-    fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=100, resume=True)
+    fit(out, TINY, ds, _quiet(steps=6, seed=7, checkpoint_every=100, resume=True))
     got = torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
     assert got == _uninterrupted(tmp_path, ds, 6, 7)
 
@@ -226,10 +229,10 @@ def test_an_interrupt_inside_an_update_keeps_the_last_checkpoint(tmp_path, monke
     monkeypatch.setattr(EMA, "update", interrupt_in_step_3)
     out = tmp_path / "m"
     with pytest.raises(KeyboardInterrupt):
-        fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=2)
+        fit(out, TINY, ds, _quiet(steps=6, seed=7, checkpoint_every=2))
     monkeypatch.undo()
     assert torch.load(staging_dir(out) / "checkpoint.pt", weights_only=True)["step"] == 2
-    fit(out, TINY, ds, steps=6, progress=False, seed=7, checkpoint_every=2, resume=True)
+    fit(out, TINY, ds, _quiet(steps=6, seed=7, checkpoint_every=2, resume=True))
     got = torch.load(out / "checkpoint.pt", weights_only=True)["model_hash"]
     assert got == _uninterrupted(tmp_path, ds, 6, 7)
 

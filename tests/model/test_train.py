@@ -14,11 +14,16 @@ from bevbuild.errors import BevbuildError
 from bevbuild.model import load_predictor
 from bevbuild.model.config import TINY
 from bevbuild.model.data import StepBatches, epoch_order
-from bevbuild.model.trainer import fit
+from bevbuild.model.trainer import TrainOptions, fit
 
 LOSS_KEYS = ("loss", "elbo", "cos_distance", "kl_prior", "kl_pm", "grad_norm", "skipped")
 
 pytestmark = pytest.mark.usefixtures("model_one_thread")
+
+
+def _quiet(**options) -> TrainOptions:
+    """Training options without a progress bar."""
+    return TrainOptions(progress=False, **options)
 
 
 def _log(model_dir):
@@ -41,7 +46,7 @@ def test_step_batches_cover_each_epoch_and_restart_anywhere():
 
 def test_fit_writes_model_dir(tmp_path):
     ds = model_pairs(4, 16)
-    out = fit(tmp_path / "m", TINY, ds, steps=5, progress=False, seed=0, checkpoint_every=2)
+    out = fit(tmp_path / "m", TINY, ds, _quiet(steps=5, seed=0, checkpoint_every=2))
     names = {p.name for p in out.iterdir()}
     assert {"checkpoint.pt", "model.json", "log.jsonl", "curves.png"} <= names
     assert not [n for n in names if ".tmp-" in n]
@@ -65,12 +70,12 @@ def test_resume_continues_exactly(tmp_path):
     loss sequence and the same final weights."""
     ds = model_pairs(6, 16, seed=2)
     kw = {"progress": False, "seed": 4, "checkpoint_every": 100}
-    whole = fit(tmp_path / "whole", TINY.replace(batch_size=4), ds, steps=8, **kw)
-    part = fit(tmp_path / "part", TINY.replace(batch_size=4), ds, steps=4, **kw)
+    whole = fit(tmp_path / "whole", TINY.replace(batch_size=4), ds, TrainOptions(steps=8, **kw))
+    part = fit(tmp_path / "part", TINY.replace(batch_size=4), ds, TrainOptions(steps=4, **kw))
     # A line past the checkpoint (an interrupted run) must not survive the resume.
     with open(part / "log.jsonl", "a") as f:
         f.write(json.dumps({"step": 5, "loss": 123.0}) + "\n")
-    fit(part, TINY.replace(batch_size=4), ds, steps=8, resume=True, **kw)
+    fit(part, TINY.replace(batch_size=4), ds, TrainOptions(steps=8, resume=True, **kw))
     a, b = _log(whole), _log(part)
     assert [r["step"] for r in b] == list(range(1, 9))
     for ra, rb in zip(a, b, strict=True):
@@ -86,7 +91,7 @@ def test_updates_at_or_above_the_skip_threshold_are_skipped(tmp_path):
     """A skip threshold below every gradient norm: nothing is learned, and the log says so."""
     ds = model_pairs(4, 16)
     cfg = TINY.replace(grad_clip=1e-4, skip_threshold=2e-4)
-    out = fit(tmp_path / "m", cfg, ds, steps=4, progress=False, seed=0)
+    out = fit(tmp_path / "m", cfg, ds, _quiet(steps=4, seed=0))
     records = _log(out)
     assert all(r["skipped"] for r in records)
     assert records[-1]["skip_rate"] == 1.0
@@ -102,7 +107,7 @@ def test_updates_at_or_above_the_skip_threshold_are_skipped(tmp_path):
 
 def test_predictor_samples_from_the_trained_model(tmp_path):
     ds = model_pairs(4, 16)
-    out = fit(tmp_path / "m", TINY, ds, steps=3, progress=False, seed=0)
+    out = fit(tmp_path / "m", TINY, ds, _quiet(steps=3, seed=0))
     pred = load_predictor(out, device="cpu")
     assert (pred.input_mode, pred.downsample, pred.grid_size, pred.dim) == ("counts", 1, 16, 384)
     assert len(pred.model_hash) == 16
@@ -117,23 +122,23 @@ def test_predictor_samples_from_the_trained_model(tmp_path):
 
 def test_resume_with_another_config_is_refused(tmp_path):
     ds = model_pairs(4, 16)
-    out = fit(tmp_path / "m", TINY, ds, steps=2, progress=False, seed=0)
+    out = fit(tmp_path / "m", TINY, ds, _quiet(steps=2, seed=0))
     with pytest.raises(BevbuildError, match="other values"):
-        fit(out, TINY.replace(zdim=8), ds, steps=4, progress=False, resume=True)
+        fit(out, TINY.replace(zdim=8), ds, _quiet(steps=4, resume=True))
     # When to stop is not part of what was trained: a new iteration count resumes.
-    fit(out, TINY.replace(iterations=3), ds, progress=False, resume=True)
+    fit(out, TINY.replace(iterations=3), ds, _quiet(resume=True))
     assert [r["step"] for r in _log(out)] == [1, 2, 3]
 
 
 def test_corrupt_or_missing_checkpoint_is_one_line_error(tmp_path):
     ds = model_pairs(4, 16)
-    out = fit(tmp_path / "m", TINY, ds, steps=2, progress=False, seed=0)
+    out = fit(tmp_path / "m", TINY, ds, _quiet(steps=2, seed=0))
     (out / "checkpoint.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(BevbuildError, match="corrupt checkpoint") as err:
         load_predictor(out)
     assert "\n" not in str(err.value)
     with pytest.raises(BevbuildError, match="corrupt checkpoint"):
-        fit(out, TINY, ds, steps=4, progress=False, resume=True)
+        fit(out, TINY, ds, _quiet(steps=4, resume=True))
     with pytest.raises(BevbuildError, match="no trained model"):
         load_predictor(tmp_path / "nothing")
 
@@ -146,7 +151,7 @@ def test_class_balance_weights_come_from_the_dataset_and_travel_with_the_model(t
 
     ds = model_pairs(6, 16, seed=3)
     cfg = TINY.replace(class_balance=0.5)
-    out = fit(tmp_path / "m", cfg, ds, steps=2, progress=False, seed=0)
+    out = fit(tmp_path / "m", cfg, ds, _quiet(steps=2, seed=0))
     freq = np.zeros(ds.num_classes)
     for i in range(len(ds)):
         f = ds[i][1].numpy()  # (C, H, W) scaled counts
@@ -163,6 +168,6 @@ def test_class_balance_weights_come_from_the_dataset_and_travel_with_the_model(t
     np.testing.assert_allclose(got.numpy(), want, rtol=1e-4)
     assert (freq * got.numpy()).sum() == pytest.approx(1.0, rel=1e-4)
     assert torch.equal(load_predictor(out, "cpu").model.class_weights, got)
-    fit(out, cfg, ds, steps=3, progress=False, seed=0, resume=True)
+    fit(out, cfg, ds, _quiet(steps=3, seed=0, resume=True))
     again = torch.load(out / "checkpoint.pt", weights_only=True)["model"]["class_weights"]
     assert torch.equal(again, got)
