@@ -230,11 +230,11 @@ PAPER = ModelConfig(
     notes="ov_bev256: 180k iterations, 4 days on 6 A6000 (batch 2 per GPU)",
 )
 
-# The quickstart model: 128x128 maps (the grid's own 0.5 m cells, [train] downsample = 1),
-# D = 384. Tuned on the quickstart's own data for `make demo` (about 10 minutes on 2 CPU cores):
-# batch 2 (as the paper) learns faster per second than 4 or 8, and 16 free nats per block and
-# map keep the latents in use early (see docs/model.md). The 128 level is one narrow block
-# each side (width 16): it keeps what 1 m cells lost, kerbs and road markings (docs/model.md).
+# The quickstart model: 128x128 maps of the grid's own 0.5 m cells ([train] downsample = 1),
+# D = 384, sized to learn something real within `make demo`'s training on a 2-core CPU
+# (docs/model.md, "Why `small` is sized as it is"): many small steps, free bits that keep the
+# latents in use early, and one narrow block each side at 128 for the thin classes (kerbs,
+# road markings) that 1 m cells lose.
 SMALL = PAPER.replace(  # what differs from `paper`
     name="small",
     image_size=128,
@@ -249,13 +249,13 @@ SMALL = PAPER.replace(  # what differs from `paper`
     lr=2e-3,
     warmup_iters=50,
     ema_rate=0.99,
-    grad_clip=5.0,  # logged norms: 3.0 at the first steps, median 0.05, then below 0.9
+    grad_clip=5.0,  # above the gradient norms this model logs (docs/model.md, "Configs")
     skip_threshold=50.0,  # catches explosions only; a lower one could stall training
     free_bits=16.0,
     class_balance=1.0,  # else vegetation and road marking are never drawn (docs/model.md)
-    condition_decoder=True,  # keeps what x shows: All mIoU 59.6 -> 77.1 urban (docs/model.md)
+    condition_decoder=True,  # the decoder reads x, so the draws keep what x shows (Ablations)
     iterations=3000,
-    cpu_threads=1,  # a 2nd thread gains nothing at batch 2; it is the DataLoader's core
+    cpu_threads=1,  # the second core is the DataLoader's; a second thread gains nothing
     notes="sized for `make demo`: about 10 minutes on 2 CPU cores",
 )
 

@@ -25,15 +25,15 @@ def autocast(device: torch.device):
 
 
 def training_memory_format(device: torch.device) -> torch.memory_format:
-    """channels_last on the CPU: oneDNN's 3x3 convolutions then read and write NHWC without
-    reordering at every call (with fused AdamW, a `small` step x1.15-1.28 faster;
-    benchmarks/README.md). CUDA keeps NCHW: not measured there."""
+    """channels_last on the CPU, where oneDNN's 3x3 convolutions then read and write NHWC
+    without reordering at every call; NCHW on CUDA, where no gain was shown (docs/model.md,
+    "Training")."""
     return torch.channels_last if device.type == "cpu" else torch.contiguous_format
 
 
 def flush_denormals() -> None:
-    """Tiny gradients and Adam moments go subnormal on the CPU, and subnormal arithmetic is
-    10x slower there (measured: 11.9 s vs 1.0 s per `small` step). Flush them to zero."""
+    """Flush subnormal floats to zero: tiny gradients and Adam moments go subnormal on the
+    CPU, where subnormal arithmetic is many times slower (docs/model.md, "Training")."""
     torch.set_flush_denormal(True)
 
 
@@ -48,8 +48,8 @@ def use_cpu_threads(device: torch.device, threads: int) -> int:
 
 def one_thread_worker(_worker_id: int) -> None:
     """A DataLoader process: one torch and one BLAS thread, so that loaders and the training
-    threads do not oversubscribe the cores (oversubscribed OpenMP threads spin on each other:
-    measured 8x slower steps on a loaded 2-core machine)."""
+    threads do not oversubscribe the cores (oversubscribed OpenMP threads spin on each
+    other)."""
     torch.set_num_threads(1)
     try:
         from threadpoolctl import threadpool_limits

@@ -184,7 +184,7 @@ def load_predictor(model_dir: str | Path, device: str = "auto") -> Predictor:
     model = HVAE(cfg, table)
     load_weights(model, ckpt["ema"], checkpoint_path(model_dir), "checkpoint's EMA weights")
     dev = pick_device(device)
-    flush_denormals()  # subnormal floats are 10x slower on a CPU
+    flush_denormals()  # subnormal arithmetic is many times slower on a CPU
     # The checkpoint is the truth; model.json is its readable summary.
     meta |= {"model_hash": ckpt["model_hash"], "step": ckpt["step"], "dataset": ckpt["dataset"]}
     return Predictor(model.to(dev), meta, dev, model_dir)
