@@ -180,7 +180,7 @@ def fit(
         state.saved_at = ckpt["step"] if ckpt is not None else -1
 
         _train_steps(run, trainee, state)
-        if state.saved_at != state.step or not checkpoint_path(work).exists():  # (rank 0)
+        if state.saved_at != state.step or not checkpoint_path(work).exists():  # (writes: rank 0)
             _save(run, trainee, state)
         if procs.main:  # complete: the new model replaces the old one in one rename
             replace_dir(work, model_dir)
