@@ -79,6 +79,18 @@ def _version(module: str, name: str) -> int:
     return getattr(importlib.import_module(f"bevbuild.{module}"), name)
 
 
+def _configs_version() -> str:
+    """The shipped model configs' values: a config changed in the code retrains its model,
+    as a recipe's change would."""
+    import json
+
+    from .hashing import short_hash
+    from .model.config import CONFIGS
+
+    values = {name: {**c.to_dict(), "notes": ""} for name, c in CONFIGS.items()}
+    return short_hash(json.dumps(values, sort_keys=True))
+
+
 def split_key(ws, recipe, split: str, hashes: ContentHashes) -> str:
     """The hash of everything the dataset of `split` is built from: the output version, its
     recipe sections (SPLIT_SECTIONS) and the dynamic filter's fit, the split's name and
@@ -217,6 +229,7 @@ STAGES: list[Stage] = [
         lambda ws, r: [ws.dataset("train")],
         lambda ws, r: [ws.model(r.model.name)],
         _train,
+        version=_configs_version,
     ),
     Stage(
         "benchmark",

@@ -148,6 +148,18 @@ def test_a_rerun_skips_every_stage_that_is_up_to_date(bench_trained, tmp_path):
     assert json.loads((ws.report("tiny") / "results.json").read_text())["samples"] == 2
 
 
+def test_a_shipped_config_changed_in_the_code_retrains(bench_trained, tmp_path, monkeypatch):
+    from bevbuild.model import config
+
+    ws, recipe, _ = bench_trained
+    ws = bench_copy_workspace(ws, tmp_path / "ws")
+    train = next(s for s in runner.STAGES if s.name == "train")
+    assert runner.is_current(train, ws, recipe, runner.content_hashes(ws))
+    changed = config.TINY.replace(lr=config.TINY.lr / 2)
+    monkeypatch.setitem(config.CONFIGS, "tiny", changed)
+    assert not runner.is_current(train, ws, recipe, runner.content_hashes(ws))
+
+
 def test_an_interrupted_training_resumes_and_what_depends_on_it_reruns(
     bench_trained, tmp_path, monkeypatch
 ):

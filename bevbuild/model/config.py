@@ -118,6 +118,9 @@ class ModelConfig:
     dec_blocks: str = ""  # decoder block string
     condition_decoder: bool = False  # each decoder block adds a 1x1 map of Enc_phi(x) there
     condition_dropout: float = 0.0  # training maps whose conditioning is zeroed (0: always on)
+    condition_max_res: int = 0  # conditioned decoder blocks only up to this resolution (0: all)
+    region_dropout: float = 0.0  # chance each of a training map's sectors is blanked in x
+    pm_stop_gradient: bool = False  # the posterior-matching KL trains the matching side only
     # --- optimisation ---
     batch_size: int = 2  # maps a step, all processes; [train] batch_size, when set, replaces it
     lr: float = 1.5e-4  # AdamW learning rate after warm-up
@@ -183,6 +186,8 @@ class ModelConfig:
             raise ValueError("condition_dropout must be in [0, 1)")
         if self.condition_dropout and not self.condition_decoder:
             raise ValueError("condition_dropout needs condition_decoder")
+        if not 0.0 <= self.region_dropout < 1.0:
+            raise ValueError("region_dropout must be in [0, 1)")
         if self.skip_threshold <= self.grad_clip:
             raise ValueError("skip_threshold must be above grad_clip")
 
@@ -254,6 +259,7 @@ SMALL = PAPER.replace(  # what differs from `paper`
     free_bits=16.0,
     class_balance=1.0,  # else vegetation and road marking are never drawn (docs/model.md)
     condition_decoder=True,  # the decoder reads x, so the draws keep what x shows (Ablations)
+    pm_stop_gradient=True,  # else the oracle is pulled to what x predicts; runs then diverge
     iterations=3000,
     cpu_threads=1,  # the second core is the DataLoader's; a second thread gains nothing
     notes="sized for `make demo`: about 10 minutes on 2 CPU cores",

@@ -39,6 +39,8 @@ from .loss import (
     observed_mask,
 )
 
+REGION_SECTORS = 2  # sectors a map may lose to `region_dropout`
+
 
 class BatchNoise:
     """Standard-normal noise for rows `start ... start + b - 1` of a batch of `batch` maps.
@@ -185,6 +187,7 @@ class DecoderBlock(nn.Module):
         self.res = layer.res
         self.mixin = layer.mixin
         self.zdim = cfg.zdim
+        self.pm_stop_gradient = cfg.pm_stop_gradient
         z = cfg.zdim
         self.prior = Block(w, mid, 2 * z + w, residual=False, use_3x3=use_3x3, zero_last=True)
         self.posterior = Block(2 * w, mid, 2 * z, residual=False, use_3x3=use_3x3)
@@ -196,7 +199,12 @@ class DecoderBlock(nn.Module):
             self.mix = _conv(widths[layer.mixin], w, 1)
         # `condition_decoder`: the posterior-matching encoder's activation at this resolution
         # (what x shows), mapped by a 1x1 convolution that starts at zero, joins the state.
-        self.cond = _conv(w, w, 1, zero=True) if cfg.condition_decoder else None
+        # `condition_max_res` keeps it to the coarse blocks, so that finer detail comes
+        # through the latents.
+        conditioned = cfg.condition_decoder and (
+            not cfg.condition_max_res or layer.res <= cfg.condition_max_res
+        )
+        self.cond = _conv(w, w, 1, zero=True) if conditioned else None
 
     def _split(self, out: Tensor) -> tuple[Tensor, Tensor]:
         return out[:, : self.zdim], out[:, self.zdim :]
@@ -232,8 +240,11 @@ class DecoderBlock(nn.Module):
             z = q_mu + torch.exp(q_logsig) * eps
             kl_prior = gaussian_kl(q_mu, q_logsig, p_mu, p_logsig).flatten(1).sum(1)
             if act_pm is not None:
-                m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([x, act_pm], 1)))
-                kl_pm = gaussian_kl(q_mu, q_logsig, m_mu, m_logsig).flatten(1).sum(1)
+                # `pm_stop_gradient`: eq. 30 trains the posterior-matching side only, so the
+                # oracle posterior is free to carry what x does not show.
+                sg = (lambda t: t.detach()) if self.pm_stop_gradient else (lambda t: t)
+                m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([sg(x), act_pm], 1)))
+                kl_pm = gaussian_kl(sg(q_mu), sg(q_logsig), m_mu, m_logsig).flatten(1).sum(1)
         elif source == "pm":
             m_mu, m_logsig = self._split(self.posterior_pm(torch.cat([x, act_pm], 1)))
             z = m_mu + torch.exp(m_logsig) * torch.randn_like(m_mu) * temperature
@@ -361,6 +372,7 @@ class HVAE(nn.Module):
     def forward(self, present: Tensor, future: Tensor, noise: Noise | None = None) -> ForwardOutput:
         """Training pass: z from the oracle posterior of x*, with both KL terms."""
         acts = self.encoder(future, self.embedding_table)
+        present = self._region_dropped(present, noise)
         acts_pm = self.encoder_pm(present, self.embedding_table)
         cond = self._dropped(self._cond(acts_pm), noise)
         features, stats = self.decoder(
@@ -417,6 +429,30 @@ class HVAE(nn.Module):
         eps = noise(like) if noise is not None else torch.randn_like(like)
         keep = (0.5 * (1 + torch.erf(eps / math.sqrt(2))) >= p).to(like.dtype)  # U(0,1) >= p
         return {r: a * keep for r, a in cond.items()}
+
+    def _region_dropped(self, present: Tensor, noise: Noise | None) -> Tensor:
+        """`region_dropout` in training: each of `REGION_SECTORS` sectors of a map (from a
+        random range outwards, a random width, about the sensor at the centre) blanked in x
+        with that probability, as an occlusion or the range limit hides it, so that the
+        latents must carry what x does not show. The draws come from `noise`."""
+        p = self.cfg.region_dropout
+        if p <= 0 or not self.training:
+            return present
+        b, _, h, w = present.shape
+        k = REGION_SECTORS
+        like = present.new_zeros(b, 4 * k, 1, 1)
+        eps = noise(like) if noise is not None else torch.randn_like(like)
+        u = (0.5 * (1 + torch.erf(eps / math.sqrt(2)))).view(b, 4, k, 1, 1)  # U(0, 1)
+        apply, centre, width, start = u.unbind(1)  # (B, k, 1, 1) each
+        ys = torch.arange(h, dtype=present.dtype, device=present.device) - (h - 1) / 2
+        xs = torch.arange(w, dtype=present.dtype, device=present.device) - (w - 1) / 2
+        yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+        angle, radius = torch.atan2(yy, xx), torch.sqrt(yy**2 + xx**2) / (min(h, w) / 2)
+        off = torch.remainder(angle - (2 * centre - 1) * math.pi + math.pi, 2 * math.pi) - math.pi
+        half = math.radians(10) + width * math.radians(35)  # widths 20-90 degrees
+        inside = (off.abs() < half) & (radius > 0.1 + 0.5 * start) & (apply < p)
+        keep = (~inside.any(1, keepdim=True)).to(present.dtype)  # (B, 1, H, W)
+        return present * keep
 
     def _empty_x_acts(self, n: int) -> dict[int, Tensor] | None:
         """A conditioned decoder's encoding of a map with nothing observed (all zero), for
