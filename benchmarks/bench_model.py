@@ -208,7 +208,8 @@ def peak_conv(batch: int, channels: int, res: int) -> float:
 class SmallStep:
     """The trainer's step on fixed random maps: `_build` (model, EMA, AdamW), `_Step`'s
     gradients (lr, noise, loss, backward, clip), `opt.step()` and the EMA update, as
-    `_train_steps` runs them. `before`: NCHW and foreach AdamW (the code before channels-last and fused AdamW)."""
+    `_train_steps` runs them. `before`: NCHW and foreach AdamW (the code before channels-last
+    and fused AdamW)."""
 
     def __init__(self, batch: int | None = None, before: bool = False, compile: bool = False):
         from bevbuild.model.trainer import EMA, Trainee, _build, _Step
