@@ -262,7 +262,7 @@ SMALL = PAPER.replace(  # what differs from `paper`
     pm_stop_gradient=True,  # else the oracle is pulled to what x predicts; runs then diverge
     iterations=3000,
     cpu_threads=1,  # the second core is the DataLoader's; a second thread gains nothing
-    notes="sized for `make demo`: about 10 minutes on 2 CPU cores",
+    notes="sized for `make demo` on 2 CPU cores",
 )
 
 # Tests: 16x16 maps, a handful of blocks, D = 384 (the shipped MiniLM embeddings).
