@@ -142,24 +142,38 @@ def test_an_empty_lock_is_held_only_while_its_writer_holds_it(tmp_path):
     assert not path.exists()
 
 
-def _on_a_full_disk(folder: Path, args: list[str]) -> subprocess.CompletedProcess:
-    """`bevbuild ARGS` with `folder` a full 64 KB tmpfs (a private mount namespace), then
-    the folder's listing: what a full disk leaves."""
+def _on_a_full_disk(
+    folder: Path,
+    args: list[str],
+    workspace: Path | None = None,
+    size: str = "64k",
+    free_pages: int = 0,
+) -> subprocess.CompletedProcess:
+    """`bevbuild ARGS` with `folder` a tmpfs of `size` in a private mount namespace, holding
+    `workspace` copied to folder/ws (else an empty ws) and filled but for `free_pages` 4 KB
+    pages; its stdout ends with the listing of ws: what a full disk leaves."""
     import shutil
 
     if os.geteuid() != 0 or shutil.which("unshare") is None:
         pytest.skip("a full disk is made as root in a private mount namespace")
-    script = (
-        'mount -t tmpfs -o size=64k tmpfs "$1" && mkdir "$1/ws" &&'
-        ' (dd if=/dev/zero of="$1/fill" bs=4k 2>/dev/null; true) && d="$1" && shift &&'
-        ' "$@"; rc=$?; echo "left: $(ls -A "$d/ws")"; exit $rc'
-    )
     probe = subprocess.run(["unshare", "-m", "true"], capture_output=True)
     if probe.returncode != 0:
         pytest.skip(f"no private mount namespace here ({probe.stderr.decode().strip()})")
+    place = 'cp -a "$2" "$1/ws"' if workspace is not None else 'mkdir "$1/ws"'
+    script = (
+        f'mount -t tmpfs -o size={size} tmpfs "$1" && {place} && i=0 &&'
+        ' while dd if=/dev/zero of="$1/fill$i" bs=4k count=1 2>/dev/null; do i=$((i+1)); done;'
+        + "".join(f' rm -f "$1/fill{k}";' for k in range(free_pages))
+        + ' d="$1"; shift 2; "$@"; rc=$?; echo "left: $(ls -A "$d/ws")"; exit $rc'
+    )
     cli = [sys.executable, "-m", "bevbuild.cli", *args]
-    return subprocess.run(["unshare", "-m", "sh", "-c", script, "sh", str(folder), *cli],
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    done = subprocess.run(
+        ["unshare", "-m", "sh", "-c", script, "sh", str(folder), str(workspace or ""), *cli],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    if "mount:" in done.stderr:
+        pytest.skip(f"no tmpfs here ({done.stderr.strip()})")
+    return done
 
 
 def test_a_full_disk_on_the_lock_write_is_one_line_and_leaves_no_lock(tmp_path):
@@ -325,15 +339,11 @@ def test_the_cast_child_dying_is_one_line(tmp_path):
 def test_a_full_disk_in_a_stage_names_the_output_in_one_line(tmp_path, command):
     """fit-thresholds and benchmark computed everything, then a full disk gave a traceback;
     now one line naming what it was writing and the space, and no temporary folder is left."""
-    import shutil
-
     import tomli_w
     from fixtures.bench import bench_make_workspace, bench_recipe
 
     from bevbuild.thresholds import fit_thresholds
 
-    if os.geteuid() != 0 or shutil.which("unshare") is None:
-        pytest.skip("a full disk is made as root in a private mount namespace")
     src = bench_make_workspace(tmp_path / "src", train=4, evaluation=2, grid=16)
     recipe = tmp_path / "r.toml"
     data = {"name": "full", "splits": {"train": ["train-seq"], "urban": ["urban-seq"]}}
@@ -343,21 +353,9 @@ def test_a_full_disk_in_a_stage_names_the_output_in_one_line(tmp_path, command):
         fit_thresholds(src, bench_recipe(), progress=False)
     disk = tmp_path / "disk"
     disk.mkdir()
-    # a tmpfs holding the workspace, filled but for two pages (the lock takes one)
-    script = (
-        'mount -t tmpfs -o size=4m tmpfs "$1" && cp -a "$2" "$1/ws" && i=0 &&'
-        ' while dd if=/dev/zero of="$1/fill$i" bs=4k count=1 2>/dev/null; do i=$((i+1)); done;'
-        ' rm -f "$1/fill0" "$1/fill1"; d="$1"; shift 2; "$@"; rc=$?;'
-        ' echo "left: $(ls -A "$d/ws")"; exit $rc'
-    )
-    cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(disk / "ws"), "-p", str(recipe)]
-    done = subprocess.run(
-        ["unshare", "-m", "sh", "-c", script, "sh", str(disk), str(src.root), *cli,
-         command, "-q"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    if "mount:" in done.stderr:
-        pytest.skip(f"no tmpfs here ({done.stderr.strip()})")
+    # the workspace on a tmpfs filled but for two pages (the lock takes one)
+    args = ["-w", str(disk / "ws"), "-p", str(recipe), command, "-q"]
+    done = _on_a_full_disk(disk, args, workspace=src.root, size="4m", free_pages=2)
     err = done.stderr.strip()
     assert done.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
     assert err.startswith(f"error: {disk / 'ws'}") and "no space left on the device (" in err
@@ -369,27 +367,13 @@ def test_a_full_disk_in_a_stage_names_the_output_in_one_line(tmp_path, command):
 def test_a_full_disk_in_accumulate_is_one_line(tmp_path, inputs_log):
     """accumulate's staged rows (zarr, outside bevbuild/atomic.py) on a full disk: zarr's
     OSError was a traceback; the CLI names the workspace (zarr's error names no file)."""
-    import shutil
-
     from fixtures.inputs import inputs_workspace
 
-    if os.geteuid() != 0 or shutil.which("unshare") is None:
-        pytest.skip("a full disk is made as root in a private mount namespace")
     ws, _, recipe = inputs_workspace(tmp_path, inputs_log)
     disk = tmp_path / "disk"
     disk.mkdir()
-    script = (
-        'mount -t tmpfs -o size=8m tmpfs "$1" && cp -a "$2" "$1/ws" && i=0 &&'
-        ' while dd if=/dev/zero of="$1/fill$i" bs=4k count=1 2>/dev/null; do i=$((i+1)); done;'
-        ' rm -f "$1/fill0" "$1/fill1" "$1/fill2"; shift 2; exec "$@"'
-    )
-    cli = [sys.executable, "-m", "bevbuild.cli", "-w", str(disk / "ws"), "-p", str(recipe)]
-    done = subprocess.run(
-        ["unshare", "-m", "sh", "-c", script, "sh", str(disk), str(ws), *cli, "accumulate", "-q"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
-    if "mount:" in done.stderr:
-        pytest.skip(f"no tmpfs here ({done.stderr.strip()})")
+    args = ["-w", str(disk / "ws"), "-p", str(recipe), "accumulate", "-q"]
+    done = _on_a_full_disk(disk, args, workspace=ws, size="8m", free_pages=3)
     err = done.stderr.strip()
     assert done.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
     assert err.startswith(f"error: {disk / 'ws'}") and "no space left on the device (" in err
